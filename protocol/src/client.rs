@@ -1,0 +1,140 @@
+//! The learner's side: typed calls over any transport.
+
+use std::time::Duration;
+
+use crate::{
+    ArmState, Capture, ClientTransport, ControlError, Description, Liveness, MoveAndCapture, Reply,
+    Request, Response,
+};
+
+/// How long each kind of call may take before it fails with [`ControlError::Timeout`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timeouts {
+    /// `describe` (the control node may plan A×A moves first).
+    pub describe: Duration,
+    /// One move, settle and capture.
+    pub move_and_capture: Duration,
+    /// `hold` and `home`.
+    pub motion: Duration,
+    /// Liveness probe.
+    pub ping: Duration,
+}
+
+impl Default for Timeouts {
+    fn default() -> Self {
+        Self {
+            describe: Duration::from_secs(120),
+            move_and_capture: Duration::from_secs(60),
+            motion: Duration::from_secs(60),
+            ping: Duration::from_secs(1),
+        }
+    }
+}
+
+/// The learner's handle on a control node, whatever carries it.
+pub struct ControlClient<T: ClientTransport> {
+    transport: T,
+    timeouts: Timeouts,
+}
+
+impl<T: ClientTransport> ControlClient<T> {
+    /// Wraps a connected transport.
+    pub fn new(transport: T, timeouts: Timeouts) -> Self {
+        Self {
+            transport,
+            timeouts,
+        }
+    }
+
+    /// Gives the transport back (to reuse it after the control node restarted).
+    pub fn into_transport(self) -> T {
+        self.transport
+    }
+
+    /// The timeouts in force.
+    pub fn timeouts(&self) -> Timeouts {
+        self.timeouts
+    }
+
+    fn call(&mut self, request: Request, timeout: Duration) -> Result<Response, ControlError> {
+        let response = self.transport.call(&request, timeout)?;
+        match response.reply {
+            Ok(_) => Ok(response),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn unexpected(request: &str, reply: &Reply) -> ControlError {
+        ControlError::malformed(format!(
+            "'{request}' was answered with an unrelated reply {reply:?}"
+        ))
+    }
+
+    /// Arm, camera, viewpoints and path costs of the control node.
+    pub fn describe(&mut self) -> Result<Description, ControlError> {
+        match self
+            .call(Request::Describe, self.timeouts.describe)?
+            .reply?
+        {
+            Reply::Description(d) => {
+                let a = d.candidates.len();
+                if d.path_cost_m.len() != a * a {
+                    return Err(ControlError::malformed(format!(
+                        "description has {a} candidates but a path-cost matrix of {} entries (want {})",
+                        d.path_cost_m.len(),
+                        a * a
+                    )));
+                }
+                Ok(*d)
+            }
+            other => Err(Self::unexpected("describe", &other)),
+        }
+    }
+
+    /// Moves the camera to `viewpoint_id` and captures.
+    pub fn move_and_capture(&mut self, viewpoint_id: u32) -> Result<Capture, ControlError> {
+        let response = self.call(
+            Request::MoveAndCapture(MoveAndCapture { viewpoint_id }),
+            self.timeouts.move_and_capture,
+        )?;
+        match response.reply? {
+            Reply::Captured(meta) => {
+                let image = response.image.ok_or_else(|| {
+                    ControlError::malformed(format!(
+                        "capture at viewpoint {viewpoint_id} came without an image"
+                    ))
+                })?;
+                Ok(Capture {
+                    meta,
+                    image,
+                    roi_mask: response.mask,
+                })
+            }
+            other => Err(Self::unexpected("move_and_capture", &other)),
+        }
+    }
+
+    /// Stops the arm where it is.
+    pub fn hold(&mut self) -> Result<ArmState, ControlError> {
+        match self.call(Request::Hold, self.timeouts.motion)?.reply? {
+            Reply::State(s) => Ok(s),
+            other => Err(Self::unexpected("hold", &other)),
+        }
+    }
+
+    /// Moves the arm to its home pose.
+    pub fn home(&mut self) -> Result<ArmState, ControlError> {
+        match self.call(Request::Home, self.timeouts.motion)?.reply? {
+            Reply::State(s) => Ok(s),
+            other => Err(Self::unexpected("home", &other)),
+        }
+    }
+
+    /// Asks whether the control node is alive and answering.
+    pub fn liveness(&mut self) -> Result<Liveness, ControlError> {
+        match self.call(Request::Ping, self.timeouts.ping)?.reply? {
+            Reply::Pong(l) => Ok(l),
+            other => Err(Self::unexpected("ping", &other)),
+        }
+    }
+}

@@ -1,0 +1,122 @@
+//! The control node's side: the service it implements and the loop that serves it.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::{
+    ArmState, CaptureMeta, ControlError, Description, ImageLayout, Liveness, MoveAndCapture, Reply,
+    Request, ServerTransport,
+};
+
+/// Writable image buffers handed out by the transport. On shared memory they
+/// are the message itself, so an image is written once and never copied.
+pub struct FrameBuffers<'a> {
+    /// `image.len()` bytes of the colour image.
+    pub image: &'a mut [u8],
+    /// The ROI mask's bytes, when a mask layout was asked for.
+    pub mask: Option<&'a mut [u8]>,
+}
+
+/// Where a [`ControlService`] writes a capture's pixels.
+pub trait FrameSink {
+    /// Reserves buffers for an image (and optionally a mask) of these layouts.
+    /// Call at most once per request.
+    fn buffers(
+        &mut self,
+        image: ImageLayout,
+        mask: Option<ImageLayout>,
+    ) -> Result<FrameBuffers<'_>, ControlError>;
+}
+
+/// What the control node does for each request. Implemented by the arm
+/// backends; the transport and the loop are not its concern.
+pub trait ControlService {
+    /// Step 1 of a session: arm, camera, viewpoints, path costs.
+    fn describe(&mut self) -> Result<Description, ControlError>;
+    /// Plans, checks, moves, settles and captures, writing the pixels into `frame`.
+    fn move_and_capture(
+        &mut self,
+        request: &MoveAndCapture,
+        frame: &mut dyn FrameSink,
+    ) -> Result<CaptureMeta, ControlError>;
+    /// Stops and holds the current position.
+    fn hold(&mut self) -> Result<ArmState, ControlError>;
+    /// Moves to the home pose.
+    fn home(&mut self) -> Result<ArmState, ControlError>;
+}
+
+/// How [`serve`] runs.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Name reported in liveness answers.
+    pub node_name: String,
+    /// How often the loop looks at `stop` while idle.
+    pub poll: Duration,
+    /// Set to end the loop (Ctrl-C, SIGTERM).
+    pub stop: Arc<AtomicBool>,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            node_name: "control-node".into(),
+            poll: Duration::from_millis(100),
+            stop: Arc::new(AtomicBool::new(false)),
+        }
+    }
+}
+
+/// Counters of one [`serve`] run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ServeStats {
+    /// Requests answered (including refusals).
+    pub requests: u64,
+    /// Requests the service refused with an error.
+    pub errors: u64,
+}
+
+/// Serves `service` over `transport` until `options.stop` is set or the
+/// transport reports that no client can come again.
+pub fn serve<T: ServerTransport, S: ControlService + ?Sized>(
+    mut transport: T,
+    service: &mut S,
+    options: &ServeOptions,
+) -> Result<ServeStats, ControlError> {
+    let started = Instant::now();
+    let mut stats = ServeStats::default();
+    while !options.stop.load(Ordering::Relaxed) {
+        let incoming = match transport.next_request(options.poll) {
+            Ok(Some(incoming)) => incoming,
+            Ok(None) => continue,
+            Err(e) if e.is_peer_gone() => break,
+            Err(e) => return Err(e),
+        };
+        let request = incoming.request.clone();
+        let served = stats.requests;
+        let name = options.node_name.as_str();
+        let mut failed = false;
+        transport.respond(&incoming, &mut |frame| {
+            let reply = match &request {
+                Err(e) => Err(e.clone()),
+                Ok(Request::Describe) => service.describe().map(|d| Reply::Description(Box::new(d))),
+                Ok(Request::MoveAndCapture(m)) => service.move_and_capture(m, frame).map(Reply::Captured),
+                Ok(Request::Hold) => service.hold().map(Reply::State),
+                Ok(Request::Home) => service.home().map(Reply::State),
+                Ok(Request::Ping) => Ok(Reply::Pong(Liveness {
+                    node: name.to_string(),
+                    uptime_s: started.elapsed().as_secs_f64(),
+                    requests_served: served,
+                })),
+            };
+            if let Err(e) = &reply {
+                tracing::warn!(request = request.as_ref().map(|r| r.name()).unwrap_or("undecodable"), error = %e, "request refused");
+                failed = true;
+            }
+            reply
+        })?;
+        stats.requests += 1;
+        stats.errors += failed as u64;
+    }
+    Ok(stats)
+}
