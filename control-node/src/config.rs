@@ -1,0 +1,249 @@
+//! The control node's TOML configuration: serde defaults for every key,
+//! unknown keys rejected, errors that name the key and the file.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use serde::{Deserialize, Serialize};
+
+/// Everything the control node can be configured with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// The one-host link (iceoryx2).
+    pub shm: ShmSection,
+    /// Which arm and how it moves.
+    pub arm: ArmSection,
+    /// The colour camera.
+    pub camera: CameraSection,
+    /// The candidate and evaluation viewpoint sets.
+    pub viewpoints: ViewpointSection,
+}
+
+/// `[shm]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ShmSection {
+    /// Service-name prefix; the learner must use the same one.
+    pub prefix: String,
+}
+
+impl Default for ShmSection {
+    fn default() -> Self {
+        Self {
+            prefix: "prefview/default".into(),
+        }
+    }
+}
+
+/// The arm backends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The simulated arm and camera.
+    Sim,
+}
+
+/// `[arm]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ArmSection {
+    /// `sim`.
+    pub backend: Backend,
+    /// Simulated time: 0 executes moves instantly, 1 in real time.
+    pub sim_time_scale: f64,
+}
+
+impl Default for ArmSection {
+    fn default() -> Self {
+        Self {
+            backend: Backend::Sim,
+            sim_time_scale: 0.0,
+        }
+    }
+}
+
+/// `[camera]`: RealSense D435i colour intrinsics by default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraSection {
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Focal length at 640 px width, pixels; scaled with `width`.
+    pub fx_at_640: f64,
+    /// Focal length at 640 px width, pixels; scaled with `width`.
+    pub fy_at_640: f64,
+    /// Whether captures come with a region-of-interest mask.
+    pub roi_mask: bool,
+}
+
+impl Default for CameraSection {
+    fn default() -> Self {
+        Self {
+            width: 640,
+            height: 480,
+            fx_at_640: 615.0,
+            fy_at_640: 615.0,
+            roi_mask: true,
+        }
+    }
+}
+
+/// `[viewpoints]`: candidate camera poses on a spherical cap around `look_at`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ViewpointSection {
+    /// Candidates generated (before reachability checks).
+    pub count: u32,
+    /// Held-out evaluation viewpoints near the regions of interest.
+    pub evaluation_count: u32,
+    /// Camera distance from `look_at`, metres, [min, max].
+    pub distance_m: [f64; 2],
+    /// Elevation above the table plane, degrees, [min, max].
+    pub elevation_deg: [f64; 2],
+    /// Azimuth range around `look_at`, degrees, [min, max] (0 = +x of base_link).
+    pub azimuth_deg: [f64; 2],
+    /// The point every camera looks at, in base_link, metres.
+    pub look_at: [f64; 3],
+    /// Seed of the viewpoint sampler.
+    pub seed: u64,
+}
+
+impl Default for ViewpointSection {
+    fn default() -> Self {
+        Self {
+            count: 48,
+            evaluation_count: 6,
+            distance_m: [0.28, 0.42],
+            elevation_deg: [35.0, 80.0],
+            azimuth_deg: [-60.0, 60.0],
+            look_at: [0.32, 0.0, 0.02],
+            seed: 7,
+        }
+    }
+}
+
+impl Config {
+    /// Loads `path`, or the embedded defaults when `path` is `None`.
+    pub fn load(path: Option<&Path>) -> anyhow::Result<Self> {
+        let Some(path) = path else {
+            return Ok(Self::default());
+        };
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read config file {}", path.display()))?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses TOML text that came from `origin` (named in errors).
+    pub fn parse(text: &str, origin: &Path) -> anyhow::Result<Self> {
+        let config: Config = toml::from_str(text).map_err(|e| {
+            anyhow::anyhow!(
+                "invalid config file {}: {}",
+                origin.display(),
+                e.to_string().trim_end()
+            )
+        })?;
+        config
+            .validate()
+            .with_context(|| format!("invalid config file {}", origin.display()))?;
+        Ok(config)
+    }
+
+    /// Checks values that parse but make no sense.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let v = &self.viewpoints;
+        if v.count < 2 {
+            bail!("viewpoints.count must be at least 2 (got {})", v.count);
+        }
+        for (key, [lo, hi]) in [
+            ("viewpoints.distance_m", v.distance_m),
+            ("viewpoints.elevation_deg", v.elevation_deg),
+            ("viewpoints.azimuth_deg", v.azimuth_deg),
+        ] {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                bail!("{key} must be [min, max] with min ≤ max (got [{lo}, {hi}])");
+            }
+        }
+        if v.distance_m[0] <= 0.05 {
+            bail!(
+                "viewpoints.distance_m must start above 0.05 m (got {})",
+                v.distance_m[0]
+            );
+        }
+        if !(0.0..=90.0).contains(&v.elevation_deg[0])
+            || !(0.0..=90.0).contains(&v.elevation_deg[1])
+        {
+            bail!(
+                "viewpoints.elevation_deg must lie within [0, 90] (got {:?})",
+                v.elevation_deg
+            );
+        }
+        let c = &self.camera;
+        if c.width < 16 || c.height < 16 || c.width > 4096 || c.height > 4096 {
+            bail!(
+                "camera.width and camera.height must be within 16..=4096 (got {}×{})",
+                c.width,
+                c.height
+            );
+        }
+        if !(c.fx_at_640 > 0.0 && c.fy_at_640 > 0.0) {
+            bail!("camera.fx_at_640 and camera.fy_at_640 must be positive");
+        }
+        if !(self.arm.sim_time_scale >= 0.0 && self.arm.sim_time_scale <= 10.0) {
+            bail!(
+                "arm.sim_time_scale must be within [0, 10] (got {})",
+                self.arm.sim_time_scale
+            );
+        }
+        if self.shm.prefix.trim_matches('/').is_empty() {
+            bail!("shm.prefix must not be empty");
+        }
+        Ok(())
+    }
+
+    /// The effective configuration as TOML (what `config show` prints).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+/// Where a relative path in a config file is resolved from.
+pub fn relative_to(config: Option<&Path>, p: &Path) -> PathBuf {
+    match config.and_then(Path::parent) {
+        Some(dir) if p.is_relative() => dir.join(p),
+        _ => p.to_path_buf(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_through_toml() {
+        let c = Config::default();
+        assert_eq!(Config::parse(&c.to_toml(), Path::new("x.toml")).unwrap(), c);
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_the_file() {
+        let e = Config::parse("[camera]\nwidht = 320\n", Path::new("lab.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("lab.toml") && e.contains("widht"), "{e}");
+    }
+
+    #[test]
+    fn invalid_value_is_named_with_the_file() {
+        let e = format!(
+            "{:#}",
+            Config::parse("[viewpoints]\ncount = 1\n", Path::new("lab.toml")).unwrap_err()
+        );
+        assert!(
+            e.contains("lab.toml") && e.contains("viewpoints.count"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,177 @@
+//! `learner-node demo`: the whole system on one host — the control node as a
+//! child process, the session over iceoryx2.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use protocol::shm::{ShmClient, ShmConfig};
+use protocol::{ControlClient, ControlError, Timeouts};
+
+use crate::config::Config;
+use crate::session::{run_session, SessionSummary};
+
+/// Where the demo finds things.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// The control-node executable; next to this one when `None`.
+    pub control_bin: Option<PathBuf>,
+    /// Config file passed to the control node.
+    pub control_config: Option<PathBuf>,
+    /// Session directory.
+    pub session_dir: PathBuf,
+    /// The learner's configuration.
+    pub config: Config,
+}
+
+/// The control node's executable next to the running one.
+pub fn sibling_control_bin() -> anyhow::Result<PathBuf> {
+    let me = std::env::current_exe().context("cannot locate the learner-node executable")?;
+    let path = me.with_file_name(format!("control-node{}", std::env::consts::EXE_SUFFIX));
+    if !path.exists() {
+        bail!("control-node not found at {} (build it with `cargo build --bin control-node`, or pass --control-bin)", path.display());
+    }
+    Ok(path)
+}
+
+/// A child that is stopped (SIGTERM, then SIGKILL) when dropped.
+pub struct ChildGuard {
+    child: Child,
+    name: String,
+}
+
+impl ChildGuard {
+    /// The exit status if the child has ended.
+    pub fn exited(&mut self) -> Option<ExitStatus> {
+        self.child.try_wait().ok().flatten()
+    }
+
+    /// Asks the child to stop and waits up to `grace` before killing it.
+    pub fn stop(&mut self, grace: Duration) -> Option<ExitStatus> {
+        if let Some(s) = self.exited() {
+            return Some(s);
+        }
+        unsafe {
+            libc::kill(self.child.id() as i32, libc::SIGTERM);
+        }
+        let until = Instant::now() + grace;
+        while Instant::now() < until {
+            if let Some(s) = self.exited() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        tracing::warn!("{} did not stop within {grace:?}; killing it", self.name);
+        let _ = self.child.kill();
+        self.child.wait().ok()
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        self.stop(Duration::from_secs(5));
+    }
+}
+
+/// Describes how a child ended, for people.
+pub fn describe_exit(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exited with status {c}"),
+        (None, Some(s)) => format!("was killed by signal {s}"),
+        _ => "ended".into(),
+    }
+}
+
+/// Starts the control node, runs one session over iceoryx2 and stops the control node.
+pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<SessionSummary> {
+    let bin = match &opts.control_bin {
+        Some(p) => p.clone(),
+        None => sibling_control_bin()?,
+    };
+    let prefix = format!("prefview/demo-{}", std::process::id());
+    let mut cmd = Command::new(&bin);
+    cmd.arg("serve")
+        .arg("--prefix")
+        .arg(&prefix)
+        .stdin(Stdio::null());
+    if let Some(c) = &opts.control_config {
+        cmd.arg("--config").arg(c);
+    }
+    tracing::info!(control_bin = %bin.display(), %prefix, "starting the control node");
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {}", bin.display()))?;
+    let mut child = ChildGuard {
+        child,
+        name: "control-node".into(),
+    };
+
+    let client = connect(
+        &prefix,
+        opts.config.link.connect_timeout_s,
+        &mut child,
+        stop,
+    )?;
+    let timeouts = Timeouts {
+        move_and_capture: Duration::from_secs_f64(opts.config.link.move_timeout_s),
+        ..Timeouts::default()
+    };
+    let mut client = ControlClient::new(client, timeouts);
+    let result = run_session(&mut client, &opts.config.session, &opts.session_dir, stop);
+    drop(client);
+    match result {
+        Ok(summary) => {
+            let status = child.stop(Duration::from_secs(5));
+            tracing::info!(
+                "control node {}",
+                status.map(describe_exit).unwrap_or_default()
+            );
+            Ok(summary)
+        }
+        Err(e) => {
+            // If the control node died, say so: that is the cause.
+            std::thread::sleep(Duration::from_millis(100));
+            if let Some(status) = child.exited() {
+                return Err(e.context(format!("the control node {} during the session; the session directory {} keeps what was captured", describe_exit(status), opts.session_dir.display())));
+            }
+            Err(e)
+        }
+    }
+}
+
+fn connect(
+    prefix: &str,
+    timeout_s: f64,
+    child: &mut ChildGuard,
+    stop: &AtomicBool,
+) -> anyhow::Result<ShmClient> {
+    let until = Instant::now() + Duration::from_secs_f64(timeout_s);
+    loop {
+        if let Some(status) = child.exited() {
+            bail!(
+                "the control node {} before it served (see its log above)",
+                describe_exit(status)
+            );
+        }
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            bail!("interrupted while waiting for the control node");
+        }
+        match ShmClient::connect(&ShmConfig::new(prefix), Duration::from_millis(200)) {
+            Ok(c) => return Ok(c),
+            Err(ControlError::Timeout { .. }) if Instant::now() < until => continue,
+            Err(e) => {
+                return Err(anyhow::Error::new(e).context(format!(
+                    "cannot connect to the control node within {timeout_s} s"
+                )))
+            }
+        }
+    }
+}
+
+/// Default session root: `./sessions`.
+pub fn default_session_root() -> &'static Path {
+    Path::new("sessions")
+}

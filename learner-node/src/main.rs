@@ -1,0 +1,163 @@
+//! `learner-node`: runs PrefView sessions against a control node.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use learner_node::config::Config;
+use learner_node::demo::{default_session_root, run_demo, DemoOptions};
+use learner_node::session::{new_session_dir, run_session};
+use protocol::shm::{ShmClient, ShmConfig};
+use protocol::{ControlClient, Timeouts};
+
+/// PrefView learner node: learns from an operator's preferences where the camera should look.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    /// More log output (-v debug, -vv trace); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The main job: start a simulated control node and run a full session on this host.
+    Demo {
+        /// Learner TOML config; embedded defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Control-node TOML config passed to the child.
+        #[arg(long)]
+        control_config: Option<PathBuf>,
+        /// The control-node executable (default: next to this one).
+        #[arg(long)]
+        control_bin: Option<PathBuf>,
+        /// Session directory (default: a new one under ./sessions/).
+        #[arg(long)]
+        session_dir: Option<PathBuf>,
+    },
+    /// Run a session against a control node that is already serving.
+    Session {
+        /// Learner TOML config; embedded defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Overrides `link.prefix`.
+        #[arg(long)]
+        prefix: Option<String>,
+        /// Session directory (default: a new one under ./sessions/).
+        #[arg(long)]
+        session_dir: Option<PathBuf>,
+    },
+    /// Inspect the configuration.
+    Config {
+        #[command(subcommand)]
+        action: ConfigAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigAction {
+    /// Print the effective configuration (defaults merged with FILE) as TOML.
+    Show {
+        /// TOML config; embedded defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "info",
+        1 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_logging(cli.verbose);
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)) {
+        eprintln!("error: cannot install the Ctrl-C handler: {e}");
+        std::process::exit(2);
+    }
+    match run(cli, &stop) {
+        Ok(()) if stop.load(Ordering::Relaxed) => {
+            eprintln!("interrupted; everything captured so far is in the session directory");
+            std::process::exit(130);
+        }
+        Ok(()) => {}
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(if stop.load(Ordering::Relaxed) { 130 } else { 1 });
+        }
+    }
+}
+
+fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Config {
+            action: ConfigAction::Show { config },
+        } => {
+            print!("{}", Config::load(config.as_deref())?.to_toml());
+        }
+        Command::Demo {
+            config,
+            control_config,
+            control_bin,
+            session_dir,
+        } => {
+            let config = Config::load(config.as_deref())?;
+            let session_dir =
+                session_dir.unwrap_or_else(|| new_session_dir(default_session_root()));
+            let summary = run_demo(
+                &DemoOptions {
+                    control_bin,
+                    control_config,
+                    session_dir,
+                    config,
+                },
+                stop,
+            )?;
+            print!("{}", summary.render());
+        }
+        Command::Session {
+            config,
+            prefix,
+            session_dir,
+        } => {
+            let mut config = Config::load(config.as_deref())?;
+            if let Some(p) = prefix {
+                config.link.prefix = p;
+            }
+            let session_dir =
+                session_dir.unwrap_or_else(|| new_session_dir(default_session_root()));
+            let transport = ShmClient::connect(
+                &ShmConfig::new(&config.link.prefix),
+                Duration::from_secs_f64(config.link.connect_timeout_s),
+            )
+            .context("no control node to talk to")?;
+            let timeouts = Timeouts {
+                move_and_capture: Duration::from_secs_f64(config.link.move_timeout_s),
+                ..Timeouts::default()
+            };
+            let mut client = ControlClient::new(transport, timeouts);
+            let summary = run_session(&mut client, &config.session, &session_dir, stop)?;
+            print!("{}", summary.render());
+        }
+    }
+    Ok(())
+}
