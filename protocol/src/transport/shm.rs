@@ -133,6 +133,9 @@ pub struct ShmConfig {
     pub max_frame_bytes: usize,
     /// How often a waiting side looks for dead peers.
     pub liveness_check: Duration,
+    /// How long a side polls for the answer before it blocks on the WaitSet
+    /// (0 always blocks at once).
+    pub spin: Duration,
 }
 
 impl ShmConfig {
@@ -142,6 +145,7 @@ impl ShmConfig {
             prefix: prefix.into(),
             max_frame_bytes: 1280 * 720 * 4 + META_RESERVE,
             liveness_check: Duration::from_millis(100),
+            spin: Duration::from_micros(50),
         }
     }
 }
@@ -238,7 +242,26 @@ fn waitset() -> Result<WaitSet<Flavour>, ControlError> {
         .map_err(ice("cannot create a WaitSet".into()))
 }
 
-/// Blocks on the listener (and a deadline) in the WaitSet; never spins.
+/// Waits up to `spin` for `ready()` before blocking: a wake-up through the
+/// kernel costs tens of µs on a virtual machine (an idle core must be woken
+/// by an inter-processor interrupt), while the answer to a request usually
+/// follows within a few µs. Bounded, so an idle node never burns a core.
+fn spin_until(spin: Duration, mut ready: impl FnMut() -> bool) -> bool {
+    let until = Instant::now() + spin;
+    loop {
+        if ready() {
+            return true;
+        }
+        if Instant::now() >= until {
+            return false;
+        }
+        for _ in 0..64 {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// Blocks on the listener (and a deadline) in the WaitSet.
 fn wait_for_event(
     ws: &WaitSet<Flavour>,
     listener: &Listener<Flavour>,
@@ -268,6 +291,7 @@ pub struct ShmServer {
     waitset: WaitSet<Flavour>,
     last_cleanup: Instant,
     liveness_check: Duration,
+    spin: Duration,
 }
 
 impl ShmServer {
@@ -327,6 +351,7 @@ impl ShmServer {
             notifier,
             last_cleanup: Instant::now(),
             liveness_check: config.liveness_check,
+            spin: config.spin,
         };
         server.prewarm(config.max_frame_bytes);
         Ok(server)
@@ -393,6 +418,12 @@ impl ServerTransport for ShmServer {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return Ok(None);
+            }
+            // A learner usually sends its next request right after the last answer.
+            if spin_until(self.spin.min(left), || {
+                self.subscriber.has_samples().unwrap_or(true)
+            }) {
+                continue;
             }
             wait_for_event(&self.waitset, &self.listener, left.min(self.liveness_check))?;
         }
@@ -535,6 +566,7 @@ pub struct ShmClient {
     next_id: u64,
     live_frames: Arc<AtomicUsize>,
     liveness_check: Duration,
+    spin: Duration,
 }
 
 impl ShmClient {
@@ -605,6 +637,7 @@ impl ShmClient {
             next_id: 1,
             live_frames: Arc::new(AtomicUsize::new(0)),
             liveness_check: config.liveness_check,
+            spin: config.spin,
         })
     }
 
@@ -748,6 +781,11 @@ impl ClientTransport for ShmClient {
                 last_check = Instant::now();
             }
             let left = (timeout - elapsed).min(self.liveness_check);
+            if spin_until(self.spin.min(left), || {
+                self.subscriber.has_samples().unwrap_or(true)
+            }) {
+                continue;
+            }
             wait_for_event(&self.waitset, &self.listener, left)?;
         }
     }

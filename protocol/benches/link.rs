@@ -1,0 +1,278 @@
+//! Link benchmark: captures between two processes over iceoryx2 (through the
+//! real `ControlClient` / `serve` path) and, side by side, over a TCP loopback
+//! connection that copies the same bytes (the stand-in for the paper's FTP
+//! link between its two servers).
+//!
+//! `cargo bench -p protocol --bench link` prints one JSON object per line:
+//! `transport, width, height, p50_us, p99_us, fps, lost`, then the ratios.
+//!
+//! On iceoryx2 the control node renders straight into the loaned shared
+//! memory, so the bench's service writes only a frame counter into a frame
+//! that is already there; the TCP server sends a pre-rendered frame of the
+//! same size, and the client reads every byte of it.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use protocol::shm::{ShmClient, ShmConfig, ShmServer};
+use protocol::{
+    serve, ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlClient, ControlError,
+    ControlService, Description, Encoding, FrameSink, ImageLayout, MoveAndCapture, Pose,
+    ServeOptions, Timeouts,
+};
+
+const SIZES: [(u32, u32); 2] = [(640, 480), (1280, 720)];
+const WARMUP: usize = 200;
+const ROUNDS: usize = 3000;
+
+/// Serves frames whose size the viewpoint id selects (index into SIZES).
+struct FrameService {
+    sequence: u64,
+}
+
+impl ControlService for FrameService {
+    fn describe(&mut self) -> Result<Description, ControlError> {
+        Ok(Description {
+            arm: "bench".into(),
+            backend: "bench".into(),
+            scene: "bench".into(),
+            joints: vec![],
+            intrinsics: CameraIntrinsics {
+                width: 640,
+                height: 480,
+                fx: 615.0,
+                fy: 615.0,
+                cx: 320.0,
+                cy: 240.0,
+            },
+            candidates: vec![],
+            evaluation: vec![],
+            path_cost_m: vec![],
+            candidates_rejected: 0,
+        })
+    }
+    fn move_and_capture(
+        &mut self,
+        r: &MoveAndCapture,
+        frame: &mut dyn FrameSink,
+    ) -> Result<CaptureMeta, ControlError> {
+        let (w, h) = SIZES[r.viewpoint_id as usize];
+        let b = frame.buffers(ImageLayout::packed(w, h, Encoding::Rgb8), None)?;
+        b.image[..8].copy_from_slice(&self.sequence.to_le_bytes());
+        self.sequence += 1;
+        Ok(CaptureMeta {
+            sequence: self.sequence - 1,
+            viewpoint_id: r.viewpoint_id,
+            purpose: CapturePurpose::Train,
+            stamp_ns: 0,
+            world_from_camera: Pose::IDENTITY,
+            joint_positions: vec![0.0; 6],
+            path_length_m: 0.0,
+            move_duration_s: 0.0,
+        })
+    }
+    fn hold(&mut self) -> Result<ArmState, ControlError> {
+        Ok(ArmState {
+            joint_positions: vec![],
+            world_from_camera: Pose::IDENTITY,
+        })
+    }
+    fn home(&mut self) -> Result<ArmState, ControlError> {
+        self.hold()
+    }
+}
+
+struct Stats {
+    transport: &'static str,
+    width: u32,
+    height: u32,
+    p50_us: f64,
+    p99_us: f64,
+    fps: f64,
+    lost: usize,
+}
+
+fn stats(
+    transport: &'static str,
+    (width, height): (u32, u32),
+    mut rtt_us: Vec<f64>,
+    wall: Duration,
+    lost: usize,
+) -> Stats {
+    rtt_us.sort_by(f64::total_cmp);
+    let pick = |q: f64| rtt_us[((rtt_us.len() - 1) as f64 * q).round() as usize];
+    Stats {
+        transport,
+        width,
+        height,
+        p50_us: pick(0.5),
+        p99_us: pick(0.99),
+        fps: ROUNDS as f64 / wall.as_secs_f64(),
+        lost,
+    }
+}
+
+fn print(s: &Stats) {
+    println!(
+        "{}",
+        serde_json::json!({"transport": s.transport, "width": s.width, "height": s.height,
+            "p50_us": (s.p50_us * 10.0).round() / 10.0, "p99_us": (s.p99_us * 10.0).round() / 10.0,
+            "fps": s.fps.round(), "lost": s.lost})
+    );
+}
+
+struct Peer(Child);
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn_peer(role: &str, arg: &str) -> (Peer, String) {
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .env("PREFVIEW_LINK_ROLE", role)
+        .arg(arg)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("spawn bench peer");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    (Peer(child), line.trim().to_string())
+}
+
+fn bench_shm() -> Vec<Stats> {
+    let prefix = format!("prefview-bench/link-{}", std::process::id());
+    let (_peer, ready) = spawn_peer("shm", &prefix);
+    assert_eq!(ready, "ready");
+    let transport =
+        ShmClient::connect(&ShmConfig::new(&prefix), Duration::from_secs(10)).expect("connect");
+    let mut client = ControlClient::new(
+        transport,
+        Timeouts {
+            move_and_capture: Duration::from_secs(1),
+            ..Timeouts::default()
+        },
+    );
+    SIZES
+        .iter()
+        .enumerate()
+        .map(|(i, &size)| {
+            let mut rtt = Vec::with_capacity(ROUNDS);
+            let mut lost = 0;
+            for _ in 0..WARMUP {
+                let _ = client.move_and_capture(i as u32);
+            }
+            let wall = Instant::now();
+            for _ in 0..ROUNDS {
+                let t = Instant::now();
+                match client.move_and_capture(i as u32) {
+                    Ok(c)
+                        if c.image.data[..8] == c.meta.sequence.to_le_bytes()
+                            && c.image.data.len() == (size.0 * size.1 * 3) as usize =>
+                    {
+                        rtt.push(t.elapsed().as_secs_f64() * 1e6)
+                    }
+                    _ => lost += 1,
+                }
+            }
+            stats("iceoryx2", size, rtt, wall.elapsed(), lost)
+        })
+        .collect()
+}
+
+fn bench_tcp() -> Vec<Stats> {
+    let (_peer, port) = spawn_peer("tcp", "");
+    let mut s = TcpStream::connect(format!("127.0.0.1:{port}")).expect("connect tcp");
+    s.set_nodelay(true).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+    SIZES
+        .iter()
+        .enumerate()
+        .map(|(i, &size)| {
+            let len = (size.0 * size.1 * 3) as usize;
+            let mut buf = vec![0u8; len];
+            let mut rtt = Vec::with_capacity(ROUNDS);
+            let mut lost = 0;
+            let one = |seq: u64, s: &mut TcpStream, buf: &mut [u8]| -> bool {
+                let mut req = [0u8; 16];
+                req[..8].copy_from_slice(&seq.to_le_bytes());
+                req[8..].copy_from_slice(&(i as u64).to_le_bytes());
+                s.write_all(&req).is_ok()
+                    && s.read_exact(buf).is_ok()
+                    && buf[..8] == seq.to_le_bytes()
+            };
+            for k in 0..WARMUP {
+                one(k as u64, &mut s, &mut buf);
+            }
+            let wall = Instant::now();
+            for k in 0..ROUNDS {
+                let t = Instant::now();
+                if one((WARMUP + k) as u64, &mut s, &mut buf) {
+                    rtt.push(t.elapsed().as_secs_f64() * 1e6);
+                } else {
+                    lost += 1;
+                }
+            }
+            stats("tcp-copy", size, rtt, wall.elapsed(), lost)
+        })
+        .collect()
+}
+
+fn serve_tcp() {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    println!("{}", listener.local_addr().unwrap().port());
+    std::io::stdout().flush().unwrap();
+    let (mut s, _) = listener.accept().unwrap();
+    s.set_nodelay(true).unwrap();
+    // Pre-rendered frames, as a file server would have them on disk/cache.
+    let mut frames: Vec<Vec<u8>> = SIZES
+        .iter()
+        .map(|&(w, h)| (0..w * h * 3).map(|i| i as u8).collect())
+        .collect();
+    let mut req = [0u8; 16];
+    while s.read_exact(&mut req).is_ok() {
+        let size = u64::from_le_bytes(req[8..].try_into().unwrap()) as usize;
+        let frame = &mut frames[size];
+        frame[..8].copy_from_slice(&req[..8]);
+        if s.write_all(frame).is_err() {
+            break;
+        }
+    }
+}
+
+fn main() {
+    match std::env::var("PREFVIEW_LINK_ROLE").as_deref() {
+        Ok("shm") => {
+            let prefix = std::env::args().nth(1).unwrap();
+            let server = ShmServer::bind(&ShmConfig::new(&prefix)).expect("bind");
+            println!("ready");
+            std::io::stdout().flush().unwrap();
+            let _ = serve(
+                server,
+                &mut FrameService { sequence: 0 },
+                &ServeOptions::default(),
+            );
+            return;
+        }
+        Ok("tcp") => return serve_tcp(),
+        _ => {}
+    }
+    // `cargo bench` passes --bench; nothing else to parse.
+    let shm = bench_shm();
+    let tcp = bench_tcp();
+    for s in shm.iter().chain(&tcp) {
+        print(s);
+    }
+    for (a, b) in shm.iter().zip(&tcp) {
+        println!(
+            "{}",
+            serde_json::json!({"ratio": "tcp-copy p50 / iceoryx2 p50", "width": a.width, "height": a.height,
+                "value": ((b.p50_us / a.p50_us) * 10.0).round() / 10.0})
+        );
+    }
+}
