@@ -6,5 +6,6 @@
 
 pub mod arm;
 pub mod config;
+pub mod kinematics;
 pub mod service;
 pub mod viewpoints;
