@@ -18,6 +18,43 @@ pub struct Config {
     pub camera: CameraSection,
     /// The candidate and evaluation viewpoint sets.
     pub viewpoints: ViewpointSection,
+    /// The camera's mounting on the flange (hand-eye calibration result).
+    pub hand_eye: HandEyeSection,
+    /// Box the tool and camera must stay inside.
+    pub workspace: crate::collision::Workspace,
+    /// The simulated scene: a scene file, or the shipped `tiles-3x3` when empty.
+    pub scene: Option<PathBuf>,
+}
+
+/// `[hand_eye]`: `tool0_from_camera` in the optical frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandEyeSection {
+    /// Camera optical centre in tool0, metres.
+    pub translation: [f64; 3],
+    /// Rotation tool0 → camera optical frame, quaternion x, y, z, w.
+    pub rotation_xyzw: [f64; 4],
+}
+
+impl Default for HandEyeSection {
+    fn default() -> Self {
+        // A D435i on a bracket beside the flange, looking along tool0's z.
+        Self {
+            translation: [0.0, -0.045, 0.03],
+            rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+        }
+    }
+}
+
+impl HandEyeSection {
+    /// As an isometry.
+    pub fn tool0_from_camera(&self) -> nalgebra::Isometry3<f64> {
+        let [x, y, z, w] = self.rotation_xyzw;
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::from(nalgebra::Vector3::from(self.translation)),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
+        )
+    }
 }
 
 /// `[shm]`
@@ -50,15 +87,30 @@ pub enum Backend {
 pub struct ArmSection {
     /// `sim`.
     pub backend: Backend,
+    /// URDF of the arm; the shipped UR3e when empty.
+    pub urdf: Option<PathBuf>,
+    /// Home pose, degrees, controller joint order.
+    pub home_deg: [f64; 6],
+    /// Joint acceleration limit used by the planner, rad/s² (the UR manual gives none per joint).
+    pub max_acceleration_rad_s2: f64,
+    /// Wait after each move for vibrations to die down, seconds.
+    pub settle_s: f64,
     /// Simulated time: 0 executes moves instantly, 1 in real time.
     pub sim_time_scale: f64,
+    /// Distance every link keeps from the table, the tiles and itself, metres.
+    pub clearance_m: f64,
 }
 
 impl Default for ArmSection {
     fn default() -> Self {
         Self {
             backend: Backend::Sim,
+            urdf: None,
+            home_deg: [0.0, -100.0, 100.0, -90.0, -90.0, 0.0],
+            max_acceleration_rad_s2: 3.0,
+            settle_s: 0.3,
             sim_time_scale: 0.0,
+            clearance_m: 0.005,
         }
     }
 }
@@ -77,6 +129,8 @@ pub struct CameraSection {
     pub fy_at_640: f64,
     /// Whether captures come with a region-of-interest mask.
     pub roi_mask: bool,
+    /// Rendering of the simulated camera.
+    pub render: crate::camera::RenderOptions,
 }
 
 impl Default for CameraSection {
@@ -87,6 +141,7 @@ impl Default for CameraSection {
             fx_at_640: 615.0,
             fy_at_640: 615.0,
             roi_mask: true,
+            render: Default::default(),
         }
     }
 }
@@ -105,8 +160,10 @@ pub struct ViewpointSection {
     pub elevation_deg: [f64; 2],
     /// Azimuth range around `look_at`, degrees, [min, max] (0 = +x of base_link).
     pub azimuth_deg: [f64; 2],
-    /// The point every camera looks at, in base_link, metres.
-    pub look_at: [f64; 3],
+    /// The point every camera looks at, in base_link, metres; the tile grid's centre when absent.
+    pub look_at: Option<[f64; 3]>,
+    /// Distance of evaluation cameras from the damage site they look at, metres, [min, max].
+    pub evaluation_distance_m: [f64; 2],
     /// Seed of the viewpoint sampler.
     pub seed: u64,
 }
@@ -116,10 +173,11 @@ impl Default for ViewpointSection {
         Self {
             count: 48,
             evaluation_count: 6,
-            distance_m: [0.28, 0.42],
-            elevation_deg: [35.0, 80.0],
-            azimuth_deg: [-60.0, 60.0],
-            look_at: [0.32, 0.0, 0.02],
+            distance_m: [0.2, 0.32],
+            elevation_deg: [40.0, 85.0],
+            azimuth_deg: [-110.0, 110.0],
+            look_at: None,
+            evaluation_distance_m: [0.15, 0.22],
             seed: 7,
         }
     }
@@ -196,6 +254,31 @@ impl Config {
                 "arm.sim_time_scale must be within [0, 10] (got {})",
                 self.arm.sim_time_scale
             );
+        }
+        if !(self.arm.max_acceleration_rad_s2 > 0.0
+            && self.arm.settle_s >= 0.0
+            && self.arm.clearance_m >= 0.0)
+        {
+            bail!("arm.max_acceleration_rad_s2 must be positive, arm.settle_s and arm.clearance_m non-negative");
+        }
+        if self.camera.render.antialias == 0
+            || self.camera.render.antialias > 8
+            || self.camera.render.noise_std < 0.0
+        {
+            bail!("camera.render.antialias must be within 1..=8 and camera.render.noise_std non-negative");
+        }
+        let q = self.hand_eye.rotation_xyzw;
+        if ((q.iter().map(|v| v * v).sum::<f64>()).sqrt() - 1.0).abs() > 1e-3 {
+            bail!("hand_eye.rotation_xyzw must be a unit quaternion (got {q:?})");
+        }
+        for i in 0..3 {
+            if self.workspace.min[i] >= self.workspace.max[i] {
+                bail!("workspace.min must be below workspace.max on every axis");
+            }
+        }
+        let e = self.viewpoints.evaluation_distance_m;
+        if !(e[0] > 0.05 && e[0] <= e[1]) {
+            bail!("viewpoints.evaluation_distance_m must be [min, max] with 0.05 < min ≤ max (got {e:?})");
         }
         if self.shm.prefix.trim_matches('/').is_empty() {
             bail!("shm.prefix must not be empty");

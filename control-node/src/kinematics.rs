@@ -49,7 +49,6 @@ pub struct JointSpec {
 enum Element {
     Fixed {
         origin: Isometry3<f64>,
-        link: String,
     },
     Revolute {
         origin: Isometry3<f64>,
@@ -135,7 +134,7 @@ impl Chain {
         for j in path {
             let origin_iso = pose_of(&j.origin);
             match j.joint_type {
-                urdf_rs::JointType::Fixed => elements.push(Element::Fixed { origin: origin_iso, link: j.child.link.clone() }),
+                urdf_rs::JointType::Fixed => elements.push(Element::Fixed { origin: origin_iso }),
                 urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => {
                     let axis = Vector3::from(j.axis.xyz.0);
                     if axis.norm() < 1e-9 {
@@ -181,7 +180,7 @@ impl Chain {
         let mut t = Isometry3::identity();
         for e in &self.elements {
             match e {
-                Element::Fixed { origin, .. } => t *= origin,
+                Element::Fixed { origin } => t *= origin,
                 Element::Revolute {
                     origin,
                     axis,
@@ -198,7 +197,7 @@ impl Chain {
         let mut out = Vec::with_capacity(self.joints.len() + 1);
         for e in &self.elements {
             match e {
-                Element::Fixed { origin, .. } => t *= origin,
+                Element::Fixed { origin } => t *= origin,
                 Element::Revolute {
                     origin,
                     axis,
@@ -217,7 +216,7 @@ impl Chain {
         let mut t = Isometry3::identity();
         for e in &self.elements {
             match e {
-                Element::Fixed { origin, .. } => t *= origin,
+                Element::Fixed { origin } => t *= origin,
                 Element::Revolute { .. } => break,
             }
         }
@@ -228,7 +227,7 @@ impl Chain {
         let mut t = Isometry3::identity();
         for e in self.elements.iter().rev() {
             match e {
-                Element::Fixed { origin, .. } => t = origin * t,
+                Element::Fixed { origin } => t = origin * t,
                 Element::Revolute { .. } => break,
             }
         }

@@ -5,7 +5,15 @@
 //! [`ControlService`](protocol::ControlService) over an [`arm::Arm`] backend.
 
 pub mod arm;
+pub mod camera;
+pub mod collision;
 pub mod config;
 pub mod kinematics;
+pub mod limits;
+pub mod motion;
+pub mod planner;
+pub mod plot;
+pub mod rig;
+pub mod scene;
 pub mod service;
 pub mod viewpoints;

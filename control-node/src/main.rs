@@ -1,18 +1,18 @@
 //! `control-node`: serves the arm and camera to a learner.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use control_node::arm::sim::{CheckerCamera, SimArm};
+use control_node::camera::render;
 use control_node::config::{Backend, Config};
-use control_node::service::{ArmService, ServiceParts};
-use control_node::viewpoints::{look_at, sample_cap};
-use nalgebra::Point3;
+use control_node::rig;
+use control_node::service::EVALUATION_ID_BASE;
+use control_node::viewpoints::ViewpointSet;
 use protocol::shm::{ShmConfig, ShmServer};
-use protocol::{serve, CameraIntrinsics, Encoding, ImageLayout, ServeOptions};
+use protocol::{serve, Encoding, Image, ImageLayout, ServeOptions};
 
 /// PrefView control node: arm motion and capture for the learner.
 #[derive(Parser)]
@@ -25,19 +25,61 @@ struct Cli {
     command: Command,
 }
 
+/// Options every command that builds the cell takes.
+#[derive(clap::Args)]
+struct CellArgs {
+    /// TOML config; embedded defaults when absent.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Scene file (overrides the config's `scene`).
+    #[arg(long)]
+    scene: Option<PathBuf>,
+}
+
+impl CellArgs {
+    fn load(&self) -> anyhow::Result<Config> {
+        let mut cfg = Config::load(self.config.as_deref())?;
+        if let Some(s) = &self.scene {
+            cfg.scene = Some(s.clone());
+        }
+        Ok(cfg)
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Serve the arm over iceoryx2 until Ctrl-C or SIGTERM.
     Serve {
-        /// TOML config; embedded defaults when absent.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        cell: CellArgs,
         /// Overrides `shm.prefix`.
         #[arg(long)]
         prefix: Option<String>,
         /// Overrides `arm.backend`.
         #[arg(long, value_enum)]
         arm: Option<Backend>,
+    },
+    /// List the viewpoint set and write a plot of it.
+    Viewpoints {
+        #[command(flatten)]
+        cell: CellArgs,
+        /// Where the plot goes.
+        #[arg(long, default_value = "viewpoints.png")]
+        plot: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Move to one viewpoint and write its capture (and ROI mask) as PNG.
+    Capture {
+        #[command(flatten)]
+        cell: CellArgs,
+        /// Candidate id, or 10000+ for evaluation viewpoints.
+        #[arg(long)]
+        viewpoint: u32,
+        /// Output PNG; the mask goes to <stem>-roi.png.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Inspect the configuration.
     Config {
@@ -88,12 +130,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", Config::load(config.as_deref())?.to_toml());
             Ok(())
         }
-        Command::Serve {
-            config,
-            prefix,
-            arm,
-        } => {
-            let mut cfg = Config::load(config.as_deref())?;
+        Command::Serve { cell, prefix, arm } => {
+            let mut cfg = cell.load()?;
             if let Some(p) = prefix {
                 cfg.shm.prefix = p;
             }
@@ -103,52 +141,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.validate().context("invalid command-line override")?;
             serve_arm(&cfg)
         }
+        Command::Viewpoints { cell, plot, json } => viewpoints(&cell.load()?, &plot, json),
+        Command::Capture {
+            cell,
+            viewpoint,
+            out,
+        } => capture(&cell.load()?, viewpoint, &out),
     }
-}
-
-fn build_service(cfg: &Config) -> ArmService {
-    let c = &cfg.camera;
-    let scale = c.width as f64 / 640.0;
-    let intrinsics = CameraIntrinsics {
-        width: c.width,
-        height: c.height,
-        fx: c.fx_at_640 * scale,
-        fy: c.fy_at_640 * scale,
-        cx: c.width as f64 / 2.0,
-        cy: c.height as f64 / 2.0,
-    };
-    let v = &cfg.viewpoints;
-    let target = Point3::from(v.look_at);
-    let candidates = sample_cap(v, v.count, v.seed);
-    let evaluation = sample_cap(v, v.evaluation_count, v.seed ^ 0xe7a1);
-    let a = candidates.len();
-    let path_cost_m = (0..a * a)
-        .map(|k| {
-            (candidates[k / a].translation.vector - candidates[k % a].translation.vector).norm()
-        })
-        .collect();
-    let home = look_at(target + nalgebra::Vector3::new(-0.2, 0.0, 0.3), target);
-    let camera = CheckerCamera {
-        layout: ImageLayout::packed(c.width, c.height, Encoding::Rgb8),
-        fx: intrinsics.fx,
-        fy: intrinsics.fy,
-        cx: intrinsics.cx,
-        cy: intrinsics.cy,
-        roi_center: target,
-        roi_radius: 0.04,
-    };
-    ArmService::new(ServiceParts {
-        arm: Box::new(SimArm::new(home, cfg.arm.sim_time_scale)),
-        camera: Box::new(camera),
-        intrinsics,
-        scene: "checker".into(),
-        backend: "sim".into(),
-        candidates,
-        evaluation,
-        path_cost_m,
-        rejected: 0,
-        roi_mask: c.roi_mask,
-    })
 }
 
 fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
@@ -156,7 +155,7 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
     let flag = stop.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
         .context("cannot install the Ctrl-C handler")?;
-    let mut service = build_service(cfg);
+    // Claim the prefix before the (slow) viewpoint set, so a second node fails at once.
     let c = &cfg.camera;
     let shm = ShmConfig {
         max_frame_bytes: (c.width * c.height * 4) as usize + 16 * 1024,
@@ -164,6 +163,9 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
     };
     let server = ShmServer::bind(&shm)
         .with_context(|| format!("cannot serve on shm prefix '{}'", cfg.shm.prefix))?;
+    let mut service = match cfg.arm.backend {
+        Backend::Sim => rig::sim_service(cfg)?,
+    };
     tracing::info!(prefix = %cfg.shm.prefix, backend = ?cfg.arm.backend, "control-node serving");
     let options = ServeOptions {
         node_name: "control-node".into(),
@@ -176,5 +178,146 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
         refused = stats.errors,
         "control-node stopped"
     );
+    Ok(())
+}
+
+fn build_set(cfg: &Config) -> anyhow::Result<(control_node::scene::Scene, ViewpointSet)> {
+    let scene = rig::scene(cfg)?;
+    let robot = rig::robot(cfg, &scene)?;
+    let set = ViewpointSet::build(&robot, &scene, &cfg.viewpoints);
+    Ok((scene, set))
+}
+
+fn viewpoints(cfg: &Config, plot: &Path, json: bool) -> anyhow::Result<()> {
+    let (scene, set) = build_set(cfg)?;
+    let row = |id: u32, r: &control_node::viewpoints::Reachable| {
+        let p = r.world_from_camera.translation.vector;
+        let d = (nalgebra::Point3::from(p) - set.target).norm();
+        serde_json::json!({"id": id, "position_m": [p.x, p.y, p.z], "distance_to_target_m": d,
+            "joints_deg": r.joints.iter().map(|q| q.to_degrees()).collect::<Vec<_>>()})
+    };
+    let a = set.candidates.len();
+    let finite: Vec<f64> = set
+        .path_cost_m
+        .iter()
+        .copied()
+        .filter(|c| c.is_finite() && *c > 0.0)
+        .collect();
+    if json {
+        let out = serde_json::json!({
+            "scene": scene.name,
+            "candidates": set.candidates.iter().enumerate().map(|(i, r)| row(i as u32, r)).collect::<Vec<_>>(),
+            "evaluation": set.evaluation.iter().enumerate().map(|(i, r)| row(EVALUATION_ID_BASE + i as u32, r)).collect::<Vec<_>>(),
+            "rejected": set.rejected,
+            "path_cost_m": set.path_cost_m.iter().map(|c| if c.is_finite() { serde_json::json!(c) } else { serde_json::Value::Null }).collect::<Vec<_>>(),
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "scene {}: {} candidates ({} of {} dropped: {:?}), {} evaluation viewpoints",
+            scene.name,
+            a,
+            set.rejected.total(),
+            cfg.viewpoints.count,
+            set.rejected,
+            set.evaluation.len()
+        );
+        println!(
+            "{:>6}  {:>22}  {:>8}  joints [deg]",
+            "id", "camera position [m]", "dist [m]"
+        );
+        for (i, r) in set.candidates.iter().enumerate() {
+            print_row(i as u32, r, &set);
+        }
+        for (i, r) in set.evaluation.iter().enumerate() {
+            print_row(EVALUATION_ID_BASE + i as u32, r, &set);
+        }
+        let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+        println!(
+            "path cost between candidates: mean {mean:.3} m, max {:.3} m",
+            finite.iter().cloned().fold(0.0, f64::max)
+        );
+    }
+    control_node::plot::plot_viewpoints(plot, &scene, &set)?;
+    eprintln!("plot written to {}", plot.display());
+    Ok(())
+}
+
+fn print_row(id: u32, r: &control_node::viewpoints::Reachable, set: &ViewpointSet) {
+    let p = r.world_from_camera.translation.vector;
+    let d = (nalgebra::Point3::from(p) - set.target).norm();
+    let j: Vec<String> = r
+        .joints
+        .iter()
+        .map(|q| format!("{:7.1}", q.to_degrees()))
+        .collect();
+    println!(
+        "{id:>6}  ({:6.3}, {:6.3}, {:6.3})  {d:8.3}  {}",
+        p.x,
+        p.y,
+        p.z,
+        j.join(" ")
+    );
+}
+
+fn capture(cfg: &Config, viewpoint: u32, out: &Path) -> anyhow::Result<()> {
+    let (scene, set) = build_set(cfg)?;
+    let r = if viewpoint >= EVALUATION_ID_BASE {
+        set.evaluation
+            .get((viewpoint - EVALUATION_ID_BASE) as usize)
+    } else {
+        set.candidates.get(viewpoint as usize)
+    };
+    let r = r.with_context(|| {
+        format!(
+            "no viewpoint {viewpoint}: candidates are 0..{}, evaluation {EVALUATION_ID_BASE}..{}",
+            set.candidates.len(),
+            EVALUATION_ID_BASE as usize + set.evaluation.len()
+        )
+    })?;
+    let k = rig::intrinsics(cfg);
+    let mut img = vec![0u8; (k.width * k.height * 3) as usize];
+    let mut mask = vec![0u8; (k.width * k.height) as usize];
+    render(
+        &scene,
+        &k,
+        &r.world_from_camera,
+        &cfg.camera.render,
+        1,
+        &mut img,
+        Some(&mut mask),
+    );
+    write_png(
+        out,
+        &Image::new(ImageLayout::packed(k.width, k.height, Encoding::Rgb8), img)?,
+    )?;
+    let mask_path = out.with_file_name(format!(
+        "{}-roi.png",
+        out.file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("capture")
+    ));
+    write_png(
+        &mask_path,
+        &Image::new(
+            ImageLayout::packed(k.width, k.height, Encoding::Mono8),
+            mask,
+        )?,
+    )?;
+    eprintln!("wrote {} and {}", out.display(), mask_path.display());
+    Ok(())
+}
+
+fn write_png(path: &Path, image: &Image) -> anyhow::Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), image.width, image.height);
+    enc.set_color(if image.encoding == Encoding::Rgb8 {
+        png::ColorType::Rgb
+    } else {
+        png::ColorType::Grayscale
+    });
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&image.data)?;
     Ok(())
 }

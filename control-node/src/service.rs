@@ -1,114 +1,142 @@
-//! The control node's [`ControlService`]: viewpoints, moves and captures over an [`Arm`] and a [`Camera`].
+//! The control node's [`ControlService`]: viewpoints, planned and checked
+//! moves, and captures, over an [`Arm`] backend behind the limits layer and a [`Camera`].
 
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
-use nalgebra::Isometry3;
 use protocol::{
     ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlError, ControlService,
-    Description, FrameSink, MoveAndCapture, Viewpoint,
+    Description, FrameSink, JointInfo, MoveAndCapture, Viewpoint,
 };
 
 use crate::arm::{Arm, Camera};
-use crate::viewpoints::{from_pose, to_pose};
-
-/// Serves one arm and camera with a fixed viewpoint set.
-pub struct ArmService {
-    arm: Box<dyn Arm>,
-    camera: Box<dyn Camera>,
-    intrinsics: CameraIntrinsics,
-    scene: String,
-    backend: String,
-    candidates: Vec<Viewpoint>,
-    evaluation: Vec<Viewpoint>,
-    path_cost_m: Vec<f64>,
-    rejected: u32,
-    roi_mask: bool,
-    sequence: u64,
-}
-
-/// The parts an [`ArmService`] is built from.
-pub struct ServiceParts {
-    pub arm: Box<dyn Arm>,
-    pub camera: Box<dyn Camera>,
-    pub intrinsics: CameraIntrinsics,
-    pub scene: String,
-    pub backend: String,
-    pub candidates: Vec<Isometry3<f64>>,
-    pub evaluation: Vec<Isometry3<f64>>,
-    /// Row-major A×A path lengths between candidates, metres.
-    pub path_cost_m: Vec<f64>,
-    pub rejected: u32,
-    pub roi_mask: bool,
-}
+use crate::limits::LimitedArm;
+use crate::motion::Robot;
+use crate::viewpoints::{to_pose, ViewpointSet};
 
 /// Evaluation viewpoint ids start here, so they never collide with candidates.
 pub const EVALUATION_ID_BASE: u32 = 10_000;
 
+/// Serves one arm and camera with a fixed viewpoint set.
+pub struct ArmService {
+    robot: Robot,
+    arm: LimitedArm,
+    camera: Box<dyn Camera>,
+    intrinsics: CameraIntrinsics,
+    scene: String,
+    backend: String,
+    viewpoints: ViewpointSet,
+    roi_mask: bool,
+    settle_s: f64,
+    sequence: u64,
+}
+
 impl ArmService {
-    /// Assembles the service; candidates get ids 0.., evaluation viewpoints 10000...
-    pub fn new(p: ServiceParts) -> Self {
-        let vp = |base: u32, v: Vec<Isometry3<f64>>| {
-            v.iter()
-                .enumerate()
-                .map(|(i, iso)| Viewpoint {
-                    id: base + i as u32,
-                    world_from_camera: to_pose(iso),
-                })
-                .collect::<Vec<_>>()
-        };
+    /// Puts `arm` behind the robot's limits and serves `viewpoints`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        robot: Robot,
+        arm: Box<dyn Arm>,
+        camera: Box<dyn Camera>,
+        intrinsics: CameraIntrinsics,
+        scene: String,
+        backend: String,
+        viewpoints: ViewpointSet,
+        roi_mask: bool,
+        settle_s: f64,
+    ) -> Self {
+        let arm = LimitedArm::new(arm, robot.limits.clone());
         Self {
-            arm: p.arm,
-            camera: p.camera,
-            intrinsics: p.intrinsics,
-            scene: p.scene,
-            backend: p.backend,
-            candidates: vp(0, p.candidates),
-            evaluation: vp(EVALUATION_ID_BASE, p.evaluation),
-            path_cost_m: p.path_cost_m,
-            rejected: p.rejected,
-            roi_mask: p.roi_mask,
+            robot,
+            arm,
+            camera,
+            intrinsics,
+            scene,
+            backend,
+            viewpoints,
+            roi_mask,
+            settle_s,
             sequence: 0,
         }
     }
 
-    fn lookup(&self, id: u32) -> Result<(Isometry3<f64>, CapturePurpose), ControlError> {
-        if let Some(v) = self.candidates.iter().find(|v| v.id == id) {
-            return Ok((from_pose(&v.world_from_camera), CapturePurpose::Train));
+    /// The viewpoint set served.
+    pub fn viewpoints(&self) -> &ViewpointSet {
+        &self.viewpoints
+    }
+
+    fn goal(&self, id: u32) -> Result<(Vec<f64>, CapturePurpose), ControlError> {
+        if let Some(v) = self.viewpoints.candidates.get(id as usize) {
+            return Ok((v.joints.clone(), CapturePurpose::Train));
         }
-        if let Some(v) = self.evaluation.iter().find(|v| v.id == id) {
-            return Ok((from_pose(&v.world_from_camera), CapturePurpose::Eval));
+        if let Some(v) = id
+            .checked_sub(EVALUATION_ID_BASE)
+            .and_then(|i| self.viewpoints.evaluation.get(i as usize))
+        {
+            return Ok((v.joints.clone(), CapturePurpose::Eval));
         }
         Err(ControlError::UnknownViewpoint {
             viewpoint_id: id,
             reason: format!(
                 "candidates are 0..{} and evaluation viewpoints {}..{}; ask `describe` for the set",
-                self.candidates.len(),
+                self.viewpoints.candidates.len(),
                 EVALUATION_ID_BASE,
-                EVALUATION_ID_BASE as usize + self.evaluation.len()
+                EVALUATION_ID_BASE as usize + self.viewpoints.evaluation.len()
             ),
         })
     }
 
+    /// Plans from where the arm is to `goal`, executes through the limits layer,
+    /// and returns (path length, duration).
+    fn move_to(&mut self, goal: &[f64]) -> Result<(f64, f64), ControlError> {
+        let started = Instant::now();
+        let now = self.arm.joint_positions()?;
+        let plan = self.robot.plan(&now, goal)?;
+        self.arm.execute(&plan.trajectory)?;
+        let simulated = plan.trajectory.duration() + self.settle_s;
+        Ok((
+            plan.path_length_m,
+            simulated.max(started.elapsed().as_secs_f64()),
+        ))
+    }
+
     fn state(&mut self) -> Result<ArmState, ControlError> {
+        let q = self.arm.joint_positions()?;
         Ok(ArmState {
-            joint_positions: self.arm.joint_positions()?,
-            world_from_camera: to_pose(&self.arm.world_from_camera()?),
+            world_from_camera: to_pose(&self.robot.camera_pose(&q)),
+            joint_positions: q,
         })
     }
 }
 
 impl ControlService for ArmService {
     fn describe(&mut self) -> Result<Description, ControlError> {
+        let l = &self.robot.limits;
+        let vp = |base: u32, v: &[crate::viewpoints::Reachable]| {
+            v.iter()
+                .enumerate()
+                .map(|(i, r)| Viewpoint {
+                    id: base + i as u32,
+                    world_from_camera: to_pose(&r.world_from_camera),
+                })
+                .collect()
+        };
         Ok(Description {
-            arm: self.arm.model().to_string(),
+            arm: "ur3e".into(),
             backend: self.backend.clone(),
             scene: self.scene.clone(),
-            joints: self.arm.joints().to_vec(),
+            joints: (0..l.names.len())
+                .map(|i| JointInfo {
+                    name: l.names[i].clone(),
+                    min_rad: l.lower[i],
+                    max_rad: l.upper[i],
+                    max_velocity_rad_s: l.max_velocity[i],
+                })
+                .collect(),
             intrinsics: self.intrinsics,
-            candidates: self.candidates.clone(),
-            evaluation: self.evaluation.clone(),
-            path_cost_m: self.path_cost_m.clone(),
-            candidates_rejected: self.rejected,
+            candidates: vp(0, &self.viewpoints.candidates),
+            evaluation: vp(EVALUATION_ID_BASE, &self.viewpoints.evaluation),
+            path_cost_m: self.viewpoints.path_cost_m.clone(),
+            candidates_rejected: self.viewpoints.rejected.total(),
         })
     }
 
@@ -117,14 +145,15 @@ impl ControlService for ArmService {
         request: &MoveAndCapture,
         frame: &mut dyn FrameSink,
     ) -> Result<CaptureMeta, ControlError> {
-        let (target, purpose) = self.lookup(request.viewpoint_id)?;
-        let report = self.arm.move_camera_to(request.viewpoint_id, &target)?;
+        let (goal, purpose) = self.goal(request.viewpoint_id)?;
+        let (path_length_m, move_duration_s) = self.move_to(&goal)?;
+        let joints = self.arm.joint_positions()?;
+        let achieved = self.robot.camera_pose(&joints);
         let stamp_ns = SystemTime::now()
             .duration_since(UNIX_EPOCH)
             .map(|d| d.as_nanos() as u64)
             .unwrap_or(0);
-        self.camera
-            .capture(&report.world_from_camera, self.roi_mask, frame)?;
+        self.camera.capture(&achieved, self.roi_mask, frame)?;
         let sequence = self.sequence;
         self.sequence += 1;
         Ok(CaptureMeta {
@@ -132,20 +161,21 @@ impl ControlService for ArmService {
             viewpoint_id: request.viewpoint_id,
             purpose,
             stamp_ns,
-            world_from_camera: to_pose(&report.world_from_camera),
-            joint_positions: report.joint_positions,
-            path_length_m: report.path_length_m,
-            move_duration_s: report.duration_s,
+            world_from_camera: to_pose(&achieved),
+            joint_positions: joints,
+            path_length_m,
+            move_duration_s,
         })
     }
 
     fn hold(&mut self) -> Result<ArmState, ControlError> {
-        self.arm.hold()?;
+        self.arm.stop()?;
         self.state()
     }
 
     fn home(&mut self) -> Result<ArmState, ControlError> {
-        self.arm.home()?;
+        let home = self.robot.home.clone();
+        self.move_to(&home)?;
         self.state()
     }
 }

@@ -7,6 +7,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::ViewpointSection;
+use crate::motion::Robot;
+use crate::scene::Scene;
+use protocol::ControlError;
 
 /// `world_from_camera` of a camera at `eye` looking at `target`, optical axes.
 pub fn look_at(eye: Point3<f64>, target: Point3<f64>) -> Isometry3<f64> {
@@ -59,9 +62,13 @@ pub fn from_pose(p: &Pose) -> Isometry3<f64> {
 
 /// `count` camera poses spread over the cap: stratified in azimuth and
 /// elevation (a jittered golden-angle spiral), distances drawn in range.
-pub fn sample_cap(cfg: &ViewpointSection, count: u32, seed: u64) -> Vec<Isometry3<f64>> {
+pub fn sample_cap(
+    cfg: &ViewpointSection,
+    target: Point3<f64>,
+    count: u32,
+    seed: u64,
+) -> Vec<Isometry3<f64>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let target = Point3::from(cfg.look_at);
     let golden = 0.5 * (3.0 - 5f64.sqrt());
     (0..count)
         .map(|i| {
@@ -73,6 +80,122 @@ pub fn sample_cap(cfg: &ViewpointSection, count: u32, seed: u64) -> Vec<Isometry
             look_at(cap_point(target, d, az, el), target)
         })
         .collect()
+}
+
+/// Why candidates were dropped.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Rejections {
+    /// No IK solution at all.
+    pub unreachable: u32,
+    /// Every IK branch leaves the joint limits or the workspace.
+    pub out_of_limits: u32,
+    /// Every branch collides, or no collision-free path from home exists.
+    pub collision: u32,
+}
+
+impl Rejections {
+    /// All drops.
+    pub fn total(&self) -> u32 {
+        self.unreachable + self.out_of_limits + self.collision
+    }
+    fn count(&mut self, e: &ControlError) {
+        match e {
+            ControlError::Unreachable { .. } => self.unreachable += 1,
+            ControlError::OutOfLimits { .. } => self.out_of_limits += 1,
+            _ => self.collision += 1,
+        }
+    }
+}
+
+/// A viewpoint that passed every check, with the joints that reach it.
+#[derive(Debug, Clone)]
+pub struct Reachable {
+    /// Camera pose (achieved: FK of `joints`).
+    pub world_from_camera: Isometry3<f64>,
+    /// The IK branch chosen (nearest home).
+    pub joints: Vec<f64>,
+}
+
+/// The action set, the held-out evaluation set and the A×A path costs.
+#[derive(Debug, Clone)]
+pub struct ViewpointSet {
+    /// Candidates, index = viewpoint id.
+    pub candidates: Vec<Reachable>,
+    /// Evaluation viewpoints (ids from `EVALUATION_ID_BASE`).
+    pub evaluation: Vec<Reachable>,
+    /// Row-major A×A end-effector path length of the planned move i → j, metres.
+    pub path_cost_m: Vec<f64>,
+    /// Candidates dropped and why.
+    pub rejected: Rejections,
+    /// The look-at target.
+    pub target: Point3<f64>,
+}
+
+fn reach(robot: &Robot, id: u32, pose: &Isometry3<f64>) -> Result<Reachable, ControlError> {
+    let joints = robot.solve(id, pose, &robot.home)?;
+    robot.plan(&robot.home, &joints)?;
+    Ok(Reachable {
+        world_from_camera: robot.camera_pose(&joints),
+        joints,
+    })
+}
+
+impl ViewpointSet {
+    /// Samples, checks and costs the viewpoints of `cfg` for `robot` in `scene`.
+    pub fn build(robot: &Robot, scene: &Scene, cfg: &ViewpointSection) -> Self {
+        let target = cfg.look_at.map(Point3::from).unwrap_or(scene.center);
+        let mut rejected = Rejections::default();
+        let candidates: Vec<Reachable> = sample_cap(cfg, target, cfg.count, cfg.seed)
+            .iter()
+            .enumerate()
+            .filter_map(|(i, pose)| match reach(robot, i as u32, pose) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    tracing::debug!(candidate = i, error = %e, "candidate dropped");
+                    rejected.count(&e);
+                    None
+                }
+            })
+            .collect();
+        // Evaluation cameras look at the damage sites from close by, from
+        // directions between those of the cap; drawn until enough pass.
+        let sites = scene.damage_sites();
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xe7a1_5eed);
+        let mut evaluation = Vec::new();
+        let mut tries = 0;
+        while evaluation.len() < cfg.evaluation_count as usize && tries < 400 && !sites.is_empty() {
+            let site = sites[tries % sites.len()];
+            tries += 1;
+            let d = rng.random_range(cfg.evaluation_distance_m[0]..=cfg.evaluation_distance_m[1]);
+            let el =
+                rng.random_range(cfg.elevation_deg[0].max(50.0)..=cfg.elevation_deg[1].max(55.0));
+            let az = rng.random_range(cfg.azimuth_deg[0]..=cfg.azimuth_deg[1]);
+            let pose = look_at(cap_point(site, d, az, el), site);
+            if let Ok(r) = reach(robot, u32::MAX, &pose) {
+                evaluation.push(r);
+            }
+        }
+        let a = candidates.len();
+        let path_cost_m: Vec<f64> = (0..a * a)
+            .map(|k| {
+                let (i, j) = (k / a, k % a);
+                if i == j {
+                    return 0.0;
+                }
+                robot
+                    .plan(&candidates[i].joints, &candidates[j].joints)
+                    .map(|p| p.path_length_m)
+                    .unwrap_or(f64::INFINITY)
+            })
+            .collect();
+        Self {
+            candidates,
+            evaluation,
+            path_cost_m,
+            rejected,
+            target,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -92,8 +215,8 @@ mod tests {
     #[test]
     fn cap_samples_respect_ranges_and_look_at_target() {
         let cfg = ViewpointSection::default();
-        let target = Point3::from(cfg.look_at);
-        for iso in sample_cap(&cfg, 64, 3) {
+        let target = Point3::new(0.3, 0.0, 0.02);
+        for iso in sample_cap(&cfg, target, 64, 3) {
             let eye = Point3::from(iso.translation.vector);
             let d = (eye - target).norm();
             assert!(

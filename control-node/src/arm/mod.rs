@@ -1,50 +1,31 @@
-//! Arm backends behind one trait.
+//! Arm backends behind one trait, and the camera beside them.
+//!
+//! A backend only executes joint trajectories and reports joint positions;
+//! planning, IK, collision and limits happen above it, and every backend is
+//! wrapped in [`LimitedArm`](crate::limits::LimitedArm).
 
 pub mod sim;
 
 use nalgebra::Isometry3;
-use protocol::{ControlError, FrameSink, ImageLayout, JointInfo};
+use protocol::{ControlError, FrameSink, ImageLayout};
 
-/// What one executed move reports.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MoveReport {
-    /// Measured joint positions after the move, radians.
-    pub joint_positions: Vec<f64>,
-    /// Achieved camera pose (FK of the measured joints + hand-eye).
-    pub world_from_camera: Isometry3<f64>,
-    /// End-effector path length along the executed trajectory, metres.
-    pub path_length_m: f64,
-    /// Move plus settle time, seconds.
-    pub duration_s: f64,
-}
+use crate::planner::JointTrajectory;
 
-/// An arm with a camera on its flange.
+/// A joint-trajectory arm (simulated, or the UR driver).
 pub trait Arm: Send {
-    /// Arm model, e.g. `ur3e`.
-    fn model(&self) -> &str;
-    /// Joints in controller order, with limits.
-    fn joints(&self) -> &[JointInfo];
-    /// Current joint positions, radians.
+    /// Current joint positions, radians, controller order.
     fn joint_positions(&mut self) -> Result<Vec<f64>, ControlError>;
-    /// Current camera pose.
-    fn world_from_camera(&mut self) -> Result<Isometry3<f64>, ControlError>;
-    /// Moves the camera to `world_from_camera` and settles.
-    fn move_camera_to(
-        &mut self,
-        viewpoint_id: u32,
-        world_from_camera: &Isometry3<f64>,
-    ) -> Result<MoveReport, ControlError>;
-    /// Moves to the home pose.
-    fn home(&mut self) -> Result<MoveReport, ControlError>;
-    /// Stops where it is.
-    fn hold(&mut self) -> Result<(), ControlError>;
+    /// Executes the trajectory and returns when the arm has settled at its end.
+    fn execute(&mut self, trajectory: &JointTrajectory) -> Result<(), ControlError>;
+    /// Stops where the arm is.
+    fn stop(&mut self) -> Result<(), ControlError>;
 }
 
 /// A camera that writes frames straight into the transport's buffers.
 pub trait Camera: Send {
     /// Colour image layout.
     fn layout(&self) -> ImageLayout;
-    /// Captures at the camera's current pose; writes the image (and ROI mask when `mask`).
+    /// Captures at `world_from_camera`; writes the image (and the ROI mask when `mask`).
     fn capture(
         &mut self,
         world_from_camera: &Isometry3<f64>,

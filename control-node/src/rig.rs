@@ -1,0 +1,92 @@
+//! Builds the whole simulated cell from a configuration: robot, scene,
+//! camera, viewpoint set and the service over them.
+
+use std::sync::Arc;
+
+use anyhow::Context;
+use protocol::CameraIntrinsics;
+
+use crate::arm::sim::SimArm;
+use crate::camera::SimCamera;
+use crate::collision::CollisionModel;
+use crate::config::Config;
+use crate::kinematics::Chain;
+use crate::motion::Robot;
+use crate::scene::{Scene, SceneFile};
+use crate::service::ArmService;
+use crate::viewpoints::ViewpointSet;
+
+/// Intrinsics of the configured camera (D435i colour, scaled to the resolution).
+pub fn intrinsics(cfg: &Config) -> CameraIntrinsics {
+    let c = &cfg.camera;
+    let s = c.width as f64 / 640.0;
+    CameraIntrinsics {
+        width: c.width,
+        height: c.height,
+        fx: c.fx_at_640 * s,
+        fy: c.fy_at_640 * s,
+        cx: c.width as f64 / 2.0,
+        cy: c.height as f64 / 2.0,
+    }
+}
+
+/// The scene of `cfg` (its file, or the shipped default).
+pub fn scene(cfg: &Config) -> anyhow::Result<Scene> {
+    Ok(match &cfg.scene {
+        Some(path) => SceneFile::load(path)?.build(),
+        None => SceneFile::default_scene().build(),
+    })
+}
+
+/// The robot of `cfg` in `scene`.
+pub fn robot(cfg: &Config, scene: &Scene) -> anyhow::Result<Robot> {
+    let chain = match &cfg.arm.urdf {
+        Some(p) => Chain::from_urdf_file(p, "base_link", "tool0")?,
+        None => Chain::ur3e(),
+    };
+    let home: Vec<f64> = cfg.arm.home_deg.iter().map(|d| d.to_radians()).collect();
+    Robot::new(
+        chain,
+        cfg.hand_eye.tool0_from_camera(),
+        cfg.arm.max_acceleration_rad_s2,
+        CollisionModel::from_scene(scene, cfg.arm.clearance_m),
+        cfg.workspace,
+        home,
+    )
+}
+
+/// Everything for `control-node serve --arm sim`.
+pub fn sim_service(cfg: &Config) -> anyhow::Result<ArmService> {
+    let scene = scene(cfg)?;
+    let robot = robot(cfg, &scene).context("cannot set up the arm")?;
+    let viewpoints = ViewpointSet::build(&robot, &scene, &cfg.viewpoints);
+    tracing::info!(
+        scene = %scene.name,
+        candidates = viewpoints.candidates.len(),
+        rejected = viewpoints.rejected.total(),
+        evaluation = viewpoints.evaluation.len(),
+        "viewpoint set ready"
+    );
+    if viewpoints.candidates.len() < 2 {
+        anyhow::bail!(
+            "only {} of {} candidate viewpoints are reachable ({:?}); widen viewpoints.distance_m / elevation_deg / azimuth_deg",
+            viewpoints.candidates.len(),
+            cfg.viewpoints.count,
+            viewpoints.rejected
+        );
+    }
+    let k = intrinsics(cfg);
+    let arm = SimArm::new(robot.home.clone(), cfg.arm.sim_time_scale, cfg.arm.settle_s);
+    let camera = SimCamera::new(Arc::new(scene.clone()), k, cfg.camera.render);
+    Ok(ArmService::new(
+        robot,
+        Box::new(arm),
+        Box::new(camera),
+        k,
+        scene.name.clone(),
+        "sim".into(),
+        viewpoints,
+        cfg.camera.roi_mask,
+        cfg.arm.settle_s,
+    ))
+}
