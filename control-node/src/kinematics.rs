@@ -381,6 +381,19 @@ impl UrIk {
         })
     }
 
+    /// Furthest the wrist centre gets from the shoulder, metres.
+    pub fn reach(&self) -> f64 {
+        (self.a2.abs() + self.a3.abs()).hypot(self.d4) + self.d5.abs()
+    }
+    /// Shoulder-to-wrist lateral offset (radius of the unreachable cylinder), metres.
+    pub fn d4(&self) -> f64 {
+        self.d4
+    }
+    /// Wrist-3-to-flange distance, metres.
+    pub fn d6(&self) -> f64 {
+        self.d6
+    }
+
     fn d(&self) -> [f64; 6] {
         [self.d1, 0.0, 0.0, self.d4, self.d5, self.d6]
     }

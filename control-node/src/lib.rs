@@ -4,6 +4,10 @@
 //! [`service::ArmService`] implements the protocol's
 //! [`ControlService`](protocol::ControlService) over an [`arm::Arm`] backend.
 
+// NaN must fail every limit check, hence `!(a < b)`; joint-indexed loops
+// read as the maths does.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
+
 pub mod arm;
 pub mod camera;
 pub mod collision;

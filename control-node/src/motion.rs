@@ -124,12 +124,9 @@ impl Robot {
         let tool = world_from_camera * self.tool0_from_camera.inverse();
         let sols = self.ik.solve(&tool, current[5]);
         if sols.is_empty() {
-            let shoulder =
-                Point3::new(0.0, 0.0, self.chain.link_frames(&[0.0; 6])[0].translation.z);
-            let dist = (Point3::from(tool.translation.vector) - shoulder).norm();
             return Err(ControlError::Unreachable {
                 viewpoint_id,
-                reason: format!("no inverse-kinematics solution: the flange would be {dist:.3} m from the shoulder"),
+                reason: self.why_unreachable(&tool),
             });
         }
         // Every branch, each angle moved by ±2π where nearer and within limits, nearest first.
@@ -186,6 +183,26 @@ impl Robot {
         }))
     }
 
+    /// Why IK has no solution for `base_from_tool0`, in words.
+    fn why_unreachable(&self, tool: &Isometry3<f64>) -> String {
+        let f = self.chain.link_frames(&[0.0; 6]);
+        let shoulder = Point3::new(0.0, 0.0, f[0].translation.z);
+        let reach = self.ik.reach();
+        let wrist = tool * Point3::new(0.0, 0.0, -self.ik.d6());
+        let dist = (wrist - shoulder).norm();
+        let axis_dist = wrist.x.hypot(wrist.y);
+        if dist > reach {
+            format!("no inverse-kinematics solution: the wrist would be {dist:.3} m from the shoulder, the arm reaches {reach:.3} m")
+        } else if axis_dist < self.ik.d4().abs() {
+            format!(
+                "no inverse-kinematics solution: the wrist would be {axis_dist:.3} m from the base axis, inside the arm's unreachable cylinder of radius {:.3} m",
+                self.ik.d4().abs()
+            )
+        } else {
+            format!("no inverse-kinematics solution for this camera orientation (wrist {dist:.3} m from the shoulder)")
+        }
+    }
+
     fn check_path(&self, t: &JointTrajectory) -> Result<(), ControlError> {
         // Every other 10 ms sample: links move < 1 cm between checks at UR3e speeds.
         for (k, q) in t
@@ -193,7 +210,7 @@ impl Robot {
             .iter()
             .enumerate()
             .step_by(2)
-            .chain(t.positions.iter().enumerate().last())
+            .chain(t.positions.iter().enumerate().next_back())
         {
             if let Err(e) = self.check_configuration(q) {
                 return Err(match e {

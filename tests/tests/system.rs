@@ -255,3 +255,62 @@ fn crash_of_the_control_node_is_reported_not_hung() {
     assert!(out.contains("peer gone"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn viewpoints_and_capture_commands_write_pictures_for_people() {
+    let dir = tempdir("pictures");
+    let scene = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../control-node/assets/scenes/tiles-2x4.toml");
+    let mut c = Command::new(bin("control-node"));
+    c.args(["viewpoints", "--json", "--scene"])
+        .arg(&scene)
+        .arg("--plot")
+        .arg(dir.join("vp.png"));
+    let (status, out) = Proc::spawn(c).finish(Duration::from_secs(60));
+    assert!(status.success(), "{out}");
+    let json_start = out.find('{').expect("json");
+    let json_end = out.rfind('}').unwrap();
+    let v: serde_json::Value = serde_json::from_str(&out[json_start..=json_end]).unwrap();
+    assert_eq!(v["scene"], "tiles-2x4");
+    let a = v["candidates"].as_array().unwrap().len();
+    assert!(a >= 10, "{a} candidates");
+    assert_eq!(v["path_cost_m"].as_array().unwrap().len(), a * a);
+    assert_eq!(&std::fs::read(dir.join("vp.png")).unwrap()[1..4], b"PNG");
+
+    let mut c = Command::new(bin("control-node"));
+    c.args(["capture", "--viewpoint", "10000", "--scene"])
+        .arg(&scene)
+        .arg("--out")
+        .arg(dir.join("cap.png"));
+    let (status, out) = Proc::spawn(c).finish(Duration::from_secs(60));
+    assert!(status.success(), "{out}");
+    assert_eq!(&std::fs::read(dir.join("cap.png")).unwrap()[1..4], b"PNG");
+    assert_eq!(
+        &std::fs::read(dir.join("cap-roi.png")).unwrap()[1..4],
+        b"PNG"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn malformed_scene_file_names_field_and_file() {
+    let dir = tempdir("badscene");
+    let scene = dir.join("broken-scene.toml");
+    std::fs::write(
+        &scene,
+        "name = \"x\"\nseed = 1\n[tiles]\nrows = 3\ncolz = 2\n",
+    )
+    .unwrap();
+    let mut c = Command::new(bin("control-node"));
+    c.args(["viewpoints", "--scene"])
+        .arg(&scene)
+        .arg("--plot")
+        .arg(dir.join("vp.png"));
+    let (status, out) = Proc::spawn(c).finish(Duration::from_secs(30));
+    assert!(!status.success());
+    assert!(
+        out.contains("broken-scene.toml") && out.contains("colz"),
+        "{out}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
