@@ -6,9 +6,17 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod config;
+pub mod coverage;
 pub mod demo;
+pub mod env;
+pub mod features;
 pub mod imageio;
 pub mod metrics;
+pub mod nets;
+pub mod operator;
 pub mod pose;
+pub mod ppo;
 pub mod recon;
+pub mod reward;
 pub mod session;
+pub mod store;

@@ -1,0 +1,245 @@
+//! The replay environment, in Gymnasium's shape: `reset(seed) -> (obs, info)`,
+//! `step(a) -> (obs, reward, terminated, truncated, info)`, with the action
+//! mask beside it. Observations come from the cached captures — each
+//! viewpoint was captured once by the arm; nothing is re-rendered here.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// What the environment knows about the candidate viewpoints.
+#[derive(Debug, Clone)]
+pub struct EnvData {
+    /// Features of the cached capture of each candidate.
+    pub features: Vec<Vec<f32>>,
+    /// Unit viewing direction of each candidate (base_link).
+    pub directions: Vec<[f32; 3]>,
+    /// Camera position relative to the look-at target, scaled to about ±1.
+    pub positions: Vec<[f32; 3]>,
+    /// Row-major A×A end-effector path length of the planned move i → j, metres.
+    pub path_cost_m: Vec<f64>,
+}
+
+impl EnvData {
+    /// Number of candidates A.
+    pub fn actions(&self) -> usize {
+        self.features.len()
+    }
+
+    /// Path length of the move i → j, metres.
+    pub fn cost(&self, i: usize, j: usize) -> f64 {
+        self.path_cost_m[i * self.actions() + j]
+    }
+
+    /// Width of [`EnvData::reward_input`].
+    pub fn reward_input_dim(&self) -> usize {
+        self.features[0].len() + 8
+    }
+
+    /// r̂'s input for taking viewpoint `a` after having visited `visited` in a segment of `k`:
+    /// the capture's features, where the camera is and looks, how new its view
+    /// direction is (smallest angle to a visited one, /π) and how far into the segment.
+    pub fn reward_input(&self, visited: &[usize], a: usize, k: usize) -> Vec<f32> {
+        let mut x = self.features[a].clone();
+        x.extend_from_slice(&self.directions[a]);
+        x.extend_from_slice(&self.positions[a]);
+        let d = self.directions[a];
+        let novelty = visited
+            .iter()
+            .map(|&v| {
+                let e = self.directions[v];
+                (d[0] * e[0] + d[1] * e[1] + d[2] * e[2])
+                    .clamp(-1.0, 1.0)
+                    .acos()
+                    / std::f32::consts::PI
+            })
+            .fold(1.0f32, f32::min);
+        x.push(novelty * 4.0 - 1.0);
+        x.push(visited.len() as f32 / k as f32 * 2.0 - 1.0);
+        x
+    }
+
+    /// r̂ inputs of every step of a segment (its first viewpoint included).
+    pub fn segment_inputs(&self, segment: &[usize]) -> Vec<Vec<f32>> {
+        (0..segment.len())
+            .map(|t| self.reward_input(&segment[..t], segment[t], segment.len()))
+            .collect()
+    }
+}
+
+/// Extra information of a step or reset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Info {
+    /// Valid next actions: unvisited and reachable from here.
+    pub action_mask: Vec<bool>,
+    /// Path length of the move just made, metres (0 after reset).
+    pub path_length_m: f64,
+    /// Viewpoints visited so far, in order.
+    pub visited: Vec<usize>,
+}
+
+/// The result of `step`.
+#[derive(Debug, Clone)]
+pub struct StepResult {
+    pub observation: Vec<f32>,
+    pub reward: f32,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub info: Info,
+}
+
+/// Episodes of `k` captures over the cached viewpoints, rewarded by a reward function.
+pub struct ReplayEnv<'a> {
+    data: &'a EnvData,
+    k: usize,
+    motion_cost: f64,
+    reward: Box<dyn FnMut(&[f32]) -> f32 + 'a>,
+    visited: Vec<usize>,
+    rng: ChaCha8Rng,
+}
+
+impl<'a> ReplayEnv<'a> {
+    /// `reward` maps an r̂ input to a reward; `motion_cost` is λ in r = r̂ − λ·path_length.
+    pub fn new(
+        data: &'a EnvData,
+        k: usize,
+        motion_cost: f64,
+        reward: Box<dyn FnMut(&[f32]) -> f32 + 'a>,
+    ) -> Self {
+        assert!(
+            k >= 2 && k <= data.actions(),
+            "episode length {k} needs 2..={} viewpoints",
+            data.actions()
+        );
+        Self {
+            data,
+            k,
+            motion_cost,
+            reward,
+            visited: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(0),
+        }
+    }
+
+    /// Observation width: features + visited mask + steps left.
+    pub fn observation_dim(&self) -> usize {
+        self.data.features[0].len() + self.data.actions() + 1
+    }
+
+    /// Number of actions A.
+    pub fn actions(&self) -> usize {
+        self.data.actions()
+    }
+
+    fn observation(&self) -> Vec<f32> {
+        let cur = *self.visited.last().expect("reset first");
+        let mut o = self.data.features[cur].clone();
+        o.extend(
+            (0..self.data.actions()).map(|i| if self.visited.contains(&i) { 1.0 } else { -1.0 }),
+        );
+        o.push((self.k - self.visited.len()) as f32 / self.k as f32 * 2.0 - 1.0);
+        o
+    }
+
+    /// Unvisited viewpoints reachable from the current one.
+    pub fn action_mask(&self) -> Vec<bool> {
+        let cur = *self.visited.last().expect("reset first");
+        (0..self.data.actions())
+            .map(|a| !self.visited.contains(&a) && self.data.cost(cur, a).is_finite())
+            .collect()
+    }
+
+    fn info(&self, path_length_m: f64) -> Info {
+        Info {
+            action_mask: self.action_mask(),
+            path_length_m,
+            visited: self.visited.clone(),
+        }
+    }
+
+    /// Starts an episode at a random viewpoint (or `start`), re-seeding when `seed` is given.
+    pub fn reset_at(&mut self, seed: Option<u64>, start: Option<usize>) -> (Vec<f32>, Info) {
+        if let Some(s) = seed {
+            self.rng = ChaCha8Rng::seed_from_u64(s);
+        }
+        let start = start.unwrap_or_else(|| self.rng.random_range(0..self.data.actions()));
+        self.visited = vec![start];
+        (self.observation(), self.info(0.0))
+    }
+
+    /// Gymnasium `reset(seed)`.
+    pub fn reset(&mut self, seed: Option<u64>) -> (Vec<f32>, Info) {
+        self.reset_at(seed, None)
+    }
+
+    /// Gymnasium `step(action)`; a masked action is an error, not a silent no-op.
+    pub fn step(&mut self, action: usize) -> anyhow::Result<StepResult> {
+        let mask = self.action_mask();
+        anyhow::ensure!(
+            action < mask.len() && mask[action],
+            "action {action} is not allowed here (visited or unreachable)"
+        );
+        let cur = *self.visited.last().unwrap();
+        let x = self.data.reward_input(&self.visited, action, self.k);
+        let path = self.data.cost(cur, action);
+        let reward = (self.reward)(&x) - (self.motion_cost * path) as f32;
+        self.visited.push(action);
+        let terminated = self.visited.len() == self.k;
+        let mut info = self.info(path);
+        if terminated {
+            info.action_mask = vec![false; self.data.actions()];
+        }
+        Ok(StepResult {
+            observation: self.observation(),
+            reward,
+            terminated,
+            truncated: false,
+            info,
+        })
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub(crate) fn toy(a: usize) -> EnvData {
+        EnvData {
+            features: (0..a).map(|i| vec![i as f32 / a as f32; 4]).collect(),
+            directions: (0..a)
+                .map(|i| {
+                    let t = i as f32 * 0.3;
+                    [t.cos(), t.sin(), 0.0]
+                })
+                .collect(),
+            positions: vec![[0.0; 3]; a],
+            path_cost_m: (0..a * a)
+                .map(|k| ((k / a) as f64 - (k % a) as f64).abs() * 0.1)
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn episode_of_k_captures_with_mask_and_motion_cost() {
+        let data = toy(6);
+        let mut env = ReplayEnv::new(&data, 3, 1.0, Box::new(|_| 0.5));
+        let (obs, info) = env.reset_at(Some(1), Some(2));
+        assert_eq!(obs.len(), env.observation_dim());
+        assert!(!info.action_mask[2] && info.action_mask.iter().filter(|m| **m).count() == 5);
+        let s = env.step(4).unwrap();
+        assert!((s.reward - (0.5 - 0.2)).abs() < 1e-6, "{}", s.reward);
+        assert!(!s.terminated && (s.info.path_length_m - 0.2).abs() < 1e-12);
+        assert!(env.step(4).is_err(), "a visited viewpoint was allowed");
+        let s = env.step(0).unwrap();
+        assert!(s.terminated && !s.truncated);
+        assert_eq!(s.info.visited, vec![2, 4, 0]);
+    }
+
+    #[test]
+    fn novelty_falls_for_repeated_directions() {
+        let data = toy(6);
+        let fresh = data.reward_input(&[], 1, 4);
+        let near = data.reward_input(&[2], 1, 4);
+        let n = data.features[0].len() + 6;
+        assert!(fresh[n] > near[n]);
+    }
+}

@@ -1,0 +1,260 @@
+//! The operator: who says which of two reconstructions is better.
+//!
+//! - [`SyntheticOperator`]: prefers the reconstruction whose renders at the
+//!   evaluation viewpoints match the evaluation captures better inside the
+//!   ROI, with Boltzmann noise and a mistake rate — as fallible as a person.
+//! - [`FileOperator`]: writes each pair as images and a question file and
+//!   reads the answer back (a person, or any tool, answers by writing a file).
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::Scores;
+
+/// One side of a question.
+#[derive(Debug, Clone, Serialize)]
+pub struct Side {
+    /// Segment id in the store.
+    pub segment: i64,
+    /// Viewpoint ids in order.
+    pub viewpoints: Vec<u32>,
+    /// End-effector path length, metres.
+    pub path_length_m: f64,
+    /// Scores of its reconstruction at the evaluation viewpoints.
+    #[serde(skip)]
+    pub scores: Scores,
+    /// Renders of its reconstruction for a person to look at.
+    pub images: Vec<PathBuf>,
+}
+
+/// A question: which of `a` and `b` is better?
+#[derive(Debug, Clone, Serialize)]
+pub struct Query {
+    /// Idempotency key.
+    pub pair: String,
+    pub a: Side,
+    pub b: Side,
+}
+
+/// Operator knobs (config `[operator]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OperatorConfig {
+    /// `synthetic` or `file`.
+    pub kind: String,
+    /// Boltzmann temperature in dB of ROI-PSNR: P(a) = σ((s_a − s_b)/T).
+    pub temperature_db: f64,
+    /// Chance of answering the opposite of what was meant.
+    pub mistake_rate: f64,
+    /// Differences below this many dB are answered "can't tell".
+    pub indifference_db: f64,
+    /// File operator: how long to wait for an answer, seconds.
+    pub answer_timeout_s: f64,
+    /// Seed of the synthetic operator's noise.
+    pub seed: u64,
+}
+
+impl Default for OperatorConfig {
+    fn default() -> Self {
+        Self {
+            kind: "synthetic".into(),
+            temperature_db: 0.3,
+            mistake_rate: 0.05,
+            indifference_db: 0.05,
+            answer_timeout_s: 600.0,
+            seed: 5,
+        }
+    }
+}
+
+/// Answers questions with μ: 1 = a preferred, 0 = b preferred, 0.5 = can't tell.
+pub trait Operator {
+    /// Name stored with each answer.
+    fn name(&self) -> &str;
+    /// The answer to `q`.
+    fn answer(&mut self, q: &Query) -> anyhow::Result<f64>;
+}
+
+/// The synthetic operator.
+pub struct SyntheticOperator {
+    cfg: OperatorConfig,
+    rng: ChaCha8Rng,
+}
+
+impl SyntheticOperator {
+    /// From the config.
+    pub fn new(cfg: &OperatorConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+        }
+    }
+
+    /// What it judges: ROI-PSNR at the evaluation viewpoints (whole-image PSNR where no ROI is visible).
+    pub fn score(s: &Scores) -> f64 {
+        s.roi_psnr.unwrap_or(s.psnr)
+    }
+}
+
+impl Operator for SyntheticOperator {
+    fn name(&self) -> &str {
+        "synthetic"
+    }
+
+    fn answer(&mut self, q: &Query) -> anyhow::Result<f64> {
+        let d = Self::score(&q.a.scores) - Self::score(&q.b.scores);
+        if d.abs() < self.cfg.indifference_db {
+            return Ok(0.5);
+        }
+        let p_a = 1.0 / (1.0 + (-d / self.cfg.temperature_db.max(1e-9)).exp());
+        let mut a_wins = self.rng.random::<f64>() < p_a;
+        if self.rng.random::<f64>() < self.cfg.mistake_rate {
+            a_wins = !a_wins;
+        }
+        Ok(if a_wins { 1.0 } else { 0.0 })
+    }
+}
+
+/// The file operator: `<dir>/<pair>/question.json` (+ the images it names) out,
+/// `<dir>/<pair>/answer.json` with `{"choice": "a" | "b" | "equal"}` back.
+pub struct FileOperator {
+    dir: PathBuf,
+    timeout: Duration,
+}
+
+#[derive(Deserialize)]
+struct FileAnswer {
+    choice: String,
+}
+
+impl FileOperator {
+    /// Questions go under `dir`.
+    pub fn new(dir: &Path, timeout: Duration) -> Self {
+        Self {
+            dir: dir.into(),
+            timeout,
+        }
+    }
+}
+
+impl Operator for FileOperator {
+    fn name(&self) -> &str {
+        "file"
+    }
+
+    fn answer(&mut self, q: &Query) -> anyhow::Result<f64> {
+        let dir = self.dir.join(&q.pair);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        let question = dir.join("question.json");
+        if !question.exists() {
+            crate::session::write_json(&question, q)?;
+            eprintln!("question {}: compare the images named in {} and write {{\"choice\": \"a\"|\"b\"|\"equal\"}} to {}", q.pair, question.display(), dir.join("answer.json").display());
+        }
+        let answer = dir.join("answer.json");
+        let started = Instant::now();
+        loop {
+            if let Ok(text) = std::fs::read_to_string(&answer) {
+                let a: FileAnswer = serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "{} is not {{\"choice\": \"a\"|\"b\"|\"equal\"}}",
+                        answer.display()
+                    )
+                })?;
+                return match a.choice.as_str() {
+                    "a" | "left" => Ok(1.0),
+                    "b" | "right" => Ok(0.0),
+                    "equal" | "cant_tell" => Ok(0.5),
+                    other => bail!(
+                        "{}: choice must be \"a\", \"b\" or \"equal\", got {other:?}",
+                        answer.display()
+                    ),
+                };
+            }
+            if started.elapsed() > self.timeout {
+                bail!(
+                    "no answer in {} after {:.0} s (operator.answer_timeout_s)",
+                    answer.display(),
+                    self.timeout.as_secs_f64()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn side(id: i64, roi: f64) -> Side {
+        Side {
+            segment: id,
+            viewpoints: vec![1, 2],
+            path_length_m: 0.3,
+            scores: Scores {
+                psnr: 20.0,
+                ssim: 0.5,
+                roi_psnr: Some(roi),
+                roi_ssim: Some(0.5),
+            },
+            images: vec![],
+        }
+    }
+
+    #[test]
+    fn synthetic_operator_prefers_better_roi_and_errs_at_its_rate() {
+        let cfg = OperatorConfig {
+            mistake_rate: 0.1,
+            temperature_db: 0.01,
+            ..Default::default()
+        };
+        let mut op = SyntheticOperator::new(&cfg);
+        let q = Query {
+            pair: "p".into(),
+            a: side(1, 25.0),
+            b: side(2, 22.0),
+        };
+        let n = 2000;
+        let wins: f64 = (0..n).map(|_| op.answer(&q).unwrap()).sum();
+        let rate = wins / n as f64;
+        assert!((rate - 0.9).abs() < 0.03, "a chosen {rate}");
+        let tie = Query {
+            pair: "t".into(),
+            a: side(1, 25.0),
+            b: side(2, 25.01),
+        };
+        assert_eq!(op.answer(&tie).unwrap(), 0.5);
+    }
+
+    #[test]
+    fn file_operator_reads_the_written_answer() {
+        let dir = std::env::temp_dir().join(format!("prefview-fileop-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut op = FileOperator::new(&dir, Duration::from_secs(10));
+        let q = Query {
+            pair: "pair-7".into(),
+            a: side(1, 25.0),
+            b: side(2, 22.0),
+        };
+        let d2 = dir.clone();
+        let answerer = std::thread::spawn(move || {
+            let qf = d2.join("pair-7/question.json");
+            while !qf.exists() {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let q: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&qf).unwrap()).unwrap();
+            assert_eq!(q["a"]["segment"], 1);
+            std::fs::write(d2.join("pair-7/answer.json"), r#"{"choice": "b"}"#).unwrap();
+        });
+        assert_eq!(op.answer(&q).unwrap(), 0.0);
+        answerer.join().unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,331 @@
+//! The preference store: SQLite in WAL mode with synchronous=FULL, so every
+//! answer is on disk before it is acknowledged or used.
+
+use std::path::{Path, PathBuf};
+
+use rusqlite::{params, Connection, OptionalExtension};
+use serde::{Deserialize, Serialize};
+
+/// A store error, naming the file.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum StoreError {
+    /// The file is not a PrefView store, or is damaged.
+    #[error("preference store {path} is corrupt or not a PrefView store ({reason}); it was not changed — move it away to start a new session")]
+    Corrupt { path: PathBuf, reason: String },
+    /// A preference names a segment the store does not know.
+    #[error("preference for unknown segment {segment} (pair {pair})")]
+    UnknownSegment { pair: String, segment: i64 },
+    /// Any other SQLite failure.
+    #[error("preference store {path}: {source}")]
+    Sqlite {
+        path: PathBuf,
+        source: rusqlite::Error,
+    },
+}
+
+/// A k-capture segment σ and what became of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Segment {
+    pub id: i64,
+    /// Round it came from (0 = random exploration).
+    pub round: u32,
+    /// Viewpoint ids in order.
+    pub viewpoints: Vec<u32>,
+    /// End-effector path length between its captures, metres.
+    pub path_length_m: f64,
+    /// Saved reconstruction.
+    pub model_path: Option<String>,
+    /// Mean scores at the evaluation viewpoints (`psnr`, `ssim`, `roi_psnr`, `roi_ssim`).
+    pub scores: Option<crate::metrics::Scores>,
+}
+
+/// One stored answer: which of two segments the operator preferred.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Preference {
+    /// Idempotency key of the question.
+    pub pair: String,
+    pub segment_a: i64,
+    pub segment_b: i64,
+    /// 1 = a preferred, 0 = b preferred, 0.5 = can't tell.
+    pub mu: f64,
+    /// Who answered (`synthetic`, `file`, `web`).
+    pub operator: String,
+    /// Reward-model ids in force when the question was asked.
+    pub model_ids: Vec<String>,
+    /// Unix seconds.
+    pub time: f64,
+}
+
+/// The open store.
+pub struct Store {
+    conn: Connection,
+    path: PathBuf,
+}
+
+const SCHEMA_VERSION: i64 = 1;
+
+impl Store {
+    /// Opens or creates `path`, refusing a damaged or foreign file.
+    pub fn open(path: &Path) -> Result<Self, StoreError> {
+        let corrupt = |reason: String| StoreError::Corrupt {
+            path: path.into(),
+            reason,
+        };
+        let existed = path.exists();
+        let conn = Connection::open(path).map_err(|e| corrupt(e.to_string()))?;
+        let sq = |source| StoreError::Sqlite {
+            path: path.into(),
+            source,
+        };
+        if existed {
+            let ok: String = conn
+                .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+                .map_err(|e| corrupt(e.to_string()))?;
+            if ok != "ok" {
+                return Err(corrupt(ok));
+            }
+            let version: Option<i64> = conn
+                .query_row(
+                    "SELECT value FROM meta WHERE key = 'schema_version'",
+                    [],
+                    |r| r.get(0),
+                )
+                .optional()
+                .map_err(|e| corrupt(format!("no PrefView schema: {e}")))?;
+            if version != Some(SCHEMA_VERSION) {
+                return Err(corrupt(format!(
+                    "schema version {version:?}, expected {SCHEMA_VERSION}"
+                )));
+            }
+        }
+        conn.pragma_update(None, "journal_mode", "WAL")
+            .map_err(sq)?;
+        conn.pragma_update(None, "synchronous", "FULL")
+            .map_err(sq)?;
+        conn.execute_batch(
+            "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
+             INSERT OR IGNORE INTO meta VALUES ('schema_version', 1);
+             CREATE TABLE IF NOT EXISTS segments (
+                 id INTEGER PRIMARY KEY, round INTEGER NOT NULL, viewpoints TEXT NOT NULL,
+                 path_length_m REAL NOT NULL, model_path TEXT, scores TEXT, created REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS preferences (
+                 id INTEGER PRIMARY KEY, pair TEXT NOT NULL UNIQUE,
+                 segment_a INTEGER NOT NULL REFERENCES segments(id), segment_b INTEGER NOT NULL REFERENCES segments(id),
+                 mu REAL NOT NULL, operator TEXT NOT NULL, poses TEXT NOT NULL, model_ids TEXT NOT NULL, time REAL NOT NULL);",
+        )
+        .map_err(sq)?;
+        Ok(Self {
+            conn,
+            path: path.into(),
+        })
+    }
+
+    fn sq(&self) -> impl Fn(rusqlite::Error) -> StoreError + '_ {
+        |source| StoreError::Sqlite {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Adds a segment and returns its id.
+    pub fn add_segment(
+        &self,
+        round: u32,
+        viewpoints: &[u32],
+        path_length_m: f64,
+    ) -> Result<i64, StoreError> {
+        self.conn
+            .execute(
+                "INSERT INTO segments (round, viewpoints, path_length_m, created) VALUES (?1, ?2, ?3, ?4)",
+                params![round, serde_json::to_string(viewpoints).unwrap(), path_length_m, now()],
+            )
+            .map_err(self.sq())?;
+        Ok(self.conn.last_insert_rowid())
+    }
+
+    /// Records a segment's reconstruction and scores.
+    pub fn set_reconstruction(
+        &self,
+        id: i64,
+        model_path: &str,
+        scores: &crate::metrics::Scores,
+    ) -> Result<(), StoreError> {
+        self.conn
+            .execute(
+                "UPDATE segments SET model_path = ?1, scores = ?2 WHERE id = ?3",
+                params![model_path, serde_json::to_string(scores).unwrap(), id],
+            )
+            .map_err(self.sq())?;
+        Ok(())
+    }
+
+    /// All segments, oldest first.
+    pub fn segments(&self) -> Result<Vec<Segment>, StoreError> {
+        let mut st = self.conn.prepare("SELECT id, round, viewpoints, path_length_m, model_path, scores FROM segments ORDER BY id").map_err(self.sq())?;
+        let rows = st
+            .query_map([], |r| {
+                let vps: String = r.get(2)?;
+                let scores: Option<String> = r.get(5)?;
+                Ok(Segment {
+                    id: r.get(0)?,
+                    round: r.get(1)?,
+                    viewpoints: serde_json::from_str(&vps).unwrap_or_default(),
+                    path_length_m: r.get(3)?,
+                    model_path: r.get(4)?,
+                    scores: scores.and_then(|s| serde_json::from_str(&s).ok()),
+                })
+            })
+            .map_err(self.sq())?;
+        rows.collect::<Result<_, _>>().map_err(self.sq())
+    }
+
+    /// Stores an answer durably (committed before returning). Storing the same
+    /// pair again is a no-op that returns `false`: answers are idempotent.
+    pub fn add_preference(
+        &self,
+        p: &Preference,
+        poses: &serde_json::Value,
+    ) -> Result<bool, StoreError> {
+        for seg in [p.segment_a, p.segment_b] {
+            let known: Option<i64> = self
+                .conn
+                .query_row("SELECT id FROM segments WHERE id = ?1", [seg], |r| r.get(0))
+                .optional()
+                .map_err(self.sq())?;
+            if known.is_none() {
+                return Err(StoreError::UnknownSegment {
+                    pair: p.pair.clone(),
+                    segment: seg,
+                });
+            }
+        }
+        let n = self
+            .conn
+            .execute(
+                "INSERT OR IGNORE INTO preferences (pair, segment_a, segment_b, mu, operator, poses, model_ids, time) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![p.pair, p.segment_a, p.segment_b, p.mu, p.operator, poses.to_string(), serde_json::to_string(&p.model_ids).unwrap(), p.time],
+            )
+            .map_err(self.sq())?;
+        Ok(n == 1)
+    }
+
+    /// All answers, oldest first.
+    pub fn preferences(&self) -> Result<Vec<Preference>, StoreError> {
+        let mut st = self.conn.prepare("SELECT pair, segment_a, segment_b, mu, operator, model_ids, time FROM preferences ORDER BY id").map_err(self.sq())?;
+        let rows = st
+            .query_map([], |r| {
+                let ids: String = r.get(5)?;
+                Ok(Preference {
+                    pair: r.get(0)?,
+                    segment_a: r.get(1)?,
+                    segment_b: r.get(2)?,
+                    mu: r.get(3)?,
+                    operator: r.get(4)?,
+                    model_ids: serde_json::from_str(&ids).unwrap_or_default(),
+                    time: r.get(6)?,
+                })
+            })
+            .map_err(self.sq())?;
+        rows.collect::<Result<_, _>>().map_err(self.sq())
+    }
+}
+
+/// Unix time in seconds.
+pub fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("prefview-store-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d.join("prefs.sqlite")
+    }
+
+    #[test]
+    fn answers_survive_reopening_and_are_stored_once() {
+        let path = tmp("reopen");
+        let s = Store::open(&path).unwrap();
+        let a = s.add_segment(0, &[1, 2, 3], 0.5).unwrap();
+        let b = s.add_segment(0, &[4, 5, 6], 0.7).unwrap();
+        let p = Preference {
+            pair: "q1".into(),
+            segment_a: a,
+            segment_b: b,
+            mu: 1.0,
+            operator: "synthetic".into(),
+            model_ids: vec![],
+            time: now(),
+        };
+        assert!(s.add_preference(&p, &serde_json::json!({})).unwrap());
+        assert!(
+            !s.add_preference(&p, &serde_json::json!({})).unwrap(),
+            "a repeated answer was stored twice"
+        );
+        drop(s);
+        let s = Store::open(&path).unwrap();
+        assert_eq!(s.preferences().unwrap(), vec![p]);
+        assert_eq!(s.segments().unwrap().len(), 2);
+        let mode: String = s
+            .conn
+            .query_row("PRAGMA journal_mode", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(mode, "wal");
+        let sync: i64 = s
+            .conn
+            .query_row("PRAGMA synchronous", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(sync, 2, "synchronous must be FULL");
+    }
+
+    #[test]
+    fn preference_for_unknown_segment_is_rejected() {
+        let s = Store::open(&tmp("unknown")).unwrap();
+        let a = s.add_segment(0, &[1], 0.0).unwrap();
+        let p = Preference {
+            pair: "q".into(),
+            segment_a: a,
+            segment_b: 99,
+            mu: 0.0,
+            operator: "x".into(),
+            model_ids: vec![],
+            time: 0.0,
+        };
+        assert!(matches!(
+            s.add_preference(&p, &serde_json::json!({})),
+            Err(StoreError::UnknownSegment { segment: 99, .. })
+        ));
+    }
+
+    #[test]
+    fn corrupt_store_is_named_and_refused_not_replaced() {
+        let path = tmp("corrupt");
+        std::fs::write(
+            &path,
+            b"this is not sqlite at all, just some bytes that go on for a while............",
+        )
+        .unwrap();
+        let before = std::fs::read(&path).unwrap();
+        let err = Store::open(&path)
+            .err()
+            .expect("opened a corrupt store")
+            .to_string();
+        assert!(
+            err.contains("prefs.sqlite") && err.contains("corrupt"),
+            "{err}"
+        );
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            before,
+            "the file was changed"
+        );
+    }
+}
