@@ -14,6 +14,86 @@ pub struct Config {
     pub link: LinkSection,
     /// What one session does.
     pub session: SessionSection,
+    /// Rounds, queries and their selection.
+    pub rlhf: RlhfSection,
+    /// Reconstruction backend.
+    pub recon: ReconSection,
+    /// Reward model.
+    pub reward: crate::reward::RewardConfig,
+    /// Policy optimisation (Table I defaults).
+    pub ppo: crate::ppo::PpoConfig,
+    /// Who answers the questions.
+    pub operator: crate::operator::OperatorConfig,
+    /// The final comparison of policies.
+    pub evaluation: EvaluationSection,
+}
+
+/// How pairs are chosen for the operator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QuerySelection {
+    /// Uniformly random pairs (the paper's).
+    Random,
+    /// Pairs the reward-model ensemble disagrees on most.
+    Disagreement,
+}
+
+/// `[rlhf]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RlhfSection {
+    /// Questions asked about the random exploration segments.
+    pub initial_queries: u32,
+    /// Online rounds after the first policy: policy trajectories on the arm, new questions.
+    pub rounds: u32,
+    /// Policy trajectories per online round.
+    pub segments_per_round: u32,
+    /// Questions per online round.
+    pub queries_per_round: u32,
+    /// How pairs are chosen in online rounds (the first questions are always random).
+    pub query_selection: QuerySelection,
+}
+
+impl Default for RlhfSection {
+    fn default() -> Self {
+        Self {
+            initial_queries: 24,
+            rounds: 2,
+            segments_per_round: 6,
+            queries_per_round: 12,
+            query_selection: QuerySelection::Disagreement,
+        }
+    }
+}
+
+/// `[recon]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReconSection {
+    /// The built-in voxel grid's knobs.
+    pub grid: crate::recon::grid::GridConfig,
+}
+
+/// `[evaluation]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvaluationSection {
+    /// Trajectories per policy (N).
+    pub trajectories: u32,
+    /// Oracle-greedy: candidates tried per step (each costs a quick reconstruction).
+    pub oracle_candidates: u32,
+    /// Oracle-greedy: iterations of the quick reconstructions it searches with.
+    pub oracle_iterations: u32,
+}
+
+impl Default for EvaluationSection {
+    fn default() -> Self {
+        Self {
+            trajectories: 4,
+            oracle_candidates: 5,
+            oracle_iterations: 60,
+        }
+    }
 }
 
 /// `[link]`
@@ -26,6 +106,8 @@ pub struct LinkSection {
     pub connect_timeout_s: f64,
     /// Longest a single move-and-capture may take, seconds.
     pub move_timeout_s: f64,
+    /// How long a session waits, paused, for a control node that has gone, seconds.
+    pub reconnect_timeout_s: f64,
 }
 
 impl Default for LinkSection {
@@ -34,6 +116,7 @@ impl Default for LinkSection {
             prefix: "prefview/default".into(),
             connect_timeout_s: 30.0,
             move_timeout_s: 60.0,
+            reconnect_timeout_s: 300.0,
         }
     }
 }
@@ -42,20 +125,20 @@ impl Default for LinkSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SessionSection {
-    /// Random exploration trajectories.
+    /// Random exploration trajectories (segments).
     pub trajectories: u32,
     /// Viewpoints per trajectory: the paper's "photos taken per reconstruction" (k).
     pub steps: u32,
     /// Seed of everything random in the session.
     pub seed: u64,
-    /// Write every capture as PNG into the session directory.
+    /// Write renders of every reconstruction at the evaluation viewpoints as PNG.
     pub save_images: bool,
 }
 
 impl Default for SessionSection {
     fn default() -> Self {
         Self {
-            trajectories: 4,
+            trajectories: 12,
             steps: 10,
             seed: 1,
             save_images: true,
@@ -97,8 +180,35 @@ impl Config {
                 self.session.steps
             );
         }
-        if self.session.trajectories < 1 {
-            bail!("session.trajectories must be at least 1 (got 0)");
+        if self.session.trajectories < 2 {
+            bail!(
+                "session.trajectories must be at least 2: preferences compare segments (got {})",
+                self.session.trajectories
+            );
+        }
+        if self.evaluation.trajectories < 1 {
+            bail!("evaluation.trajectories must be at least 1");
+        }
+        if !(0.0..=0.5).contains(&self.operator.mistake_rate) {
+            bail!(
+                "operator.mistake_rate must be within [0, 0.5] (got {})",
+                self.operator.mistake_rate
+            );
+        }
+        if self.operator.kind != "synthetic" && self.operator.kind != "file" {
+            bail!(
+                "operator.kind must be \"synthetic\" or \"file\" (got {:?})",
+                self.operator.kind
+            );
+        }
+        if self.reward.ensemble < 1
+            || self.ppo.batch_size < 1
+            || self.ppo.n_steps < self.ppo.batch_size
+        {
+            bail!("reward.ensemble must be ≥ 1 and ppo.n_steps ≥ ppo.batch_size ≥ 1");
+        }
+        if !(self.ppo.learning_rate > 0.0 && self.reward.learning_rate > 0.0) {
+            bail!("ppo.learning_rate and reward.learning_rate must be positive");
         }
         for (key, v) in [
             ("link.connect_timeout_s", self.link.connect_timeout_s),

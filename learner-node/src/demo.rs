@@ -11,7 +11,12 @@ use protocol::shm::{ShmClient, ShmConfig};
 use protocol::{ControlClient, ControlError, Timeouts};
 
 use crate::config::Config;
-use crate::session::{run_session, SessionSummary};
+use crate::session::{run_session, Report};
+
+/// The learner config of the main job when none is given.
+pub const DEMO_CONFIG: &str = include_str!("../assets/demo.toml");
+/// The control-node config of the main job when none is given.
+pub const DEMO_CONTROL_CONFIG: &str = include_str!("../assets/demo-control.toml");
 
 /// Where the demo finds things.
 #[derive(Debug, Clone)]
@@ -86,7 +91,7 @@ pub fn describe_exit(status: ExitStatus) -> String {
 }
 
 /// Starts the control node, runs one session over iceoryx2 and stops the control node.
-pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<SessionSummary> {
+pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<Report> {
     let bin = match &opts.control_bin {
         Some(p) => p.clone(),
         None => sibling_control_bin()?,
@@ -97,9 +102,18 @@ pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<Session
         .arg("--prefix")
         .arg(&prefix)
         .stdin(Stdio::null());
-    if let Some(c) = &opts.control_config {
-        cmd.arg("--config").arg(c);
-    }
+    let control_config = match &opts.control_config {
+        Some(c) => c.clone(),
+        None => {
+            std::fs::create_dir_all(&opts.session_dir)
+                .with_context(|| format!("cannot create {}", opts.session_dir.display()))?;
+            let p = opts.session_dir.join("control.toml");
+            std::fs::write(&p, DEMO_CONTROL_CONFIG)
+                .with_context(|| format!("cannot write {}", p.display()))?;
+            p
+        }
+    };
+    cmd.arg("--config").arg(&control_config);
     tracing::info!(control_bin = %bin.display(), %prefix, "starting the control node");
     let child = cmd
         .spawn()
@@ -120,7 +134,7 @@ pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<Session
         ..Timeouts::default()
     };
     let mut client = ControlClient::new(client, timeouts);
-    let result = run_session(&mut client, &opts.config.session, &opts.session_dir, stop);
+    let result = run_session(&mut client, &opts.config, &opts.session_dir, stop);
     drop(client);
     match result {
         Ok(summary) => {

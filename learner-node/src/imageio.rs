@@ -36,3 +36,50 @@ pub fn write_png(path: &Path, image: &Image) -> anyhow::Result<()> {
         .with_context(|| format!("cannot finish {}", path.display()))?;
     Ok(())
 }
+
+/// Reads an 8-bit RGB or greyscale PNG: (width, height, channels, bytes).
+pub fn read_png(path: &Path) -> anyhow::Result<(u32, u32, usize, Vec<u8>)> {
+    let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut dec = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .with_context(|| format!("{} is not a PNG", path.display()))?;
+    let mut buf = vec![0; dec.output_buffer_size().context("PNG too large")?];
+    let info = dec
+        .next_frame(&mut buf)
+        .with_context(|| format!("cannot decode {}", path.display()))?;
+    anyhow::ensure!(
+        info.bit_depth == png::BitDepth::Eight,
+        "{}: only 8-bit PNGs are supported",
+        path.display()
+    );
+    let channels = match info.color_type {
+        png::ColorType::Rgb => 3,
+        png::ColorType::Grayscale => 1,
+        other => anyhow::bail!(
+            "{}: colour type {other:?} is not supported (rgb8 or mono8)",
+            path.display()
+        ),
+    };
+    buf.truncate(info.buffer_size());
+    Ok((info.width, info.height, channels, buf))
+}
+
+/// Writes tightly packed rgb8 or mono8 bytes as PNG.
+pub fn write_raw_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    channels: usize,
+    data: &[u8],
+) -> anyhow::Result<()> {
+    let encoding = if channels == 3 {
+        Encoding::Rgb8
+    } else {
+        Encoding::Mono8
+    };
+    let image = Image::new(
+        protocol::ImageLayout::packed(width, height, encoding),
+        data.to_vec(),
+    )?;
+    write_png(path, &image)
+}

@@ -5,6 +5,7 @@
 // Kernels index channels and corners by number, as the maths does.
 #![allow(clippy::needless_range_loop)]
 
+pub mod cache;
 pub mod config;
 pub mod coverage;
 pub mod demo;
@@ -17,6 +18,7 @@ pub mod operator;
 pub mod pose;
 pub mod ppo;
 pub mod recon;
+pub mod report;
 pub mod reward;
 pub mod session;
 pub mod store;

@@ -120,19 +120,26 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             control_bin,
             session_dir,
         } => {
-            let config = Config::load(config.as_deref())?;
+            let config = match config {
+                Some(p) => Config::load(Some(&p))?,
+                None => Config::parse(
+                    learner_node::demo::DEMO_CONFIG,
+                    std::path::Path::new("learner-node/assets/demo.toml"),
+                )?,
+            };
             let session_dir =
                 session_dir.unwrap_or_else(|| new_session_dir(default_session_root()));
-            let summary = run_demo(
+            let report = run_demo(
                 &DemoOptions {
                     control_bin,
                     control_config,
-                    session_dir,
+                    session_dir: session_dir.clone(),
                     config,
                 },
                 stop,
             )?;
-            print!("{}", summary.render());
+            print!("{}", learner_node::report::markdown(&report));
+            println!("session directory: {}", session_dir.display());
         }
         Command::Session {
             config,
@@ -155,8 +162,9 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
                 ..Timeouts::default()
             };
             let mut client = ControlClient::new(transport, timeouts);
-            let summary = run_session(&mut client, &config.session, &session_dir, stop)?;
-            print!("{}", summary.render());
+            let report = run_session(&mut client, &config, &session_dir, stop)?;
+            print!("{}", learner_node::report::markdown(&report));
+            println!("session directory: {}", session_dir.display());
         }
     }
     Ok(())

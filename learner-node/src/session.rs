@@ -1,23 +1,43 @@
-//! One session against a control node, over any transport.
+//! One PrefView session — the paper's five steps against a control node,
+//! over any transport:
 //!
-//! Step 1 (describe) and step 2 (random exploration) of the paper's method,
-//! with every capture and its metadata written to the session directory.
+//! describe → random exploration segments on the arm (reconstructed in
+//! background jobs while the arm moves on) → questions to the operator →
+//! reward model → PPO on the replay environment → online rounds (policy
+//! trajectories on the arm, new reconstructions, new questions) → evaluation
+//! and report.
+//!
+//! Everything lives in the session directory; every stage is idempotent over
+//! what the directory already holds, so a session killed at any point resumes
+//! by running it again with the same `--session-dir`.
 
 use std::fs::{self, File};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use protocol::{CaptureMeta, ClientTransport, ControlClient, Description};
+use nalgebra::{Isometry3, Point3, Vector3};
+use protocol::{CameraIntrinsics, ClientTransport, ControlClient, ControlError, Description};
 use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::SessionSection;
-use crate::imageio::write_png;
+use crate::cache::CaptureCache;
+use crate::config::{Config, QuerySelection};
+use crate::coverage::Coverage;
+use crate::env::{EnvData, ReplayEnv};
+use crate::features::{FeatureExtractor, PooledFeatures};
+use crate::metrics::{score, Scores};
+use crate::operator::{FileOperator, Operator, Query, Side, SyntheticOperator};
+use crate::ppo::Policy;
+use crate::recon::grid::{GridConfig, GridReconstructor};
+use crate::recon::{JobControl, ReconJob, Reconstructor, SceneModel, View};
+use crate::reward::{LabelledPair, RewardModel};
+use crate::store::{now, Preference, Segment, Store};
 
 /// A new session directory name under `root`: `<root>/<UTC time>-<pid>`.
 pub fn new_session_dir(root: &Path) -> PathBuf {
@@ -27,199 +47,8 @@ pub fn new_session_dir(root: &Path) -> PathBuf {
     root.join(format!("{stamp}-{}", std::process::id()))
 }
 
-/// One explored trajectory.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrajectorySummary {
-    /// Viewpoint ids in visiting order.
-    pub viewpoints: Vec<u32>,
-    /// Sum of the moves' end-effector path lengths, metres.
-    pub path_length_m: f64,
-}
-
-/// What a session did, as written to `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SessionSummary {
-    /// Where everything was written.
-    pub session_dir: PathBuf,
-    /// False when the session was interrupted.
-    pub completed: bool,
-    /// Arm model, backend and scene from the description.
-    pub arm: String,
-    pub backend: String,
-    pub scene: String,
-    /// Candidate and evaluation viewpoints offered.
-    pub candidates: usize,
-    pub evaluation_viewpoints: usize,
-    /// Exploration trajectories, in order.
-    pub trajectories: Vec<TrajectorySummary>,
-    /// Captures taken (training + evaluation).
-    pub captures: usize,
-    /// Median and worst request-to-image time of a capture, milliseconds.
-    pub capture_p50_ms: f64,
-    pub capture_max_ms: f64,
-    /// Wall time of the session, seconds.
-    pub wall_s: f64,
-}
-
-impl SessionSummary {
-    /// A few lines for a person.
-    pub fn render(&self) -> String {
-        let mut s = format!(
-            "session {}\n  arm {} ({}), scene {}\n  {} candidate and {} evaluation viewpoints\n",
-            self.session_dir.display(),
-            self.arm,
-            self.backend,
-            self.scene,
-            self.candidates,
-            self.evaluation_viewpoints
-        );
-        for (i, t) in self.trajectories.iter().enumerate() {
-            s += &format!(
-                "  trajectory {i}: {} viewpoints, path length {:.3} m\n",
-                t.viewpoints.len(),
-                t.path_length_m
-            );
-        }
-        s += &format!(
-            "  {} captures, capture p50 {:.1} ms, max {:.1} ms, wall {:.1} s{}\n",
-            self.captures,
-            self.capture_p50_ms,
-            self.capture_max_ms,
-            self.wall_s,
-            if self.completed { "" } else { " (interrupted)" }
-        );
-        s
-    }
-}
-
-#[derive(Serialize)]
-struct CaptureRecord<'a> {
-    #[serde(flatten)]
-    meta: &'a CaptureMeta,
-    image: String,
-    mask: Option<String>,
-    trajectory: Option<usize>,
-}
-
-/// Runs describe → random exploration → evaluation captures, writing to `dir`.
-/// Returns early (with `completed: false`) when `stop` is set.
-pub fn run_session<T: ClientTransport>(
-    client: &mut ControlClient<T>,
-    cfg: &SessionSection,
-    dir: &Path,
-    stop: &AtomicBool,
-) -> anyhow::Result<SessionSummary> {
-    let started = Instant::now();
-    let captures_dir = dir.join("captures");
-    fs::create_dir_all(&captures_dir)
-        .with_context(|| format!("cannot create session directory {}", dir.display()))?;
-    let description: Description = client.describe().context("describe failed")?;
-    if description.candidates.len() < cfg.steps as usize {
-        bail!(
-            "the control node offers {} candidate viewpoints but session.steps is {}; lower session.steps or widen the viewpoint set",
-            description.candidates.len(),
-            cfg.steps
-        );
-    }
-    write_json(&dir.join("description.json"), &description)?;
-    let mut log = BufWriter::new(
-        File::create(dir.join("captures.jsonl")).context("cannot create captures.jsonl")?,
-    );
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut latencies = Vec::new();
-    let mut trajectories = Vec::new();
-    let mut completed = true;
-
-    let mut capture =
-        |vp: u32, trajectory: Option<usize>, latencies: &mut Vec<f64>| -> anyhow::Result<f64> {
-            let t = Instant::now();
-            let cap = client
-                .move_and_capture(vp)
-                .with_context(|| format!("move_and_capture at viewpoint {vp} failed"))?;
-            latencies.push(t.elapsed().as_secs_f64() * 1e3);
-            let stem = format!("{:04}-vp{}", cap.meta.sequence, vp);
-            let (image, mask) = (
-                format!("captures/{stem}.png"),
-                cap.roi_mask
-                    .as_ref()
-                    .map(|_| format!("captures/{stem}-roi.png")),
-            );
-            if cfg.save_images {
-                write_png(&dir.join(&image), &cap.image)?;
-                if let (Some(m), Some(p)) = (&cap.roi_mask, &mask) {
-                    write_png(&dir.join(p), m)?;
-                }
-            }
-            let rec = CaptureRecord {
-                meta: &cap.meta,
-                image,
-                mask,
-                trajectory,
-            };
-            serde_json::to_writer(&mut log, &rec)?;
-            log.write_all(b"\n")?;
-            // Each record reaches the disk before the next move.
-            log.flush().context("cannot write captures.jsonl")?;
-            Ok(cap.meta.path_length_m)
-        };
-
-    'explore: for t in 0..cfg.trajectories as usize {
-        let mut ids: Vec<u32> = description.candidates.iter().map(|v| v.id).collect();
-        ids.shuffle(&mut rng);
-        ids.truncate(cfg.steps as usize);
-        let mut path = 0.0;
-        for (step, &vp) in ids.iter().enumerate() {
-            if stop.load(Ordering::Relaxed) {
-                completed = false;
-                break 'explore;
-            }
-            let len = capture(vp, Some(t), &mut latencies)?;
-            // The first move comes from wherever the arm was: not part of the trajectory.
-            if step > 0 {
-                path += len;
-            }
-        }
-        tracing::info!(
-            trajectory = t,
-            path_length_m = format!("{path:.3}"),
-            "trajectory explored"
-        );
-        trajectories.push(TrajectorySummary {
-            viewpoints: ids,
-            path_length_m: path,
-        });
-    }
-    if completed {
-        for v in &description.evaluation {
-            if stop.load(Ordering::Relaxed) {
-                completed = false;
-                break;
-            }
-            capture(v.id, None, &mut latencies)?;
-        }
-    }
-    let mut sorted = latencies.clone();
-    sorted.sort_by(f64::total_cmp);
-    let summary = SessionSummary {
-        session_dir: dir.to_path_buf(),
-        completed,
-        arm: description.arm.clone(),
-        backend: description.backend.clone(),
-        scene: description.scene.clone(),
-        candidates: description.candidates.len(),
-        evaluation_viewpoints: description.evaluation.len(),
-        trajectories,
-        captures: latencies.len(),
-        capture_p50_ms: sorted.get(sorted.len() / 2).copied().unwrap_or(0.0),
-        capture_max_ms: sorted.last().copied().unwrap_or(0.0),
-        wall_s: started.elapsed().as_secs_f64(),
-    };
-    write_json(&dir.join("summary.json"), &summary)?;
-    Ok(summary)
-}
-
 /// Writes pretty JSON atomically (temp file + rename), so a crash never leaves half a file.
-pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
+pub fn write_json<T: Serialize + ?Sized>(path: &Path, value: &T) -> anyhow::Result<()> {
     let tmp = path.with_extension("json.tmp");
     let mut f = BufWriter::new(
         File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?,
@@ -229,7 +58,853 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
     f.into_inner()
         .map_err(|e| e.into_error())?
         .sync_all()
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
+        .with_context(|| format!("cannot write {} (disk full?)", tmp.display()))?;
     fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
+}
+
+/// `{mean, std}` of a metric.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+}
+
+impl MeanStd {
+    /// Of the values (population std); `None` for none.
+    pub fn of(v: &[f64]) -> Option<Self> {
+        if v.is_empty() {
+            return None;
+        }
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        Some(Self {
+            mean,
+            std: (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt(),
+        })
+    }
+}
+
+/// One policy's row of the paper's Table II.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyResult {
+    pub path_length_m: MeanStd,
+    pub psnr: MeanStd,
+    pub ssim: MeanStd,
+    pub roi_psnr: Option<MeanStd>,
+    pub roi_ssim: Option<MeanStd>,
+    /// Not available without user-supplied LPIPS weights: never estimated.
+    pub lpips: Option<MeanStd>,
+    /// The trajectories evaluated (viewpoint ids).
+    pub trajectories: Vec<Vec<u32>>,
+}
+
+/// What one round of learning did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundRecord {
+    pub round: u32,
+    pub preferences: usize,
+    pub reward_holdout_accuracy: Option<f64>,
+    pub reward_train_accuracy: f64,
+    /// Mean episode return of each PPO rollout in this round.
+    pub ppo_returns: Vec<f64>,
+    /// Mean ROI-PSNR of this round's segments.
+    pub segment_roi_psnr: Option<f64>,
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub scene: String,
+    pub backend: String,
+    pub preference_queries: usize,
+    pub reward_model_accuracy: Option<f64>,
+    pub motion_cost_lambda: f64,
+    pub steps_per_trajectory: u32,
+    pub policies: std::collections::BTreeMap<String, PolicyResult>,
+    pub rounds: Vec<RoundRecord>,
+    pub wall_s: f64,
+}
+
+struct EvalView {
+    pose: Isometry3<f64>,
+    rgb: Vec<u8>,
+    mask: Option<Vec<u8>>,
+}
+
+/// Everything a running session holds.
+pub struct Session<'a, T: ClientTransport> {
+    client: &'a mut ControlClient<T>,
+    cfg: Config,
+    dir: PathBuf,
+    stop: &'a AtomicBool,
+    description: Description,
+    k: CameraIntrinsics,
+    cache: CaptureCache,
+    store: Store,
+    backend: Arc<GridReconstructor>,
+    eval: Vec<EvalView>,
+    rounds: Vec<RoundRecord>,
+}
+
+/// Ids are viewpoint ids on the wire; the environment uses candidate indices.
+fn index_of(d: &Description, id: u32) -> usize {
+    d.candidates
+        .iter()
+        .position(|v| v.id == id)
+        .expect("candidate id")
+}
+
+impl<'a, T: ClientTransport> Session<'a, T> {
+    fn stopped(&self) -> anyhow::Result<()> {
+        if self.stop.load(Ordering::Relaxed) {
+            bail!(Interrupted);
+        }
+        Ok(())
+    }
+
+    /// Moves and captures, pausing while the control node is gone and carrying on when it is back.
+    fn capture(&mut self, id: u32) -> anyhow::Result<f64> {
+        let mut paused_since: Option<Instant> = None;
+        loop {
+            self.stopped()?;
+            match self.client.move_and_capture(id) {
+                Ok(c) => {
+                    if paused_since.is_some() {
+                        tracing::info!("control node is back; the session continues");
+                    }
+                    let path = c.meta.path_length_m;
+                    self.cache.insert(&c)?;
+                    return Ok(path);
+                }
+                Err(ControlError::PeerGone { reason })
+                | Err(ControlError::Timeout { what: reason, .. }) => {
+                    let since = *paused_since.get_or_insert_with(|| {
+                        tracing::warn!(%reason, "control node unavailable: the session is paused until it is back (Ctrl-C to stop)");
+                        Instant::now()
+                    });
+                    if since.elapsed() > Duration::from_secs_f64(self.cfg.link.reconnect_timeout_s)
+                    {
+                        bail!("the control node has been gone for {:.0} s (link.reconnect_timeout_s); the session directory keeps everything so far — run again with the same --session-dir to resume", since.elapsed().as_secs_f64());
+                    }
+                    std::thread::sleep(Duration::from_millis(500));
+                }
+                Err(e) => {
+                    return Err(anyhow::Error::new(e)
+                        .context(format!("move_and_capture at viewpoint {id}")))
+                }
+            }
+        }
+    }
+
+    fn views(&self, ids: &[u32]) -> Vec<View> {
+        ids.iter()
+            .map(|id| {
+                let c = self.cache.get(*id).expect("captured");
+                View {
+                    rgb: c.rgb.clone(),
+                    mask: c.mask.clone(),
+                    world_from_camera: crate::pose::from_wire(&c.meta.world_from_camera)
+                        .expect("valid pose"),
+                    intrinsics: self.k,
+                }
+            })
+            .collect()
+    }
+
+    fn score_model(&self, model: &dyn SceneModel) -> Scores {
+        let per: Vec<Scores> = self
+            .eval
+            .iter()
+            .map(|e| {
+                let r = model.render(&e.pose, &self.k);
+                score(
+                    &r.rgb,
+                    &e.rgb,
+                    self.k.width as usize,
+                    self.k.height as usize,
+                    e.mask.as_deref(),
+                )
+            })
+            .collect();
+        let mean = |f: &dyn Fn(&Scores) -> Option<f64>| {
+            let v: Vec<f64> = per.iter().filter_map(f).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        Scores {
+            psnr: mean(&|s| Some(s.psnr)).unwrap_or(0.0),
+            ssim: mean(&|s| Some(s.ssim)).unwrap_or(0.0),
+            roi_psnr: mean(&|s| s.roi_psnr),
+            roi_ssim: mean(&|s| s.roi_ssim),
+        }
+    }
+
+    fn path_length(&self, ids: &[u32]) -> f64 {
+        ids.windows(2)
+            .map(|w| {
+                self.description.path_cost(
+                    index_of(&self.description, w[0]),
+                    index_of(&self.description, w[1]),
+                )
+            })
+            .sum()
+    }
+
+    /// Finishes a segment's reconstruction job: scores it and records it.
+    fn finish(&mut self, seg: i64, job: ReconJob) -> anyhow::Result<()> {
+        let path = job.path.clone();
+        let model = job
+            .wait()
+            .with_context(|| format!("reconstruction of segment {seg}"))?;
+        let scores = self.score_model(model.as_ref());
+        if self.cfg.session.save_images {
+            if let Some(e) = self.eval.first() {
+                let r = model.render(&e.pose, &self.k);
+                crate::imageio::write_raw_png(
+                    &path.with_extension("png"),
+                    r.width,
+                    r.height,
+                    3,
+                    &r.rgb,
+                )?;
+            }
+        }
+        self.store
+            .set_reconstruction(seg, &path.display().to_string(), &scores)?;
+        Ok(())
+    }
+
+    /// Executes trajectories on the arm, reconstructing each segment in the
+    /// background while the arm moves on to the next.
+    fn run_segments(&mut self, round: u32, trajectories: Vec<Vec<u32>>) -> anyhow::Result<()> {
+        let mut pending: Option<(i64, ReconJob)> = None;
+        let bar = progress(
+            trajectories.len() as u64,
+            &format!("round {round}: segments"),
+        );
+        for ids in trajectories {
+            for &id in &ids {
+                self.capture(id)?;
+            }
+            let seg = self
+                .store
+                .add_segment(round, &ids, self.path_length(&ids))?;
+            if let Some((s, job)) = pending.take() {
+                self.finish(s, job)?;
+            }
+            let job = ReconJob::spawn(
+                self.backend.clone(),
+                self.views(&ids),
+                self.dir
+                    .join("recon")
+                    .join(format!("segment-{seg}.safetensors")),
+            );
+            pending = Some((seg, job));
+            bar.inc(1);
+        }
+        if let Some((s, job)) = pending.take() {
+            self.finish(s, job)?;
+        }
+        // Segments an earlier, killed run left without a reconstruction.
+        for s in self
+            .store
+            .segments()?
+            .into_iter()
+            .filter(|s| s.scores.is_none())
+        {
+            let job = ReconJob::spawn(
+                self.backend.clone(),
+                self.views(&s.viewpoints),
+                self.dir
+                    .join("recon")
+                    .join(format!("segment-{}.safetensors", s.id)),
+            );
+            self.finish(s.id, job)?;
+        }
+        bar.finish_and_clear();
+        Ok(())
+    }
+
+    fn env_data(&self) -> EnvData {
+        let fx = PooledFeatures;
+        let target = look_at_target(&self.description);
+        let mut data = EnvData {
+            features: vec![],
+            directions: vec![],
+            positions: vec![],
+            path_cost_m: self.description.path_cost_m.clone(),
+        };
+        for v in &self.description.candidates {
+            let c = self
+                .cache
+                .get(v.id)
+                .expect("every candidate is captured before learning");
+            data.features
+                .push(fx.extract(&c.rgb, c.width as usize, c.height as usize));
+            let pose = crate::pose::from_wire(&v.world_from_camera).expect("valid pose");
+            let d = pose.rotation * Vector3::z();
+            data.directions.push([d.x as f32, d.y as f32, d.z as f32]);
+            let p = Point3::from(pose.translation.vector) - target;
+            data.positions
+                .push([(p.x / 0.3) as f32, (p.y / 0.3) as f32, (p.z / 0.3) as f32]);
+        }
+        data
+    }
+
+    fn side(&self, s: &Segment) -> Side {
+        Side {
+            segment: s.id,
+            viewpoints: s.viewpoints.clone(),
+            path_length_m: s.path_length_m,
+            scores: s.scores.expect("scored"),
+            images: s
+                .model_path
+                .iter()
+                .map(|p| PathBuf::from(p).with_extension("png"))
+                .filter(|p| p.exists())
+                .collect(),
+        }
+    }
+
+    /// Asks `n` new questions, chosen at random or where the ensemble disagrees most.
+    fn ask(
+        &mut self,
+        n: usize,
+        selection: QuerySelection,
+        model: Option<&RewardModel>,
+        data: &EnvData,
+        operator: &mut dyn Operator,
+        rng: &mut ChaCha8Rng,
+    ) -> anyhow::Result<()> {
+        let segs: Vec<Segment> = self
+            .store
+            .segments()?
+            .into_iter()
+            .filter(|s| s.scores.is_some())
+            .collect();
+        let asked: std::collections::HashSet<String> = self
+            .store
+            .preferences()?
+            .into_iter()
+            .map(|p| p.pair)
+            .collect();
+        let mut candidates: Vec<(usize, usize)> = Vec::new();
+        for i in 0..segs.len() {
+            for j in i + 1..segs.len() {
+                if !asked.contains(&pair_key(segs[i].id, segs[j].id)) {
+                    candidates.push((i, j));
+                }
+            }
+        }
+        candidates.shuffle(rng);
+        let chosen: Vec<(usize, usize)> = match (selection, model) {
+            (QuerySelection::Disagreement, Some(m)) => {
+                let inputs: Vec<Vec<Vec<f32>>> = segs
+                    .iter()
+                    .map(|s| {
+                        data.segment_inputs(
+                            &s.viewpoints
+                                .iter()
+                                .map(|id| index_of(&self.description, *id))
+                                .collect::<Vec<_>>(),
+                        )
+                    })
+                    .collect();
+                let mut scored: Vec<((usize, usize), f32)> = candidates
+                    .iter()
+                    .take(400)
+                    .map(|&(i, j)| Ok(((i, j), m.disagreement(&inputs[i], &inputs[j])?)))
+                    .collect::<anyhow::Result<_>>()?;
+                scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+                scored.into_iter().take(n).map(|x| x.0).collect()
+            }
+            _ => candidates.into_iter().take(n).collect(),
+        };
+        let ids: Vec<String> = model
+            .map(|_| vec!["reward.safetensors".to_string()])
+            .unwrap_or_default();
+        for (i, j) in chosen {
+            self.stopped()?;
+            let q = Query {
+                pair: pair_key(segs[i].id, segs[j].id),
+                a: self.side(&segs[i]),
+                b: self.side(&segs[j]),
+            };
+            let mu = operator.answer(&q)?;
+            let poses = serde_json::json!({
+                "a": segs[i].viewpoints.iter().map(|id| self.description.viewpoint(*id).map(|v| v.0.world_from_camera)).collect::<Vec<_>>(),
+                "b": segs[j].viewpoints.iter().map(|id| self.description.viewpoint(*id).map(|v| v.0.world_from_camera)).collect::<Vec<_>>(),
+            });
+            // Durable before it is used.
+            self.store.add_preference(
+                &Preference {
+                    pair: q.pair,
+                    segment_a: segs[i].id,
+                    segment_b: segs[j].id,
+                    mu,
+                    operator: operator.name().into(),
+                    model_ids: ids.clone(),
+                    time: now(),
+                },
+                &poses,
+            )?;
+        }
+        Ok(())
+    }
+
+    fn labelled(&self, data: &EnvData) -> anyhow::Result<Vec<LabelledPair>> {
+        let segs: std::collections::HashMap<i64, Segment> = self
+            .store
+            .segments()?
+            .into_iter()
+            .map(|s| (s.id, s))
+            .collect();
+        let inputs = |id: i64| {
+            data.segment_inputs(
+                &segs[&id]
+                    .viewpoints
+                    .iter()
+                    .map(|v| index_of(&self.description, *v))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        Ok(self
+            .store
+            .preferences()?
+            .iter()
+            .map(|p| LabelledPair {
+                a: inputs(p.segment_a),
+                b: inputs(p.segment_b),
+                mu: p.mu as f32,
+            })
+            .collect())
+    }
+
+    /// Trains the reward model on every stored answer and PPO on top; saves both.
+    fn learn(
+        &mut self,
+        round: u32,
+        data: &EnvData,
+        policy: &mut Policy,
+    ) -> anyhow::Result<RewardModel> {
+        let pairs = self.labelled(data)?;
+        let mut reward = RewardModel::new(data.reward_input_dim(), &self.cfg.reward)?;
+        let report = reward.train(&pairs, self.cfg.session.seed ^ round as u64)?;
+        reward.save(&self.dir.join("reward.safetensors"))?;
+        let k = self.cfg.session.steps as usize;
+        let returns = {
+            let r = &reward;
+            let mut env = ReplayEnv::new(
+                data,
+                k,
+                self.cfg.ppo.motion_cost,
+                Box::new(move |x: &[f32]| r.reward(&[x.to_vec()]).map(|v| v[0]).unwrap_or(0.0)),
+            );
+            policy.train(
+                &mut env,
+                &self.cfg.ppo,
+                self.cfg.session.seed.wrapping_add(round as u64 * 7919),
+            )?
+        };
+        policy.save(&self.dir.join("policy.safetensors"))?;
+        let segs = self.store.segments()?;
+        let roi: Vec<f64> = segs
+            .iter()
+            .filter(|s| s.round == round)
+            .filter_map(|s| s.scores.and_then(|x| x.roi_psnr))
+            .collect();
+        let rec = RoundRecord {
+            round,
+            preferences: pairs.len(),
+            reward_holdout_accuracy: report.holdout_accuracy,
+            reward_train_accuracy: report.train_accuracy,
+            ppo_returns: returns,
+            segment_roi_psnr: MeanStd::of(&roi).map(|m| m.mean),
+        };
+        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = ?rec.reward_holdout_accuracy, train_accuracy = rec.train_accuracy_fmt(), "reward model and policy trained");
+        self.rounds.retain(|r| r.round != round);
+        self.rounds.push(rec);
+        write_json(&self.dir.join("rounds.json"), &self.rounds)?;
+        Ok(reward)
+    }
+
+    fn policy_trajectory(
+        &self,
+        policy: &Policy,
+        data: &EnvData,
+        start: usize,
+        greedy: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> anyhow::Result<Vec<u32>> {
+        let k = self.cfg.session.steps as usize;
+        let mut env = ReplayEnv::new(data, k, 0.0, Box::new(|_| 0.0));
+        let (mut obs, mut info) = env.reset_at(None, Some(start));
+        loop {
+            let (a, _, _) = policy.act(&obs, &info.action_mask, rng, greedy)?;
+            let s = env.step(a)?;
+            if s.terminated {
+                return Ok(s
+                    .info
+                    .visited
+                    .iter()
+                    .map(|&i| self.description.candidates[i].id)
+                    .collect());
+            }
+            (obs, info) = (s.observation, s.info);
+        }
+    }
+
+    fn quick_score(&self, ids: &[u32], iterations: u32) -> anyhow::Result<f64> {
+        let quick = GridReconstructor {
+            config: GridConfig {
+                iterations,
+                coarse_iterations: iterations / 3,
+                ..self.backend.config.clone()
+            },
+        };
+        let m = quick.fit(&self.views(ids), &JobControl::default())?;
+        Ok(SyntheticOperator::score(&self.score_model(m.as_ref())))
+    }
+
+    fn evaluate(
+        &mut self,
+        policy: &Policy,
+        data: &EnvData,
+    ) -> anyhow::Result<std::collections::BTreeMap<String, PolicyResult>> {
+        let n = self.cfg.evaluation.trajectories as usize;
+        let k = self.cfg.session.steps as usize;
+        let a = data.actions();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.session.seed ^ 0xe7a1);
+        let starts: Vec<usize> = (0..n).map(|_| rng.random_range(0..a)).collect();
+        let poses: Vec<Isometry3<f64>> = self
+            .description
+            .candidates
+            .iter()
+            .map(|v| crate::pose::from_wire(&v.world_from_camera).expect("pose"))
+            .collect();
+        let coverage = Coverage::new(&poses, &self.k, look_at_target(&self.description), 0.12, 40);
+        let cost = |i: usize, j: usize| data.cost(i, j);
+        let ids = |v: Vec<usize>| {
+            v.into_iter()
+                .map(|i| self.description.candidates[i].id)
+                .collect::<Vec<u32>>()
+        };
+        let mut out = std::collections::BTreeMap::new();
+        let bar = progress((4 * n) as u64, "evaluation");
+        for name in ["random", "coverage", "rlhf", "oracle"] {
+            let mut trajs = Vec::new();
+            for &s in &starts {
+                self.stopped()?;
+                let t: Vec<u32> = match name {
+                    "random" => {
+                        let mut rest: Vec<usize> = (0..a).filter(|&i| i != s).collect();
+                        rest.shuffle(&mut rng);
+                        ids(std::iter::once(s)
+                            .chain(rest.into_iter().take(k - 1))
+                            .collect())
+                    }
+                    "coverage" => ids(coverage.greedy(s, k, &cost)),
+                    "rlhf" => self.policy_trajectory(policy, data, s, true, &mut rng)?,
+                    _ => {
+                        // Greedy on the synthetic operator's own score, over a few candidates a step.
+                        let mut visited = vec![self.description.candidates[s].id];
+                        while visited.len() < k {
+                            let mut cands: Vec<u32> = self
+                                .description
+                                .candidates
+                                .iter()
+                                .map(|v| v.id)
+                                .filter(|v| !visited.contains(v))
+                                .collect();
+                            cands.shuffle(&mut rng);
+                            let mut best = (f64::NEG_INFINITY, cands[0]);
+                            for &c in cands
+                                .iter()
+                                .take(self.cfg.evaluation.oracle_candidates as usize)
+                            {
+                                let mut trial = visited.clone();
+                                trial.push(c);
+                                let sc = self
+                                    .quick_score(&trial, self.cfg.evaluation.oracle_iterations)?;
+                                if sc > best.0 {
+                                    best = (sc, c);
+                                }
+                            }
+                            visited.push(best.1);
+                        }
+                        visited
+                    }
+                };
+                trajs.push(t);
+                bar.inc(1);
+            }
+            let mut scores = Vec::new();
+            for t in &trajs {
+                let m = self.backend.fit(&self.views(t), &JobControl::default())?;
+                scores.push(self.score_model(m.as_ref()));
+            }
+            let col = |f: &dyn Fn(&Scores) -> Option<f64>| {
+                MeanStd::of(&scores.iter().filter_map(f).collect::<Vec<_>>())
+            };
+            out.insert(
+                name.to_string(),
+                PolicyResult {
+                    path_length_m: MeanStd::of(
+                        &trajs
+                            .iter()
+                            .map(|t| self.path_length(t))
+                            .collect::<Vec<_>>(),
+                    )
+                    .unwrap(),
+                    psnr: col(&|s| Some(s.psnr)).unwrap(),
+                    ssim: col(&|s| Some(s.ssim)).unwrap(),
+                    roi_psnr: col(&|s| s.roi_psnr),
+                    roi_ssim: col(&|s| s.roi_ssim),
+                    lpips: None,
+                    trajectories: trajs,
+                },
+            );
+        }
+        bar.finish_and_clear();
+        Ok(out)
+    }
+}
+
+impl RoundRecord {
+    fn train_accuracy_fmt(&self) -> String {
+        format!("{:.2}", self.reward_train_accuracy)
+    }
+}
+
+/// The session was stopped by Ctrl-C / SIGTERM.
+#[derive(Debug)]
+pub struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+fn pair_key(a: i64, b: i64) -> String {
+    format!("seg{}-seg{}", a.min(b), a.max(b))
+}
+
+/// The point the candidate cameras look at (nearest to all their optical axes).
+pub fn look_at_target(d: &Description) -> Point3<f64> {
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = Vector3::zeros();
+    for v in &d.candidates {
+        let pose = crate::pose::from_wire(&v.world_from_camera).expect("pose");
+        let dir = pose.rotation * Vector3::z();
+        let p = nalgebra::Matrix3::identity() - dir * dir.transpose();
+        a += p;
+        b += p * pose.translation.vector;
+    }
+    a.try_inverse()
+        .map(|ai| Point3::from(ai * b))
+        .unwrap_or_else(Point3::origin)
+}
+
+fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(len),
+        indicatif::ProgressDrawTarget::stderr(),
+    );
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>22} [{bar:30}] {pos}/{len} {elapsed}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+/// Runs (or resumes) a whole session in `dir`; returns the report.
+pub fn run_session<T: ClientTransport>(
+    client: &mut ControlClient<T>,
+    cfg: &Config,
+    dir: &Path,
+    stop: &AtomicBool,
+) -> anyhow::Result<Report> {
+    let started = Instant::now();
+    fs::create_dir_all(dir.join("recon"))
+        .with_context(|| format!("cannot create session directory {}", dir.display()))?;
+    write_json(&dir.join("config.json"), cfg)?;
+    let description = client.describe().context("describe failed")?;
+    let a = description.candidates.len();
+    let steps = cfg.session.steps as usize;
+    if a < steps {
+        bail!("the control node offers {a} candidate viewpoints but session.steps is {steps}; lower session.steps or widen the viewpoint set");
+    }
+    if description.evaluation.is_empty() {
+        bail!("the control node offers no evaluation viewpoints; the session cannot score reconstructions (control config viewpoints.evaluation_count)");
+    }
+    write_json(&dir.join("description.json"), &description)?;
+    let store = Store::open(&dir.join("preferences.sqlite"))?;
+    let cache = CaptureCache::open(&dir.join("captures"))?;
+    let rounds: Vec<RoundRecord> = fs::read_to_string(dir.join("rounds.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let k = description.intrinsics;
+    let mut s = Session {
+        client,
+        cfg: cfg.clone(),
+        dir: dir.to_path_buf(),
+        stop,
+        k,
+        cache,
+        store,
+        backend: Arc::new(GridReconstructor {
+            config: cfg.recon.grid.clone(),
+        }),
+        eval: vec![],
+        rounds,
+        description,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.session.seed);
+
+    // Ground truth at the held-out evaluation viewpoints.
+    let eval_ids: Vec<u32> = s.description.evaluation.iter().map(|v| v.id).collect();
+    for &id in &eval_ids {
+        if !s.cache.contains(id) {
+            s.capture(id)?;
+        }
+    }
+    s.eval = eval_ids
+        .iter()
+        .map(|id| {
+            let c = s.cache.get(*id).unwrap();
+            EvalView {
+                pose: crate::pose::from_wire(&c.meta.world_from_camera).expect("pose"),
+                rgb: c.rgb.clone(),
+                mask: c.mask.clone(),
+            }
+        })
+        .collect();
+
+    // Step 2: random exploration segments (resumed where a killed run stopped).
+    let done = s.store.segments()?.iter().filter(|x| x.round == 0).count();
+    let mut explore = Vec::new();
+    for t in 0..cfg.session.trajectories as usize {
+        let mut ids: Vec<u32> = s.description.candidates.iter().map(|v| v.id).collect();
+        ids.shuffle(&mut rng);
+        ids.truncate(steps);
+        if t >= done {
+            explore.push(ids);
+        }
+    }
+    s.run_segments(0, explore)?;
+    // Every candidate captured once, so PPO can replay any action.
+    for id in s
+        .description
+        .candidates
+        .iter()
+        .map(|v| v.id)
+        .collect::<Vec<_>>()
+    {
+        if !s.cache.contains(id) {
+            s.capture(id)?;
+        }
+    }
+    let data = s.env_data();
+    let mut operator: Box<dyn Operator> = match cfg.operator.kind.as_str() {
+        "file" => Box::new(FileOperator::new(
+            &dir.join("queries"),
+            Duration::from_secs_f64(cfg.operator.answer_timeout_s),
+        )),
+        _ => Box::new(SyntheticOperator::new(&cfg.operator)),
+    };
+
+    // Steps 3–5: questions, reward model, policy.
+    let have = s.store.preferences()?.len();
+    let first = cfg.rlhf.initial_queries as usize;
+    if have < first {
+        s.ask(
+            first - have,
+            QuerySelection::Random,
+            None,
+            &data,
+            operator.as_mut(),
+            &mut rng,
+        )?;
+    }
+    let obs_dim = data.features[0].len() + a + 1;
+    let checkpoint = dir.join("policy.safetensors");
+    // A checkpoint from a killed run is continued; a corrupt one is refused, never replaced.
+    let mut policy = if checkpoint.exists() {
+        Policy::load(&checkpoint, obs_dim, a, cfg.ppo.hidden)?
+    } else {
+        Policy::new(obs_dim, a, cfg.ppo.hidden)?
+    };
+    let mut reward = s.learn(0, &data, &mut policy)?;
+
+    // Online rounds.
+    for round in 1..=cfg.rlhf.rounds {
+        let have = s
+            .store
+            .segments()?
+            .iter()
+            .filter(|x| x.round == round)
+            .count();
+        let mut trajs = Vec::new();
+        for _ in have..cfg.rlhf.segments_per_round as usize {
+            let start = rng.random_range(0..a);
+            trajs.push(s.policy_trajectory(&policy, &data, start, false, &mut rng)?);
+        }
+        s.run_segments(round, trajs)?;
+        let target = first + round as usize * cfg.rlhf.queries_per_round as usize;
+        let have = s.store.preferences()?.len();
+        if have < target {
+            s.ask(
+                target - have,
+                cfg.rlhf.query_selection,
+                Some(&reward),
+                &data,
+                operator.as_mut(),
+                &mut rng,
+            )?;
+        }
+        reward = s.learn(round, &data, &mut policy)?;
+    }
+
+    // Evaluation and report.
+    let policies = s.evaluate(&policy, &data)?;
+    let last = s.rounds.iter().max_by_key(|r| r.round);
+    let report = Report {
+        scene: s.description.scene.clone(),
+        backend: s.backend.name().to_string(),
+        preference_queries: s.store.preferences()?.len(),
+        reward_model_accuracy: last
+            .and_then(|r| r.reward_holdout_accuracy.or(Some(r.reward_train_accuracy))),
+        motion_cost_lambda: cfg.ppo.motion_cost,
+        steps_per_trajectory: cfg.session.steps,
+        policies,
+        rounds: s.rounds.clone(),
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    write_json(&dir.join("report.json"), &report)?;
+    fs::write(dir.join("report.md"), crate::report::markdown(&report))
+        .context("cannot write report.md")?;
+    crate::report::plots(
+        dir,
+        &report,
+        &s.description,
+        &s.k,
+        &s.cache,
+        s.backend.as_ref(),
+        &s.eval_views(),
+    )?;
+    Ok(report)
+}
+
+impl<T: ClientTransport> Session<'_, T> {
+    fn eval_views(&self) -> Vec<(Isometry3<f64>, Vec<u8>, Option<Vec<u8>>)> {
+        self.eval
+            .iter()
+            .map(|e| (e.pose, e.rgb.clone(), e.mask.clone()))
+            .collect()
+    }
 }

@@ -1,0 +1,294 @@
+//! The report: `report.md` in the layout of the paper's Table II, and the
+//! figures — reward-model accuracy and PPO return per round (convergence),
+//! the trajectories of random vs RLHF, and ROI crops side by side.
+
+use std::path::Path;
+
+use anyhow::Context;
+use nalgebra::Isometry3;
+use plotters::prelude::*;
+use protocol::{CameraIntrinsics, Description};
+
+use crate::cache::CaptureCache;
+use crate::recon::grid::GridReconstructor;
+use crate::recon::{JobControl, Reconstructor, View};
+use crate::session::{MeanStd, Report};
+
+static FONT: &[u8] = include_bytes!("../../control-node/assets/fonts/DejaVuSans.ttf");
+
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+const ORDER: [(&str, &str); 4] = [
+    ("random", "Random"),
+    ("coverage", "Coverage NBV"),
+    ("rlhf", "RLHF (ours)"),
+    ("oracle", "Oracle-greedy"),
+];
+
+fn cell(m: Option<&MeanStd>, digits: usize) -> String {
+    m.map(|m| format!("{:.*} ± {:.*}", digits, m.mean, digits, m.std))
+        .unwrap_or_else(|| "N/A".into())
+}
+
+/// Table II as Markdown, with the session's facts around it.
+pub fn markdown(r: &Report) -> String {
+    let mut s = format!(
+        "# PrefView session report\n\nScene `{}`, reconstruction backend `{}`, {} viewpoints per trajectory, {} preference queries, reward-model accuracy {}, motion-cost λ = {}.\n\n",
+        r.scene,
+        r.backend,
+        r.steps_per_trajectory,
+        r.preference_queries,
+        r.reward_model_accuracy.map(|a| format!("{:.0} %", a * 100.0)).unwrap_or_else(|| "N/A".into()),
+        r.motion_cost_lambda
+    );
+    s += "| Policy | Path length (m) | PSNR ↑ | SSIM ↑ | LPIPS ↓ | ROI PSNR ↑ | ROI SSIM ↑ |\n|---|---|---|---|---|---|---|\n";
+    for (key, name) in ORDER {
+        if let Some(p) = r.policies.get(key) {
+            s += &format!(
+                "| {name} | {} | {} | {} | {} | {} | {} |\n",
+                cell(Some(&p.path_length_m), 2),
+                cell(Some(&p.psnr), 2),
+                cell(Some(&p.ssim), 3),
+                cell(p.lpips.as_ref(), 3),
+                cell(p.roi_psnr.as_ref(), 2),
+                cell(p.roi_ssim.as_ref(), 3)
+            );
+        }
+    }
+    s += "\nMean ± std over the evaluation trajectories; PSNR/SSIM of renders at the held-out evaluation viewpoints against their captures, whole image and inside the ROI mask. LPIPS is N/A: no LPIPS network was supplied, and it is never estimated.\n\n## Rounds\n\n| Round | Preferences | Reward accuracy (held out) | Reward accuracy (train) | Mean PPO return (last rollout) | Segment ROI PSNR |\n|---|---|---|---|---|---|\n";
+    for x in &r.rounds {
+        s += &format!(
+            "| {} | {} | {} | {:.2} | {} | {} |\n",
+            x.round,
+            x.preferences,
+            x.reward_holdout_accuracy
+                .map(|a| format!("{a:.2}"))
+                .unwrap_or_else(|| "N/A".into()),
+            x.reward_train_accuracy,
+            x.ppo_returns
+                .last()
+                .map(|v| format!("{v:.3}"))
+                .unwrap_or_default(),
+            x.segment_roi_psnr
+                .map(|v| format!("{v:.2}"))
+                .unwrap_or_else(|| "N/A".into())
+        );
+    }
+    s += "\nFigures: `convergence.png`, `trajectories.png`, `roi_crops.png`.\n";
+    s
+}
+
+fn convergence(path: &Path, r: &Report) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (1200, 450)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (left, right) = root.split_horizontally(600);
+    let acc: Vec<(f64, f64)> = r
+        .rounds
+        .iter()
+        .map(|x| {
+            (
+                x.round as f64,
+                x.reward_holdout_accuracy.unwrap_or(x.reward_train_accuracy),
+            )
+        })
+        .collect();
+    let max_round = r.rounds.iter().map(|x| x.round).max().unwrap_or(0) as f64 + 0.5;
+    let mut c = ChartBuilder::on(&left)
+        .caption("reward-model accuracy per round", ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(-0.5..max_round, 0.0..1.05)?;
+    c.configure_mesh()
+        .x_desc("round")
+        .y_desc("accuracy")
+        .label_style(("sans-serif", 13))
+        .draw()?;
+    c.draw_series(LineSeries::new(acc.clone(), BLUE.stroke_width(2)))?;
+    c.draw_series(acc.iter().map(|&p| Circle::new(p, 5, BLUE.filled())))?;
+    let rets: Vec<(f64, f64)> = r
+        .rounds
+        .iter()
+        .flat_map(|x| x.ppo_returns.iter().copied())
+        .enumerate()
+        .map(|(i, v)| (i as f64, v))
+        .collect();
+    let (lo, hi) = rets
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+            (a.0.min(p.1), a.1.max(p.1))
+        });
+    let (lo, hi) = if lo.is_finite() {
+        (
+            lo - 0.1 * (hi - lo).abs() - 1e-3,
+            hi + 0.1 * (hi - lo).abs() + 1e-3,
+        )
+    } else {
+        (0.0, 1.0)
+    };
+    let mut c = ChartBuilder::on(&right)
+        .caption("PPO mean episode return", ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.0..(rets.len().max(2) as f64), lo..hi)?;
+    c.configure_mesh()
+        .x_desc("PPO update (all rounds)")
+        .y_desc("return (r̂)")
+        .label_style(("sans-serif", 13))
+        .draw()?;
+    c.draw_series(LineSeries::new(rets, RED.stroke_width(2)))?;
+    root.present()
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+fn trajectories(path: &Path, r: &Report, d: &Description) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (700, 650)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let pos = |id: u32| {
+        d.viewpoint(id)
+            .map(|v| {
+                (
+                    v.0.world_from_camera.translation[0],
+                    v.0.world_from_camera.translation[1],
+                )
+            })
+            .unwrap_or((0.0, 0.0))
+    };
+    let all: Vec<(f64, f64)> = d.candidates.iter().map(|v| pos(v.id)).collect();
+    let (x0, x1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+        (a.0.min(p.0), a.1.max(p.0))
+    });
+    let (y0, y1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+        (a.0.min(p.1), a.1.max(p.1))
+    });
+    let mut c = ChartBuilder::on(&root)
+        .caption(
+            "camera trajectories, top view (x, y) [m]",
+            ("sans-serif", 20),
+        )
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0 - 0.03..x1 + 0.03, y0 - 0.03..y1 + 0.03)?;
+    c.configure_mesh().label_style(("sans-serif", 13)).draw()?;
+    c.draw_series(
+        all.iter()
+            .map(|&p| Circle::new(p, 3, BLACK.mix(0.3).filled())),
+    )?;
+    for (key, color) in [("random", RED), ("rlhf", BLUE)] {
+        if let Some(t) = r.policies.get(key).and_then(|p| p.trajectories.first()) {
+            let pts: Vec<(f64, f64)> = t.iter().map(|&id| pos(id)).collect();
+            let len = r.policies[key].path_length_m.mean;
+            c.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+                .label(format!("{key} (mean {len:.2} m)"))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                });
+            c.draw_series(pts.iter().map(|&p| Circle::new(p, 5, color.filled())))?;
+        }
+    }
+    c.configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()?;
+    root.present()
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+/// Crops around the ROI of the evaluation view with most ROI: ground truth | random | RLHF, 3× enlarged.
+fn roi_crops(
+    path: &Path,
+    r: &Report,
+    k: &CameraIntrinsics,
+    cache: &CaptureCache,
+    backend: &GridReconstructor,
+    eval: &[(Isometry3<f64>, Vec<u8>, Option<Vec<u8>>)],
+) -> anyhow::Result<()> {
+    let Some((pose, truth, Some(mask))) = eval.iter().max_by_key(|e| {
+        e.2.as_ref()
+            .map(|m| m.iter().filter(|&&v| v > 0).count())
+            .unwrap_or(0)
+    }) else {
+        return Ok(());
+    };
+    let (w, h) = (k.width as usize, k.height as usize);
+    let inside: Vec<(usize, usize)> = (0..w * h)
+        .filter(|&i| mask[i] > 0)
+        .map(|i| (i % w, i / w))
+        .collect();
+    if inside.is_empty() {
+        return Ok(());
+    }
+    let (cx, cy) = (
+        inside.iter().map(|p| p.0).sum::<usize>() / inside.len(),
+        inside.iter().map(|p| p.1).sum::<usize>() / inside.len(),
+    );
+    let half = (w.min(h) / 4).max(8);
+    let (x0, y0) = (
+        cx.saturating_sub(half).min(w - 2 * half),
+        cy.saturating_sub(half).min(h - 2 * half),
+    );
+    let mut panels = vec![truth.clone()];
+    for key in ["random", "rlhf"] {
+        let Some(t) = r.policies.get(key).and_then(|p| p.trajectories.first()) else {
+            continue;
+        };
+        let views: Vec<View> = t
+            .iter()
+            .filter_map(|id| cache.get(*id))
+            .map(|c| View {
+                rgb: c.rgb.clone(),
+                mask: c.mask.clone(),
+                world_from_camera: crate::pose::from_wire(&c.meta.world_from_camera).expect("pose"),
+                intrinsics: *k,
+            })
+            .collect();
+        panels.push(
+            backend
+                .fit(&views, &JobControl::default())?
+                .render(pose, k)
+                .rgb,
+        );
+    }
+    let (s, side) = (3usize, 2 * half);
+    let (ow, oh) = (panels.len() * (side * s + 4), side * s);
+    let mut out = vec![255u8; ow * oh * 3];
+    for (p, img) in panels.iter().enumerate() {
+        for y in 0..side * s {
+            for x in 0..side * s {
+                let (sx, sy) = (x0 + x / s, y0 + y / s);
+                let src = (sy * w + sx) * 3;
+                let dst = (y * ow + p * (side * s + 4) + x) * 3;
+                out[dst..dst + 3].copy_from_slice(&img[src..src + 3]);
+            }
+        }
+    }
+    crate::imageio::write_raw_png(path, ow as u32, oh as u32, 3, &out)
+}
+
+/// Writes the figures into `dir`.
+pub fn plots(
+    dir: &Path,
+    r: &Report,
+    d: &Description,
+    k: &CameraIntrinsics,
+    cache: &CaptureCache,
+    backend: &GridReconstructor,
+    eval: &[(Isometry3<f64>, Vec<u8>, Option<Vec<u8>>)],
+) -> anyhow::Result<()> {
+    register_font();
+    convergence(&dir.join("convergence.png"), r)?;
+    trajectories(&dir.join("trajectories.png"), r, d)?;
+    roi_crops(&dir.join("roi_crops.png"), r, k, cache, backend, eval)?;
+    Ok(())
+}
