@@ -8,7 +8,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use protocol::shm::{ShmClient, ShmConfig};
-use protocol::{ControlClient, ControlError, Timeouts};
+use std::sync::{Arc, Mutex};
+
+use protocol::{ClientTransport, ControlClient, ControlError, Timeouts};
 
 use crate::config::Config;
 use crate::session::{run_session, Report};
@@ -129,13 +131,21 @@ pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<Report>
         &mut child,
         stop,
     )?;
+    let child = Arc::new(Mutex::new(child));
     let timeouts = Timeouts {
         move_and_capture: Duration::from_secs_f64(opts.config.link.move_timeout_s),
         ..Timeouts::default()
     };
-    let mut client = ControlClient::new(client, timeouts);
+    let mut client = ControlClient::new(
+        Watched {
+            inner: client,
+            child: child.clone(),
+        },
+        timeouts,
+    );
     let result = run_session(&mut client, &opts.config, &opts.session_dir, stop);
     drop(client);
+    let mut child = child.lock().unwrap();
     match result {
         Ok(summary) => {
             let status = child.stop(Duration::from_secs(5));
@@ -152,6 +162,34 @@ pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<Report>
                 return Err(e.context(format!("the control node {} during the session; the session directory {} keeps what was captured", describe_exit(status), opts.session_dir.display())));
             }
             Err(e)
+        }
+    }
+}
+
+/// The demo's link: a control node that is our own child and has exited will
+/// not come back, so that is reported as fatal rather than waited for.
+struct Watched {
+    inner: ShmClient,
+    child: Arc<Mutex<ChildGuard>>,
+}
+
+impl ClientTransport for Watched {
+    fn call(
+        &mut self,
+        request: &protocol::Request,
+        timeout: Duration,
+    ) -> Result<protocol::Response, ControlError> {
+        match self.inner.call(request, timeout) {
+            Err(ControlError::PeerGone { reason }) => match self.child.lock().unwrap().exited() {
+                Some(status) => Err(ControlError::Transport {
+                    reason: format!(
+                        "peer gone: the control node {} ({reason})",
+                        describe_exit(status)
+                    ),
+                }),
+                None => Err(ControlError::PeerGone { reason }),
+            },
+            other => other,
         }
     }
 }

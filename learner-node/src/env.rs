@@ -87,12 +87,15 @@ pub struct StepResult {
     pub info: Info,
 }
 
+/// Maps an r̂ input to a reward.
+pub type RewardFn<'a> = Box<dyn FnMut(&[f32]) -> f32 + 'a>;
+
 /// Episodes of `k` captures over the cached viewpoints, rewarded by a reward function.
 pub struct ReplayEnv<'a> {
     data: &'a EnvData,
     k: usize,
     motion_cost: f64,
-    reward: Box<dyn FnMut(&[f32]) -> f32 + 'a>,
+    reward: RewardFn<'a>,
     visited: Vec<usize>,
     rng: ChaCha8Rng,
 }
@@ -103,7 +106,7 @@ impl<'a> ReplayEnv<'a> {
         data: &'a EnvData,
         k: usize,
         motion_cost: f64,
-        reward: Box<dyn FnMut(&[f32]) -> f32 + 'a>,
+        reward: RewardFn<'a>,
     ) -> Self {
         assert!(
             k >= 2 && k <= data.actions(),

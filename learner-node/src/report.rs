@@ -5,14 +5,13 @@
 use std::path::Path;
 
 use anyhow::Context;
-use nalgebra::Isometry3;
 use plotters::prelude::*;
 use protocol::{CameraIntrinsics, Description};
 
 use crate::cache::CaptureCache;
 use crate::recon::grid::GridReconstructor;
 use crate::recon::{JobControl, Reconstructor, View};
-use crate::session::{MeanStd, Report};
+use crate::session::{EvalView, MeanStd, Report};
 
 static FONT: &[u8] = include_bytes!("../../control-node/assets/fonts/DejaVuSans.ttf");
 
@@ -212,13 +211,9 @@ fn roi_crops(
     k: &CameraIntrinsics,
     cache: &CaptureCache,
     backend: &GridReconstructor,
-    eval: &[(Isometry3<f64>, Vec<u8>, Option<Vec<u8>>)],
+    eval: &[EvalView],
 ) -> anyhow::Result<()> {
-    let Some((pose, truth, Some(mask))) = eval.iter().max_by_key(|e| {
-        e.2.as_ref()
-            .map(|m| m.iter().filter(|&&v| v > 0).count())
-            .unwrap_or(0)
-    }) else {
+    let Some(EvalView { pose, rgb: truth, mask: Some(mask) }) = eval.iter().max_by_key(|e| e.mask.as_ref().map(|m| m.iter().filter(|&&v| v > 0).count()).unwrap_or(0)) else {
         return Ok(());
     };
     let (w, h) = (k.width as usize, k.height as usize);
@@ -284,7 +279,7 @@ pub fn plots(
     k: &CameraIntrinsics,
     cache: &CaptureCache,
     backend: &GridReconstructor,
-    eval: &[(Isometry3<f64>, Vec<u8>, Option<Vec<u8>>)],
+    eval: &[EvalView],
 ) -> anyhow::Result<()> {
     register_font();
     convergence(&dir.join("convergence.png"), r)?;

@@ -125,10 +125,11 @@ pub struct Report {
     pub wall_s: f64,
 }
 
-struct EvalView {
-    pose: Isometry3<f64>,
-    rgb: Vec<u8>,
-    mask: Option<Vec<u8>>,
+/// Ground truth at one held-out evaluation viewpoint.
+pub struct EvalView {
+    pub pose: Isometry3<f64>,
+    pub rgb: Vec<u8>,
+    pub mask: Option<Vec<u8>>,
 }
 
 /// Everything a running session holds.
@@ -895,16 +896,8 @@ pub fn run_session<T: ClientTransport>(
         &s.k,
         &s.cache,
         s.backend.as_ref(),
-        &s.eval_views(),
+        &s.eval,
     )?;
     Ok(report)
 }
 
-impl<T: ClientTransport> Session<'_, T> {
-    fn eval_views(&self) -> Vec<(Isometry3<f64>, Vec<u8>, Option<Vec<u8>>)> {
-        self.eval
-            .iter()
-            .map(|e| (e.pose, e.rgb.clone(), e.mask.clone()))
-            .collect()
-    }
-}

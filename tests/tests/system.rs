@@ -16,9 +16,27 @@ fn tempdir(name: &str) -> std::path::PathBuf {
     d
 }
 
+/// A whole RLHF session in seconds: few, small segments and tiny models.
 fn small_learner_config(dir: &std::path::Path, trajectories: u32) -> std::path::PathBuf {
     let p = dir.join("learner.toml");
-    std::fs::write(&p, format!("[session]\ntrajectories = {trajectories}\nsteps = 5\nseed = 3\n\n[link]\nconnect_timeout_s = 20\n")).unwrap();
+    std::fs::write(
+        &p,
+        format!(
+            "[session]\ntrajectories = {trajectories}\nsteps = 4\nseed = 3\n\n[link]\nconnect_timeout_s = 20\nreconnect_timeout_s = 60\n\n\
+             [rlhf]\ninitial_queries = 4\nrounds = 1\nsegments_per_round = 2\nqueries_per_round = 2\n\n\
+             [recon.grid]\ninner_voxels = 16\nz_voxels = 6\niterations = 30\ncoarse_iterations = 10\nbatch_rays = 512\n\n\
+             [ppo]\nlearning_rate = 1e-3\nn_steps = 64\nupdates_per_round = 2\n\n\
+             [evaluation]\ntrajectories = 1\noracle_candidates = 2\noracle_iterations = 10\n"
+        ),
+    )
+    .unwrap();
+    p
+}
+
+/// A control node with a small camera and viewpoint set.
+fn small_control_config(dir: &std::path::Path, time_scale: f64) -> std::path::PathBuf {
+    let p = dir.join("control.toml");
+    std::fs::write(&p, format!("[arm]\nsim_time_scale = {time_scale}\n\n[camera]\nwidth = 64\nheight = 48\n\n[viewpoints]\ncount = 20\nevaluation_count = 2\n")).unwrap();
     p
 }
 
@@ -30,32 +48,68 @@ fn demo_runs_a_session_and_writes_its_directory() {
     cmd.args(["demo", "--session-dir"])
         .arg(&session)
         .arg("--config")
-        .arg(small_learner_config(&dir, 2));
-    cmd.arg("--control-bin").arg(bin("control-node"));
-    let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(120));
+        .arg(small_learner_config(&dir, 4));
+    cmd.arg("--control-config")
+        .arg(small_control_config(&dir, 0.0))
+        .arg("--control-bin")
+        .arg(bin("control-node"));
+    let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(300));
     assert!(status.success(), "demo failed:\n{out}");
-    assert!(out.contains("trajectory 1: 5 viewpoints"), "{out}");
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("summary.json")).unwrap())
+    assert!(
+        out.contains("| RLHF (ours) |") && out.contains("| Oracle-greedy |"),
+        "{out}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
             .unwrap();
-    assert_eq!(summary["completed"], true);
-    let evals = summary["evaluation_viewpoints"].as_u64().unwrap();
-    assert_eq!(summary["captures"].as_u64().unwrap(), 2 * 5 + evals);
-    for t in summary["trajectories"].as_array().unwrap() {
-        assert!(t["path_length_m"].as_f64().unwrap() > 0.05, "{t}");
+    for policy in ["random", "coverage", "rlhf", "oracle"] {
+        let p = &report["policies"][policy];
+        for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
+            assert!(
+                p[key]["mean"].is_number() && p[key]["std"].is_number(),
+                "{policy}.{key}: {p}"
+            );
+        }
+        assert!(p["lpips"].is_null(), "LPIPS must be null without weights");
+        assert!(p["path_length_m"]["mean"].as_f64().unwrap() > 0.05);
+        assert!(p["psnr"]["mean"].as_f64().unwrap() > 8.0, "{policy}: {p}");
     }
-    let records = std::fs::read_to_string(session.join("captures.jsonl")).unwrap();
-    assert_eq!(records.lines().count() as u64, 2 * 5 + evals);
-    for line in records.lines() {
-        let r: serde_json::Value = serde_json::from_str(line).unwrap();
-        let png = session.join(r["image"].as_str().unwrap());
-        let bytes = std::fs::read(&png).unwrap();
-        assert_eq!(&bytes[1..4], b"PNG", "{}", png.display());
+    // 4 initial questions + 2 in the online round.
+    assert_eq!(report["preference_queries"], 6);
+    assert_eq!(report["backend"], "grid");
+    assert_eq!(report["scene"], "tiles-3x3");
+    assert!(report["reward_model_accuracy"].is_number());
+    for f in ["convergence.png", "trajectories.png", "roi_crops.png"] {
+        assert_eq!(
+            &std::fs::read(session.join(f)).unwrap()[1..4],
+            b"PNG",
+            "{f}"
+        );
+    }
+    let md = std::fs::read_to_string(session.join("report.md")).unwrap();
+    assert!(md.contains("| Policy | Path length (m) |"), "{md}");
+    for f in [
+        "preferences.sqlite",
+        "reward.safetensors",
+        "policy.safetensors",
+    ] {
+        assert!(session.join(f).exists(), "{f} missing");
     }
     let d: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(session.join("description.json")).unwrap())
             .unwrap();
     assert_eq!(d["joints"][0]["name"], "shoulder_pan_joint");
+    // Every candidate captured once (the replay environment needs them all).
+    let candidates = d["candidates"].as_array().unwrap().len();
+    assert!(candidates <= 20, "the small control config was not used");
+    let pngs = std::fs::read_dir(session.join("captures"))
+        .unwrap()
+        .filter(|e| {
+            let n = e.as_ref().unwrap().file_name().into_string().unwrap();
+            n.ends_with(".png") && !n.ends_with("-roi.png")
+        })
+        .count();
+    assert_eq!(pngs, candidates + d["evaluation"].as_array().unwrap().len());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -64,7 +118,9 @@ fn learner_and_control_node_started_separately_meet_on_a_prefix() {
     let dir = tempdir("separate");
     let prefix = unique_prefix("separate");
     let mut control = Command::new(bin("control-node"));
-    control.args(["serve", "--prefix", &prefix]);
+    control
+        .args(["serve", "--prefix", &prefix, "--config"])
+        .arg(small_control_config(&dir, 0.0));
     let mut control = Proc::spawn(control);
     control.wait_for_line("control-node serving", Duration::from_secs(20));
     let mut learner = Command::new(bin("learner-node"));
@@ -72,10 +128,10 @@ fn learner_and_control_node_started_separately_meet_on_a_prefix() {
         .args(["session", "--prefix", &prefix, "--session-dir"])
         .arg(dir.join("s"))
         .arg("--config")
-        .arg(small_learner_config(&dir, 1));
-    let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(60));
+        .arg(small_learner_config(&dir, 3));
+    let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
-    assert!(out.contains("trajectory 0: 5 viewpoints"), "{out}");
+    assert!(out.contains("| RLHF (ours) |"), "{out}");
     // The control node keeps serving the next learner.
     control.signal(libc::SIGINT);
     let (status, out) = control.finish(Duration::from_secs(10));
@@ -173,11 +229,9 @@ fn config_show_prints_effective_defaults() {
     );
 }
 
+/// Real-time motion, so the session is mid-flight when we interfere.
 fn slow_control_config(dir: &std::path::Path) -> std::path::PathBuf {
-    let p = dir.join("control.toml");
-    // Real-time motion, so the session is mid-flight when we interfere.
-    std::fs::write(&p, "[arm]\nsim_time_scale = 1.0\n").unwrap();
-    p
+    small_control_config(dir, 1.0)
 }
 
 #[test]
@@ -195,7 +249,7 @@ fn ctrl_c_stops_demo_and_control_node_cleanly() {
         .arg(bin("control-node"));
     let mut demo = Proc::spawn(cmd);
     demo.wait_for_line("control-node serving", Duration::from_secs(30));
-    std::thread::sleep(Duration::from_millis(1500));
+    std::thread::sleep(Duration::from_millis(2500));
     demo.signal(libc::SIGINT);
     let t = Instant::now();
     let (status, out) = demo.finish(Duration::from_secs(20));
@@ -205,11 +259,9 @@ fn ctrl_c_stops_demo_and_control_node_cleanly() {
         out.contains("control-node stopped"),
         "the control node was not stopped cleanly:\n{out}"
     );
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("summary.json")).unwrap())
-            .unwrap();
-    assert_eq!(summary["completed"], false);
-    assert!(summary["captures"].as_u64().unwrap() >= 1);
+    // What was captured before the stop is kept.
+    let kept = std::fs::read_dir(session.join("captures")).unwrap().count();
+    assert!(kept >= 2, "{kept} files in the capture cache");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -253,6 +305,7 @@ fn crash_of_the_control_node_is_reported_not_hung() {
     );
     assert!(out.contains("was killed by signal 9"), "{out}");
     assert!(out.contains("peer gone"), "{out}");
+    assert!(out.contains("keeps what was captured"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -312,5 +365,72 @@ fn malformed_scene_file_names_field_and_file() {
         out.contains("broken-scene.toml") && out.contains("colz"),
         "{out}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn control_node_killed_mid_session_pauses_it_and_restarting_it_resumes() {
+    let dir = tempdir("pause");
+    let prefix = unique_prefix("pause");
+    let control_cfg = slow_control_config(&dir);
+    let start_control = || {
+        let mut c = Command::new(bin("control-node"));
+        c.args(["serve", "--prefix", &prefix, "--config"])
+            .arg(&control_cfg);
+        let mut p = Proc::spawn(c);
+        p.wait_for_line("control-node serving", Duration::from_secs(30));
+        p
+    };
+    let control = start_control();
+    let mut learner = Command::new(bin("learner-node"));
+    learner
+        .args(["session", "--prefix", &prefix, "--session-dir"])
+        .arg(dir.join("s"))
+        .arg("--config")
+        .arg(small_learner_config(&dir, 3));
+    let mut learner = Proc::spawn(learner);
+    std::thread::sleep(Duration::from_millis(2500));
+    control.signal(libc::SIGKILL);
+    drop(control);
+    learner.wait_for_line(
+        "session is paused until it is back",
+        Duration::from_secs(10),
+    );
+    let _control = start_control();
+    learner.wait_for_line("control node is back", Duration::from_secs(30));
+    let (status, out) = learner.finish(Duration::from_secs(300));
+    assert!(status.success(), "{out}");
+    assert!(out.contains("| RLHF (ours) |"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn session_killed_at_any_point_resumes_from_its_directory() {
+    let dir = tempdir("resume");
+    let session = dir.join("s");
+    let run = || {
+        let mut cmd = Command::new(bin("learner-node"));
+        cmd.args(["demo", "--session-dir"])
+            .arg(&session)
+            .arg("--config")
+            .arg(small_learner_config(&dir, 4));
+        cmd.arg("--control-config")
+            .arg(small_control_config(&dir, 0.0))
+            .arg("--control-bin")
+            .arg(bin("control-node"));
+        Proc::spawn(cmd)
+    };
+    let mut first = run();
+    // Kill the learner hard once the first answers are stored.
+    first.wait_for_line("reward model and policy trained", Duration::from_secs(120));
+    first.signal(libc::SIGKILL);
+    let _ = first.finish(Duration::from_secs(10));
+    let (status, out) = run().finish(Duration::from_secs(300));
+    assert!(status.success(), "resumed session failed:\n{out}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
+            .unwrap();
+    // Nothing asked twice, nothing lost: exactly the configured questions.
+    assert_eq!(report["preference_queries"], 6, "{report}");
     let _ = std::fs::remove_dir_all(&dir);
 }
