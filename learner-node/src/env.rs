@@ -102,12 +102,7 @@ pub struct ReplayEnv<'a> {
 
 impl<'a> ReplayEnv<'a> {
     /// `reward` maps an r̂ input to a reward; `motion_cost` is λ in r = r̂ − λ·path_length.
-    pub fn new(
-        data: &'a EnvData,
-        k: usize,
-        motion_cost: f64,
-        reward: RewardFn<'a>,
-    ) -> Self {
+    pub fn new(data: &'a EnvData, k: usize, motion_cost: f64, reward: RewardFn<'a>) -> Self {
         assert!(
             k >= 2 && k <= data.actions(),
             "episode length {k} needs 2..={} viewpoints",

@@ -213,7 +213,17 @@ fn roi_crops(
     backend: &GridReconstructor,
     eval: &[EvalView],
 ) -> anyhow::Result<()> {
-    let Some(EvalView { pose, rgb: truth, mask: Some(mask) }) = eval.iter().max_by_key(|e| e.mask.as_ref().map(|m| m.iter().filter(|&&v| v > 0).count()).unwrap_or(0)) else {
+    let Some(EvalView {
+        pose,
+        rgb: truth,
+        mask: Some(mask),
+    }) = eval.iter().max_by_key(|e| {
+        e.mask
+            .as_ref()
+            .map(|m| m.iter().filter(|&&v| v > 0).count())
+            .unwrap_or(0)
+    })
+    else {
         return Ok(());
     };
     let (w, h) = (k.width as usize, k.height as usize);

@@ -900,4 +900,3 @@ pub fn run_session<T: ClientTransport>(
     )?;
     Ok(report)
 }
-

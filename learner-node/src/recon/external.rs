@@ -1,2 +1,468 @@
-//! The path to the GPU tools: export a segment as a nerfstudio / Instant-NGP
-//! dataset and run a configured trainer on it (filled in by the external backend work).
+//! The path to the GPU tools (Instant-NGP, nerfstudio's splatfacto, PGSR):
+//! a segment is exported as a nerfstudio / Instant-NGP dataset and as COLMAP
+//! text, a configured command trains on it, and another renders the requested
+//! poses, whose images are read back.
+//!
+//! Conventions: `transform_matrix` is camera-to-world in OpenGL axes (x right,
+//! y up, z backwards), converted from the optical frame (x right, y down,
+//! z forward) at this edge only; COLMAP's `images.txt` holds world-to-camera
+//! in the optical frame with quaternions w, x, y, z.
+//!
+//! Command templates are argument lists with placeholders: `{data}` (dataset
+//! directory with `transforms.json`), `{work}` (the trainer's output),
+//! `{poses}` (`render_poses.json`, transforms.json-style), `{camera_path}`
+//! (the same poses as a nerfstudio camera path), `{renders}` (where the
+//! renders must appear, one PNG per pose, in order), `{width}`, `{height}`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Matrix4, Rotation3, Translation3, UnitQuaternion};
+use protocol::CameraIntrinsics;
+use serde::{Deserialize, Serialize};
+
+use super::{JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
+
+/// The external backend's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExternalConfig {
+    /// Name in reports, e.g. `splatfacto`.
+    pub name: String,
+    /// Training command (program and arguments, with placeholders).
+    pub train: Vec<String>,
+    /// Render command (program and arguments, with placeholders).
+    pub render: Vec<String>,
+    /// Where datasets and outputs go.
+    pub work_dir: PathBuf,
+    /// Longest a command may run, seconds.
+    pub timeout_s: f64,
+}
+
+/// OpenGL camera axes from optical ones: flip y and z.
+fn gl_from_cv() -> Matrix4<f64> {
+    Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0))
+}
+
+/// `transform_matrix` (camera-to-world, OpenGL axes) of an optical-frame pose.
+pub fn transform_matrix(world_from_camera: &Isometry3<f64>) -> [[f64; 4]; 4] {
+    let m = world_from_camera.to_homogeneous() * gl_from_cv();
+    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+}
+
+/// The optical-frame pose of a `transform_matrix`.
+pub fn pose_from_transform_matrix(t: &[[f64; 4]; 4]) -> Result<Isometry3<f64>, String> {
+    let m = Matrix4::from_fn(|r, c| t[r][c]) * gl_from_cv();
+    let r = m.fixed_view::<3, 3>(0, 0).into_owned();
+    if (r.transpose() * r - nalgebra::Matrix3::identity()).norm() > 1e-6 {
+        return Err("transform_matrix rotation is not orthonormal".into());
+    }
+    Ok(Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+    ))
+}
+
+/// One frame of `transforms.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    pub file_path: String,
+    pub transform_matrix: [[f64; 4]; 4],
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub mask_path: Option<String>,
+}
+
+/// `transforms.json` as nerfstudio and Instant-NGP read it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Transforms {
+    pub camera_model: String,
+    pub fl_x: f64,
+    pub fl_y: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub w: u32,
+    pub h: u32,
+    pub frames: Vec<Frame>,
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> ReconError + '_ {
+    move |e| ReconError::File {
+        path: path.into(),
+        reason: e.to_string(),
+    }
+}
+
+fn transforms_for(k: &CameraIntrinsics, frames: Vec<Frame>) -> Transforms {
+    Transforms {
+        camera_model: "OPENCV".into(),
+        fl_x: k.fx,
+        fl_y: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        w: k.width,
+        h: k.height,
+        frames,
+    }
+}
+
+/// Writes `dir/transforms.json`, `dir/images/`, `dir/masks/` and COLMAP text in `dir/colmap/`.
+pub fn export_dataset(views: &[View], dir: &Path) -> Result<Transforms, ReconError> {
+    for sub in ["images", "masks", "colmap"] {
+        std::fs::create_dir_all(dir.join(sub)).map_err(io(dir))?;
+    }
+    let k = views
+        .first()
+        .ok_or(ReconError::TooFewCaptures { got: 0 })?
+        .intrinsics;
+    let mut frames = Vec::new();
+    let mut images_txt = String::from("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME (world-to-camera, optical frame)\n# POINTS2D (none)\n");
+    for (i, v) in views.iter().enumerate() {
+        let name = format!("frame_{i:04}.png");
+        let img = dir.join("images").join(&name);
+        crate::imageio::write_raw_png(&img, k.width, k.height, 3, &v.rgb).map_err(|e| {
+            ReconError::File {
+                path: img.clone(),
+                reason: format!("{e:#}"),
+            }
+        })?;
+        let mask_path = match &v.mask {
+            Some(m) => {
+                let p = dir.join("masks").join(&name);
+                crate::imageio::write_raw_png(&p, k.width, k.height, 1, m).map_err(|e| {
+                    ReconError::File {
+                        path: p.clone(),
+                        reason: format!("{e:#}"),
+                    }
+                })?;
+                Some(format!("masks/{name}"))
+            }
+            None => None,
+        };
+        frames.push(Frame {
+            file_path: format!("images/{name}"),
+            transform_matrix: transform_matrix(&v.world_from_camera),
+            mask_path,
+        });
+        let cw = v.world_from_camera.inverse();
+        let q = cw.rotation.quaternion();
+        let t = cw.translation.vector;
+        images_txt += &format!(
+            "{} {} {} {} {} {} {} {} 1 {name}\n\n",
+            i + 1,
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            t.x,
+            t.y,
+            t.z
+        );
+    }
+    let t = transforms_for(&k, frames);
+    let write = |p: PathBuf, text: String| {
+        std::fs::write(&p, text).map_err(|e| ReconError::File {
+            path: p.clone(),
+            reason: e.to_string(),
+        })
+    };
+    write(
+        dir.join("transforms.json"),
+        serde_json::to_string_pretty(&t).unwrap(),
+    )?;
+    write(
+        dir.join("colmap/cameras.txt"),
+        format!(
+            "# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n1 PINHOLE {} {} {} {} {} {}\n",
+            k.width, k.height, k.fx, k.fy, k.cx, k.cy
+        ),
+    )?;
+    write(dir.join("colmap/images.txt"), images_txt)?;
+    write(
+        dir.join("colmap/points3D.txt"),
+        "# empty: poses are known\n".into(),
+    )?;
+    Ok(t)
+}
+
+/// Reads a `transforms.json` back into optical-frame poses.
+pub fn import_poses(path: &Path) -> Result<Vec<Isometry3<f64>>, ReconError> {
+    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    let t: Transforms = serde_json::from_str(&text).map_err(|e| ReconError::File {
+        path: path.into(),
+        reason: e.to_string(),
+    })?;
+    t.frames
+        .iter()
+        .map(|f| {
+            pose_from_transform_matrix(&f.transform_matrix).map_err(|reason| ReconError::File {
+                path: path.into(),
+                reason,
+            })
+        })
+        .collect()
+}
+
+fn run(
+    template: &[String],
+    subst: &[(&str, String)],
+    timeout: Duration,
+    what: &str,
+) -> Result<(), ReconError> {
+    let args: Vec<String> = template
+        .iter()
+        .map(|a| {
+            subst
+                .iter()
+                .fold(a.clone(), |acc, (k, v)| acc.replace(k, v))
+        })
+        .collect();
+    let (prog, rest) = args.split_first().ok_or_else(|| ReconError::External {
+        reason: format!("the {what} command is empty"),
+        stderr: String::new(),
+    })?;
+    let mut child = Command::new(prog)
+        .args(rest)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| ReconError::External {
+            reason: format!("cannot start {what} command {prog:?}: {e}"),
+            stderr: String::new(),
+        })?;
+    let stderr = child.stderr.take();
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        if let Some(mut e) = stderr {
+            use std::io::Read;
+            let _ = e.read_to_string(&mut s);
+        }
+        s
+    });
+    let started = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().map_err(|e| ReconError::External {
+            reason: e.to_string(),
+            stderr: String::new(),
+        })? {
+            let err = reader.join().unwrap_or_default();
+            if status.success() {
+                return Ok(());
+            }
+            return Err(ReconError::External {
+                reason: format!("{what} command {args:?} failed with {status}"),
+                stderr: err,
+            });
+        }
+        if started.elapsed() > timeout {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(ReconError::External {
+                reason: format!(
+                    "{what} command {args:?} timed out after {:.0} s",
+                    timeout.as_secs_f64()
+                ),
+                stderr: reader.join().unwrap_or_default(),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Runs external trainers and renderers.
+#[derive(Debug, Clone)]
+pub struct ExternalReconstructor {
+    pub config: ExternalConfig,
+}
+
+/// A model that lives in the external tool's output directory.
+pub struct ExternalModel {
+    config: ExternalConfig,
+    data: PathBuf,
+    work: PathBuf,
+    name: String,
+}
+
+impl Reconstructor for ExternalReconstructor {
+    fn name(&self) -> &str {
+        &self.config.name
+    }
+
+    fn fit(&self, views: &[View], control: &JobControl) -> Result<Box<dyn SceneModel>, ReconError> {
+        if views.len() < 2 {
+            return Err(ReconError::TooFewCaptures { got: views.len() });
+        }
+        let stamp = format!("{}-{}", std::process::id(), crate::store::now().to_bits());
+        let root = self.config.work_dir.join(format!("segment-{stamp}"));
+        let (data, work) = (root.join("data"), root.join("work"));
+        export_dataset(views, &data)?;
+        std::fs::create_dir_all(&work).map_err(io(&work))?;
+        control.set_progress(0.1);
+        let subst = [
+            ("{data}", data.display().to_string()),
+            ("{work}", work.display().to_string()),
+        ];
+        run(
+            &self.config.train,
+            &subst,
+            Duration::from_secs_f64(self.config.timeout_s),
+            "train",
+        )?;
+        control.set_progress(1.0);
+        Ok(Box::new(ExternalModel {
+            config: self.config.clone(),
+            data,
+            work,
+            name: format!("external:{}", self.config.name),
+        }))
+    }
+
+    fn load(&self, path: &Path) -> Result<Box<dyn SceneModel>, ReconError> {
+        let text = std::fs::read_to_string(path).map_err(io(path))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| ReconError::File {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        let get = |k: &str| {
+            v[k].as_str()
+                .map(PathBuf::from)
+                .ok_or_else(|| ReconError::File {
+                    path: path.into(),
+                    reason: format!("no {k}"),
+                })
+        };
+        Ok(Box::new(ExternalModel {
+            config: self.config.clone(),
+            data: get("data")?,
+            work: get("work")?,
+            name: format!("external:{}", self.config.name),
+        }))
+    }
+}
+
+impl ExternalModel {
+    /// Renders several poses in one run of the render command.
+    pub fn render_many(
+        &self,
+        poses: &[Isometry3<f64>],
+        k: &CameraIntrinsics,
+    ) -> Result<Vec<Vec<u8>>, ReconError> {
+        let req = self
+            .work
+            .join(format!("request-{}", crate::store::now().to_bits()));
+        let renders = req.join("renders");
+        std::fs::create_dir_all(&renders).map_err(io(&renders))?;
+        let frames = poses
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Frame {
+                file_path: format!("renders/frame_{i:04}.png"),
+                transform_matrix: transform_matrix(p),
+                mask_path: None,
+            })
+            .collect();
+        let poses_file = req.join("render_poses.json");
+        std::fs::write(
+            &poses_file,
+            serde_json::to_string_pretty(&transforms_for(k, frames)).unwrap(),
+        )
+        .map_err(io(&poses_file))?;
+        let vfov = 2.0 * (k.height as f64 / (2.0 * k.fy)).atan().to_degrees();
+        let camera_path = serde_json::json!({
+            "camera_type": "perspective", "render_height": k.height, "render_width": k.width, "fps": 1, "seconds": poses.len(),
+            "camera_path": poses.iter().map(|p| serde_json::json!({"camera_to_world": transform_matrix(p).iter().flatten().collect::<Vec<_>>(), "fov": vfov, "aspect": k.width as f64 / k.height as f64})).collect::<Vec<_>>(),
+        });
+        let cp_file = req.join("camera_path.json");
+        std::fs::write(&cp_file, camera_path.to_string()).map_err(io(&cp_file))?;
+        let subst = [
+            ("{data}", self.data.display().to_string()),
+            ("{work}", self.work.display().to_string()),
+            ("{poses}", poses_file.display().to_string()),
+            ("{camera_path}", cp_file.display().to_string()),
+            ("{renders}", renders.display().to_string()),
+            ("{width}", k.width.to_string()),
+            ("{height}", k.height.to_string()),
+        ];
+        run(
+            &self.config.render,
+            &subst,
+            Duration::from_secs_f64(self.config.timeout_s),
+            "render",
+        )?;
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&renders)
+            .map_err(io(&renders))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "png"))
+            .collect();
+        files.sort();
+        if files.len() != poses.len() {
+            return Err(ReconError::External {
+                reason: format!(
+                    "the render command left {} PNGs in {} for {} poses",
+                    files.len(),
+                    renders.display(),
+                    poses.len()
+                ),
+                stderr: String::new(),
+            });
+        }
+        files
+            .iter()
+            .map(|f| {
+                let (w, h, ch, data) =
+                    crate::imageio::read_png(f).map_err(|e| ReconError::File {
+                        path: f.clone(),
+                        reason: format!("{e:#}"),
+                    })?;
+                if (w, h, ch) != (k.width, k.height, 3) {
+                    return Err(ReconError::External {
+                        reason: format!(
+                            "{} is {w}×{h} with {ch} channels, want {}×{} rgb",
+                            f.display(),
+                            k.width,
+                            k.height
+                        ),
+                        stderr: String::new(),
+                    });
+                }
+                Ok(data)
+            })
+            .collect()
+    }
+}
+
+impl SceneModel for ExternalModel {
+    fn backend(&self) -> &str {
+        &self.name
+    }
+
+    fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered {
+        let n = (k.width * k.height) as usize;
+        match self.render_many(std::slice::from_ref(world_from_camera), k) {
+            Ok(mut v) => Rendered {
+                width: k.width,
+                height: k.height,
+                rgb: v.remove(0),
+                depth: vec![0.0; n],
+                opacity: vec![1.0; n],
+            },
+            Err(e) => {
+                // The trait has no error path for renders: say so loudly and return black, which scores as the failure it is.
+                tracing::error!(error = %e, "external render failed");
+                Rendered {
+                    width: k.width,
+                    height: k.height,
+                    rgb: vec![0; n * 3],
+                    depth: vec![0.0; n],
+                    opacity: vec![0.0; n],
+                }
+            }
+        }
+    }
+
+    fn save(&self, path: &Path) -> Result<(), ReconError> {
+        let v = serde_json::json!({"backend": self.name, "data": self.data, "work": self.work});
+        std::fs::write(path, v.to_string()).map_err(io(path))
+    }
+}

@@ -1,0 +1,238 @@
+//! The external reconstruction backend end to end with a stand-in trainer
+//! that renders from the exported files alone: paths, poses and axis
+//! conventions are right exactly when its renders match the ground truth.
+
+use std::path::PathBuf;
+
+use learner_node::metrics::psnr;
+use learner_node::recon::external::{
+    export_dataset, import_poses, ExternalConfig, ExternalReconstructor,
+};
+use learner_node::recon::{ray, JobControl, ReconError, Reconstructor, View};
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use protocol::CameraIntrinsics;
+use tests::bin;
+
+const K: CameraIntrinsics = CameraIntrinsics {
+    width: 64,
+    height: 48,
+    fx: 60.0,
+    fy: 60.0,
+    cx: 32.0,
+    cy: 24.0,
+};
+
+fn look(eye: Point3<f64>) -> Isometry3<f64> {
+    let z = (Point3::new(0.0, 0.0, 0.0) - eye).normalize();
+    let x = z.cross(&Vector3::z()).normalize();
+    let y = z.cross(&x);
+    Isometry3::from_parts(
+        Translation3::from(eye.coords),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_basis_unchecked(&[x, y, z])),
+    )
+}
+
+/// A checkerboard with a distinct corner mark on the plane z = 0, seen from `pose`.
+fn truth(pose: &Isometry3<f64>) -> Vec<u8> {
+    let mut img = vec![0u8; 64 * 48 * 3];
+    for v in 0..48 {
+        for u in 0..64 {
+            let (o, d) = ray(pose, &K, u as f64 + 0.5, v as f64 + 0.5);
+            let p = o + d * (-o.z / d.z);
+            let on = ((p.x / 0.05).floor() as i64 + (p.y / 0.05).floor() as i64).rem_euclid(2) == 0;
+            let c = if p.x > 0.03 && p.y > 0.03 {
+                [40, 200, 40]
+            } else if on {
+                [220, 60, 60]
+            } else {
+                [50, 50, 210]
+            };
+            img[(v * 64 + u) * 3..(v * 64 + u) * 3 + 3].copy_from_slice(&c);
+        }
+    }
+    img
+}
+
+fn views() -> Vec<View> {
+    (0..5)
+        .map(|i| {
+            let a = i as f64 * 1.2;
+            let pose = look(Point3::new(0.2 * a.cos(), 0.2 * a.sin(), 0.25));
+            View {
+                rgb: truth(&pose),
+                mask: Some(vec![255; 64 * 48]),
+                world_from_camera: pose,
+                intrinsics: K,
+            }
+        })
+        .collect()
+}
+
+fn work(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("prefview-external-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn backend(dir: &PathBuf, train_extra: &[&str]) -> ExternalReconstructor {
+    let s = bin("recon-standin").display().to_string();
+    let mut train: Vec<String> = [s.as_str(), "train", "--data", "{data}", "--work", "{work}"]
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+    train.extend(train_extra.iter().map(|x| x.to_string()));
+    ExternalReconstructor {
+        config: ExternalConfig {
+            name: "standin".into(),
+            train,
+            render: [
+                s.as_str(),
+                "render",
+                "--work",
+                "{work}",
+                "--poses",
+                "{poses}",
+                "--renders",
+                "{renders}",
+                "--plane-z",
+                "0",
+            ]
+            .iter()
+            .map(|x| x.to_string())
+            .collect(),
+            work_dir: dir.clone(),
+            timeout_s: 30.0,
+        },
+    }
+}
+
+#[test]
+fn export_then_import_gives_back_identical_poses() {
+    let dir = work("roundtrip");
+    let v = views();
+    let t = export_dataset(&v, &dir).unwrap();
+    assert_eq!(
+        (t.fl_x, t.fl_y, t.cx, t.cy, t.w, t.h),
+        (60.0, 60.0, 32.0, 24.0, 64, 48)
+    );
+    let back = import_poses(&dir.join("transforms.json")).unwrap();
+    for (a, b) in v.iter().zip(&back) {
+        assert!((a.world_from_camera.translation.vector - b.translation.vector).norm() < 1e-12);
+        assert!(a.world_from_camera.rotation.angle_to(&b.rotation) < 1e-9);
+    }
+    for f in [
+        "colmap/cameras.txt",
+        "colmap/images.txt",
+        "images/frame_0000.png",
+        "masks/frame_0004.png",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let images = std::fs::read_to_string(dir.join("colmap/images.txt")).unwrap();
+    assert_eq!(
+        images
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.is_empty())
+            .count(),
+        5
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn renders_of_the_external_tool_come_back_at_the_requested_poses() {
+    let dir = work("render");
+    let model = backend(&dir, &[])
+        .fit(&views(), &JobControl::default())
+        .unwrap();
+    let held_out = look(Point3::new(0.15, -0.12, 0.28));
+    // Nearest-pixel reprojection of a hard-edged checker: judge by the share of
+    // pixels that land on the right colour, not by PSNR (edges dominate it).
+    let agree = |a: &[u8], b: &[u8]| {
+        let px: Vec<(&[u8], &[u8])> = a
+            .chunks(3)
+            .zip(b.chunks(3))
+            .filter(|(x, _)| *x != [0, 0, 0])
+            .collect();
+        let ok = px
+            .iter()
+            .filter(|(x, y)| {
+                x.iter()
+                    .zip(y.iter())
+                    .all(|(p, q)| (*p as i32 - *q as i32).abs() < 30)
+            })
+            .count();
+        (
+            ok as f64 / px.len().max(1) as f64,
+            px.len() as f64 / (a.len() / 3) as f64,
+        )
+    };
+    let r = model.render(&held_out, &K);
+    let (share, covered) = agree(&r.rgb, &truth(&held_out));
+    assert!(
+        covered > 0.7,
+        "only {covered:.2} of the held-out view was rendered"
+    );
+    assert!(
+        share > 0.85,
+        "only {share:.2} of the stand-in's pixels match the ground truth: a convention is off"
+    );
+    // A different pose gives a different, also correct picture: the pose was really used.
+    let other = look(Point3::new(-0.2, 0.05, 0.22));
+    let r2 = model.render(&other, &K);
+    assert!(agree(&r2.rgb, &truth(&other)).0 > 0.85);
+    assert!(agree(&r2.rgb, &truth(&held_out)).0 < share - 0.2);
+    assert!(
+        psnr(&r.rgb, &truth(&held_out), None).unwrap()
+            > psnr(&r2.rgb, &truth(&held_out), None).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn failing_external_command_reports_its_stderr() {
+    let dir = work("fail");
+    std::env::set_var("STANDIN_FAIL", "1");
+    let err = backend(&dir, &[])
+        .fit(&views(), &JobControl::default())
+        .err()
+        .expect("a failing trainer succeeded");
+    std::env::remove_var("STANDIN_FAIL");
+    match err {
+        ReconError::External { reason, stderr } => {
+            assert!(
+                reason.contains("train command") && reason.contains("failed"),
+                "{reason}"
+            );
+            assert!(stderr.contains("CUDA out of memory"), "{stderr}");
+        }
+        other => panic!("expected External, got {other}"),
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn hanging_external_command_times_out() {
+    let dir = work("hang");
+    let s = bin("recon-standin").display().to_string();
+    let b = ExternalReconstructor {
+        config: ExternalConfig {
+            name: "hang".into(),
+            train: vec![s.clone(), "hang".into()],
+            render: vec![s, "hang".into()],
+            work_dir: dir.clone(),
+            timeout_s: 0.5,
+        },
+    };
+    let t = std::time::Instant::now();
+    let err = b
+        .fit(&views(), &JobControl::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("timed out") && t.elapsed() < std::time::Duration::from_secs(5),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
