@@ -26,6 +26,30 @@ pub struct Config {
     pub operator: crate::operator::OperatorConfig,
     /// The final comparison of policies.
     pub evaluation: EvaluationSection,
+    /// Optional networks from files the user supplies.
+    pub models: ModelsSection,
+}
+
+/// `[models]`: user-supplied ONNX files (nothing is downloaded).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsSection {
+    /// LPIPS network taking (in0, in1) [1, 3, H, W] in [-1, 1]; LPIPS is N/A without it.
+    pub lpips_onnx: Option<std::path::PathBuf>,
+    /// CNN backbone for observations (e.g. YOLO11 exported by ultralytics); the weight-free extractor without it.
+    pub features_onnx: Option<std::path::PathBuf>,
+    /// Input size the backbone is run at, [width, height].
+    pub features_input: [u32; 2],
+}
+
+impl Default for ModelsSection {
+    fn default() -> Self {
+        Self {
+            lpips_onnx: None,
+            features_onnx: None,
+            features_input: [320, 256],
+        }
+    }
 }
 
 /// How pairs are chosen for the operator.

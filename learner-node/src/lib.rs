@@ -14,6 +14,7 @@ pub mod features;
 pub mod imageio;
 pub mod metrics;
 pub mod nets;
+pub mod onnx;
 pub mod operator;
 pub mod pose;
 pub mod ppo;

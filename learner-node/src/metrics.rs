@@ -113,6 +113,9 @@ pub struct Scores {
     /// `None` when the ROI is not visible in this view.
     pub roi_psnr: Option<f64>,
     pub roi_ssim: Option<f64>,
+    /// LPIPS, only where the user supplied its network; never estimated.
+    #[serde(default)]
+    pub lpips: Option<f64>,
 }
 
 /// PSNR and SSIM, whole and in the ROI.
@@ -128,6 +131,7 @@ pub fn score(
         ssim: ssim(render, truth, width, height, None).unwrap_or(0.0),
         roi_psnr: roi.and_then(|m| psnr(render, truth, Some(m))),
         roi_ssim: roi.and_then(|m| ssim(render, truth, width, height, Some(m))),
+        lpips: None,
     }
 }
 

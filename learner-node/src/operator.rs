@@ -202,6 +202,7 @@ mod tests {
                 ssim: 0.5,
                 roi_psnr: Some(roi),
                 roi_ssim: Some(0.5),
+                lpips: None,
             },
             images: vec![],
         }

@@ -145,6 +145,8 @@ pub struct Session<'a, T: ClientTransport> {
     backend: Arc<GridReconstructor>,
     eval: Vec<EvalView>,
     rounds: Vec<RoundRecord>,
+    lpips: Option<crate::onnx::Lpips>,
+    features: Box<dyn FeatureExtractor>,
 }
 
 /// Ids are viewpoint ids on the wire; the environment uses candidate indices.
@@ -218,13 +220,19 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             .iter()
             .map(|e| {
                 let r = model.render(&e.pose, &self.k);
-                score(
+                let mut s = score(
                     &r.rgb,
                     &e.rgb,
                     self.k.width as usize,
                     self.k.height as usize,
                     e.mask.as_deref(),
-                )
+                );
+                s.lpips = self.lpips.as_ref().and_then(|l| {
+                    l.distance(&r.rgb, &e.rgb)
+                        .map_err(|e| tracing::error!(error = %e, "LPIPS failed"))
+                        .ok()
+                });
+                s
             })
             .collect();
         let mean = |f: &dyn Fn(&Scores) -> Option<f64>| {
@@ -236,6 +244,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             ssim: mean(&|s| Some(s.ssim)).unwrap_or(0.0),
             roi_psnr: mean(&|s| s.roi_psnr),
             roi_ssim: mean(&|s| s.roi_ssim),
+            lpips: mean(&|s| s.lpips),
         }
     }
 
@@ -326,7 +335,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
     }
 
     fn env_data(&self) -> EnvData {
-        let fx = PooledFeatures;
+        let fx = &self.features;
         let target = look_at_target(&self.description);
         let mut data = EnvData {
             features: vec![],
@@ -660,7 +669,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                     ssim: col(&|s| Some(s.ssim)).unwrap(),
                     roi_psnr: col(&|s| s.roi_psnr),
                     roi_ssim: col(&|s| s.roi_ssim),
-                    lpips: None,
+                    lpips: col(&|s| s.lpips),
                     trajectories: trajs,
                 },
             );
@@ -763,6 +772,23 @@ pub fn run_session<T: ClientTransport>(
         }),
         eval: vec![],
         rounds,
+        lpips: match &cfg.models.lpips_onnx {
+            Some(p) => Some(
+                crate::onnx::Lpips::load(p, k.width as usize, k.height as usize)
+                    .context("models.lpips_onnx")?,
+            ),
+            None => None,
+        },
+        features: match &cfg.models.features_onnx {
+            Some(p) => {
+                let [w, h] = cfg.models.features_input;
+                Box::new(
+                    crate::onnx::OnnxFeatures::load(p, w as usize, h as usize, 6, 8)
+                        .context("models.features_onnx")?,
+                )
+            }
+            None => Box::new(PooledFeatures),
+        },
         description,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.session.seed);

@@ -74,7 +74,7 @@ fn work(name: &str) -> PathBuf {
     d
 }
 
-fn backend(dir: &PathBuf, train_extra: &[&str]) -> ExternalReconstructor {
+fn backend(dir: &std::path::Path, train_extra: &[&str]) -> ExternalReconstructor {
     let s = bin("recon-standin").display().to_string();
     let mut train: Vec<String> = [s.as_str(), "train", "--data", "{data}", "--work", "{work}"]
         .iter()
@@ -100,7 +100,7 @@ fn backend(dir: &PathBuf, train_extra: &[&str]) -> ExternalReconstructor {
             .iter()
             .map(|x| x.to_string())
             .collect(),
-            work_dir: dir.clone(),
+            work_dir: dir.to_path_buf(),
             timeout_s: 30.0,
         },
     }

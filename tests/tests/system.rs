@@ -434,3 +434,63 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
     assert_eq!(report["preference_queries"], 6, "{report}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn user_supplied_onnx_networks_give_lpips_and_features() {
+    let dir = tempdir("onnx");
+    let session = dir.join("s");
+    std::fs::write(
+        dir.join("lpips.onnx"),
+        learner_node::onnx::testnets::lpips_like(64, 48),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("cnn.onnx"),
+        learner_node::onnx::testnets::tiny_cnn(64, 48),
+    )
+    .unwrap();
+    let cfg = small_learner_config(&dir, 3);
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text += &format!(
+        "\n[models]\nlpips_onnx = {:?}\nfeatures_onnx = {:?}\nfeatures_input = [64, 48]\n",
+        dir.join("lpips.onnx"),
+        dir.join("cnn.onnx")
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let mut cmd = Command::new(bin("learner-node"));
+    cmd.args(["demo", "--session-dir"])
+        .arg(&session)
+        .arg("--config")
+        .arg(&cfg);
+    cmd.arg("--control-config")
+        .arg(small_control_config(&dir, 0.0))
+        .arg("--control-bin")
+        .arg(bin("control-node"));
+    let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(300));
+    assert!(status.success(), "{out}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
+            .unwrap();
+    for policy in ["random", "coverage", "rlhf", "oracle"] {
+        let l = report["policies"][policy]["lpips"]["mean"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{policy} has no LPIPS: {report}"));
+        assert!(l > 0.0 && l < 4.0, "{policy}: {l}");
+    }
+    let md = std::fs::read_to_string(session.join("report.md")).unwrap();
+    let rlhf_row = md
+        .lines()
+        .find(|l| l.starts_with("| RLHF (ours) |"))
+        .unwrap();
+    assert_eq!(
+        rlhf_row
+            .split('|')
+            .nth(5)
+            .map(str::trim)
+            .filter(|c| *c != "N/A")
+            .map(|c| c.contains('±')),
+        Some(true),
+        "LPIPS column: {rlhf_row}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -19,6 +19,8 @@ fn arg(name: &str) -> String {
 }
 
 type M4 = [[f64; 4]; 4];
+/// A training view: camera-to-world and (width, height, rgb8).
+type TrainView = (M4, (u32, u32, Vec<u8>));
 
 fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(
@@ -77,7 +79,7 @@ fn main() {
                 t["cx"].as_f64().unwrap(),
                 t["cy"].as_f64().unwrap(),
             );
-            let train: Vec<(M4, (u32, u32, Vec<u8>))> = t["frames"]
+            let train: Vec<TrainView> = t["frames"]
                 .as_array()
                 .unwrap()
                 .iter()
@@ -100,7 +102,7 @@ fn main() {
                 let fwd = |m: &M4| [-m[0][2], -m[1][2], -m[2][2]];
                 let want = fwd(&c2w);
                 // Training views ordered by how close their direction is; the first that sees a point colours it.
-                let mut order: Vec<&(M4, (u32, u32, Vec<u8>))> = train.iter().collect();
+                let mut order: Vec<&TrainView> = train.iter().collect();
                 order.sort_by(|a, b| {
                     let da: f64 = (0..3).map(|i| fwd(&a.0)[i] * want[i]).sum();
                     let db: f64 = (0..3).map(|i| fwd(&b.0)[i] * want[i]).sum();
