@@ -91,11 +91,25 @@ impl Default for RlhfSection {
 }
 
 /// `[recon]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReconSection {
+    /// `grid` (built in, CPU) or `external` (a GPU trainer through `[recon.external]`).
+    pub backend: String,
     /// The built-in voxel grid's knobs.
     pub grid: crate::recon::grid::GridConfig,
+    /// Commands of the external trainer.
+    pub external: Option<crate::recon::external::ExternalConfig>,
+}
+
+impl Default for ReconSection {
+    fn default() -> Self {
+        Self {
+            backend: "grid".into(),
+            grid: Default::default(),
+            external: None,
+        }
+    }
 }
 
 /// `[evaluation]`
@@ -224,6 +238,11 @@ impl Config {
                 "operator.kind must be \"synthetic\" or \"file\" (got {:?})",
                 self.operator.kind
             );
+        }
+        match (self.recon.backend.as_str(), &self.recon.external) {
+            ("grid", _) | ("external", Some(_)) => {}
+            ("external", None) => bail!("recon.backend = \"external\" needs a [recon.external] table with name, train, render, work_dir, timeout_s"),
+            (other, _) => bail!("recon.backend must be \"grid\" or \"external\" (got {other:?})"),
         }
         if self.reward.ensemble < 1
             || self.ppo.batch_size < 1

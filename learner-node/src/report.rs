@@ -9,7 +9,6 @@ use plotters::prelude::*;
 use protocol::{CameraIntrinsics, Description};
 
 use crate::cache::CaptureCache;
-use crate::recon::grid::GridReconstructor;
 use crate::recon::{JobControl, Reconstructor, View};
 use crate::session::{EvalView, MeanStd, Report};
 
@@ -210,7 +209,7 @@ fn roi_crops(
     r: &Report,
     k: &CameraIntrinsics,
     cache: &CaptureCache,
-    backend: &GridReconstructor,
+    backend: &dyn Reconstructor,
     eval: &[EvalView],
 ) -> anyhow::Result<()> {
     let Some(EvalView {
@@ -288,7 +287,7 @@ pub fn plots(
     d: &Description,
     k: &CameraIntrinsics,
     cache: &CaptureCache,
-    backend: &GridReconstructor,
+    backend: &dyn Reconstructor,
     eval: &[EvalView],
 ) -> anyhow::Result<()> {
     register_font();

@@ -142,7 +142,7 @@ pub struct Session<'a, T: ClientTransport> {
     k: CameraIntrinsics,
     cache: CaptureCache,
     store: Store,
-    backend: Arc<GridReconstructor>,
+    backend: Arc<dyn Reconstructor>,
     eval: Vec<EvalView>,
     rounds: Vec<RoundRecord>,
     lpips: Option<crate::onnx::Lpips>,
@@ -568,7 +568,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             config: GridConfig {
                 iterations,
                 coarse_iterations: iterations / 3,
-                ..self.backend.config.clone()
+                ..self.cfg.recon.grid.clone()
             },
         };
         let m = quick.fit(&self.views(ids), &JobControl::default())?;
@@ -767,9 +767,16 @@ pub fn run_session<T: ClientTransport>(
         k,
         cache,
         store,
-        backend: Arc::new(GridReconstructor {
-            config: cfg.recon.grid.clone(),
-        }),
+        backend: match &cfg.recon.external {
+            Some(ext) if cfg.recon.backend == "external" => {
+                Arc::new(crate::recon::external::ExternalReconstructor {
+                    config: ext.clone(),
+                })
+            }
+            _ => Arc::new(GridReconstructor {
+                config: cfg.recon.grid.clone(),
+            }),
+        },
         eval: vec![],
         rounds,
         lpips: match &cfg.models.lpips_onnx {
