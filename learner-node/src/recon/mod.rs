@@ -266,3 +266,76 @@ impl ReconJob {
             })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::{CaptureMeta, CapturePurpose, Image, ImageLayout, Pose};
+
+    fn capture(w: u32, h: u32, x: f64, rot: [f64; 4]) -> Capture {
+        Capture {
+            meta: CaptureMeta {
+                sequence: 0,
+                viewpoint_id: 0,
+                purpose: CapturePurpose::Train,
+                stamp_ns: 0,
+                world_from_camera: Pose {
+                    translation: [x, 0.0, 0.3],
+                    rotation_xyzw: rot,
+                },
+                joint_positions: vec![],
+                path_length_m: 0.0,
+                move_duration_s: 0.0,
+            },
+            image: Image::new(
+                ImageLayout::packed(w, h, Encoding::Rgb8),
+                vec![0u8; (w * h * 3) as usize],
+            )
+            .unwrap(),
+            roi_mask: None,
+        }
+    }
+
+    const K: CameraIntrinsics = CameraIntrinsics {
+        width: 8,
+        height: 6,
+        fx: 8.0,
+        fy: 8.0,
+        cx: 4.0,
+        cy: 3.0,
+    };
+    const DOWN: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
+
+    #[test]
+    fn bad_segments_are_refused_with_the_reason() {
+        assert!(matches!(
+            views_from_captures(&[capture(8, 6, 0.0, DOWN)], &K),
+            Err(ReconError::TooFewCaptures { got: 1 })
+        ));
+        let e = views_from_captures(&[capture(8, 6, 0.0, DOWN), capture(16, 6, 0.1, DOWN)], &K)
+            .unwrap_err();
+        assert!(matches!(e, ReconError::Mismatched { index: 1, .. }), "{e}");
+        assert!(e.to_string().contains("16×6"), "{e}");
+        let e = views_from_captures(
+            &[
+                capture(8, 6, 0.0, DOWN),
+                capture(8, 6, 0.1, [0.0, 0.0, 0.0, 0.0]),
+            ],
+            &K,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(e, ReconError::DegeneratePose { index: 1, .. }),
+            "{e}"
+        );
+        let e = views_from_captures(&[capture(8, 6, 0.0, DOWN), capture(8, 6, 0.0, DOWN)], &K)
+            .unwrap_err();
+        assert!(e.to_string().contains("within"), "{e}");
+        assert_eq!(
+            views_from_captures(&[capture(8, 6, 0.0, DOWN), capture(8, 6, 0.1, DOWN)], &K)
+                .unwrap()
+                .len(),
+            2
+        );
+    }
+}
