@@ -33,6 +33,24 @@ fn small_learner_config(dir: &std::path::Path, trajectories: u32) -> std::path::
     p
 }
 
+/// `learner-node demo` into `session` with the given learner and control configs.
+fn demo_command(
+    session: &std::path::Path,
+    learner: &std::path::Path,
+    control: &std::path::Path,
+) -> Command {
+    let mut cmd = Command::new(bin("learner-node"));
+    cmd.args(["demo", "--session-dir"])
+        .arg(session)
+        .arg("--config")
+        .arg(learner);
+    cmd.arg("--control-config")
+        .arg(control)
+        .arg("--control-bin")
+        .arg(bin("control-node"));
+    cmd
+}
+
 /// A control node with a small camera and viewpoint set.
 fn small_control_config(dir: &std::path::Path, time_scale: f64) -> std::path::PathBuf {
     let p = dir.join("control.toml");
@@ -44,15 +62,11 @@ fn small_control_config(dir: &std::path::Path, time_scale: f64) -> std::path::Pa
 fn demo_runs_a_session_and_writes_its_directory() {
     let dir = tempdir("demo");
     let session = dir.join("session");
-    let mut cmd = Command::new(bin("learner-node"));
-    cmd.args(["demo", "--session-dir"])
-        .arg(&session)
-        .arg("--config")
-        .arg(small_learner_config(&dir, 4));
-    cmd.arg("--control-config")
-        .arg(small_control_config(&dir, 0.0))
-        .arg("--control-bin")
-        .arg(bin("control-node"));
+    let cmd = demo_command(
+        &session,
+        &small_learner_config(&dir, 4),
+        &small_control_config(&dir, 0.0),
+    );
     let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(300));
     assert!(status.success(), "demo failed:\n{out}");
     assert!(
@@ -238,15 +252,11 @@ fn slow_control_config(dir: &std::path::Path) -> std::path::PathBuf {
 fn ctrl_c_stops_demo_and_control_node_cleanly() {
     let dir = tempdir("ctrlc");
     let session = dir.join("s");
-    let mut cmd = Command::new(bin("learner-node"));
-    cmd.args(["demo", "--session-dir"])
-        .arg(&session)
-        .arg("--config")
-        .arg(small_learner_config(&dir, 4));
-    cmd.arg("--control-config")
-        .arg(slow_control_config(&dir))
-        .arg("--control-bin")
-        .arg(bin("control-node"));
+    let cmd = demo_command(
+        &session,
+        &small_learner_config(&dir, 4),
+        &slow_control_config(&dir),
+    );
     let mut demo = Proc::spawn(cmd);
     demo.wait_for_line("control-node serving", Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(2500));
@@ -268,15 +278,11 @@ fn ctrl_c_stops_demo_and_control_node_cleanly() {
 #[test]
 fn crash_of_the_control_node_is_reported_not_hung() {
     let dir = tempdir("crash");
-    let mut cmd = Command::new(bin("learner-node"));
-    cmd.args(["demo", "--session-dir"])
-        .arg(dir.join("s"))
-        .arg("--config")
-        .arg(small_learner_config(&dir, 4));
-    cmd.arg("--control-config")
-        .arg(slow_control_config(&dir))
-        .arg("--control-bin")
-        .arg(bin("control-node"));
+    let cmd = demo_command(
+        &dir.join("s"),
+        &small_learner_config(&dir, 4),
+        &slow_control_config(&dir),
+    );
     let mut demo = Proc::spawn(cmd);
     demo.wait_for_line("control-node serving", Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(1000));
@@ -409,15 +415,11 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
     let dir = tempdir("resume");
     let session = dir.join("s");
     let run = || {
-        let mut cmd = Command::new(bin("learner-node"));
-        cmd.args(["demo", "--session-dir"])
-            .arg(&session)
-            .arg("--config")
-            .arg(small_learner_config(&dir, 4));
-        cmd.arg("--control-config")
-            .arg(small_control_config(&dir, 0.0))
-            .arg("--control-bin")
-            .arg(bin("control-node"));
+        let cmd = demo_command(
+            &session,
+            &small_learner_config(&dir, 4),
+            &small_control_config(&dir, 0.0),
+        );
         Proc::spawn(cmd)
     };
     let mut first = run();
@@ -457,15 +459,7 @@ fn user_supplied_onnx_networks_give_lpips_and_features() {
         dir.join("cnn.onnx")
     );
     std::fs::write(&cfg, text).unwrap();
-    let mut cmd = Command::new(bin("learner-node"));
-    cmd.args(["demo", "--session-dir"])
-        .arg(&session)
-        .arg("--config")
-        .arg(&cfg);
-    cmd.arg("--control-config")
-        .arg(small_control_config(&dir, 0.0))
-        .arg("--control-bin")
-        .arg(bin("control-node"));
+    let cmd = demo_command(&session, &cfg, &small_control_config(&dir, 0.0));
     let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
     let report: serde_json::Value =
