@@ -1,9 +1,9 @@
 //! The control node's TOML configuration: serde defaults for every key,
 //! unknown keys rejected, errors that name the key and the file.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use serde::{Deserialize, Serialize};
 
 /// Everything the control node can be configured with.
@@ -183,32 +183,13 @@ impl Default for ViewpointSection {
     }
 }
 
+impl protocol::app::TomlConfig for Config {
+    fn check(&self) -> anyhow::Result<()> {
+        self.validate()
+    }
+}
+
 impl Config {
-    /// Loads `path`, or the embedded defaults when `path` is `None`.
-    pub fn load(path: Option<&Path>) -> anyhow::Result<Self> {
-        let Some(path) = path else {
-            return Ok(Self::default());
-        };
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read config file {}", path.display()))?;
-        Self::parse(&text, path)
-    }
-
-    /// Parses TOML text that came from `origin` (named in errors).
-    pub fn parse(text: &str, origin: &Path) -> anyhow::Result<Self> {
-        let config: Config = toml::from_str(text).map_err(|e| {
-            anyhow::anyhow!(
-                "invalid config file {}: {}",
-                origin.display(),
-                e.to_string().trim_end()
-            )
-        })?;
-        config
-            .validate()
-            .with_context(|| format!("invalid config file {}", origin.display()))?;
-        Ok(config)
-    }
-
     /// Checks values that parse but make no sense.
     pub fn validate(&self) -> anyhow::Result<()> {
         let v = &self.viewpoints;
@@ -292,17 +273,11 @@ impl Config {
     }
 }
 
-/// Where a relative path in a config file is resolved from.
-pub fn relative_to(config: Option<&Path>, p: &Path) -> PathBuf {
-    match config.and_then(Path::parent) {
-        Some(dir) if p.is_relative() => dir.join(p),
-        _ => p.to_path_buf(),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use protocol::app::TomlConfig;
+    use std::path::Path;
 
     #[test]
     fn defaults_round_trip_through_toml() {

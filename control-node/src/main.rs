@@ -11,6 +11,7 @@ use control_node::config::{Backend, Config};
 use control_node::rig;
 use control_node::service::EVALUATION_ID_BASE;
 use control_node::viewpoints::ViewpointSet;
+use protocol::app::TomlConfig;
 use protocol::shm::{ShmConfig, ShmServer};
 use protocol::{serve, Encoding, Image, ImageLayout, ServeOptions};
 
@@ -98,24 +99,9 @@ enum ConfigAction {
     },
 }
 
-fn init_logging(verbose: u8) {
-    let default = match verbose {
-        0 => "info",
-        1 => "debug",
-        _ => "trace",
-    };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
-}
-
 fn main() {
     let cli = Cli::parse();
-    init_logging(cli.verbose);
+    protocol::app::init_logging(cli.verbose);
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(2);

@@ -186,11 +186,12 @@ fn target_outside_the_workspace_is_rejected_naming_the_bound() {
 }
 
 #[test]
-fn refused_moves_never_reach_the_backend() {
+fn unknown_viewpoint_is_refused_before_any_motion_naming_the_valid_ids() {
     let cfg = Config::default();
     let mut service = rig::sim_service(&cfg).unwrap();
     let mut frame = NoFrame;
     use protocol::ControlService;
+    let before = service.hold().unwrap().joint_positions;
     let err = service
         .move_and_capture(&protocol::MoveAndCapture { viewpoint_id: 9999 }, &mut frame)
         .unwrap_err();
@@ -203,6 +204,12 @@ fn refused_moves_never_reach_the_backend() {
             }
         ),
         "{err:?}"
+    );
+    assert!(err.to_string().contains("candidates are 0.."), "{err}");
+    assert_eq!(
+        service.hold().unwrap().joint_positions,
+        before,
+        "the arm moved for a refused request"
     );
 }
 

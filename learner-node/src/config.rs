@@ -1,9 +1,7 @@
 //! The learner's TOML configuration: serde defaults, unknown keys rejected,
 //! errors that name the key and the file.
 
-use std::path::Path;
-
-use anyhow::{bail, Context};
+use anyhow::bail;
 use serde::{Deserialize, Serialize};
 
 /// Everything the learner can be configured with.
@@ -184,32 +182,13 @@ impl Default for SessionSection {
     }
 }
 
+impl protocol::app::TomlConfig for Config {
+    fn check(&self) -> anyhow::Result<()> {
+        self.validate()
+    }
+}
+
 impl Config {
-    /// Loads `path`, or the embedded defaults when `path` is `None`.
-    pub fn load(path: Option<&Path>) -> anyhow::Result<Self> {
-        let Some(path) = path else {
-            return Ok(Self::default());
-        };
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read config file {}", path.display()))?;
-        Self::parse(&text, path)
-    }
-
-    /// Parses TOML text that came from `origin` (named in errors).
-    pub fn parse(text: &str, origin: &Path) -> anyhow::Result<Self> {
-        let config: Config = toml::from_str(text).map_err(|e| {
-            anyhow::anyhow!(
-                "invalid config file {}: {}",
-                origin.display(),
-                e.to_string().trim_end()
-            )
-        })?;
-        config
-            .validate()
-            .with_context(|| format!("invalid config file {}", origin.display()))?;
-        Ok(config)
-    }
-
     /// Checks values that parse but make no sense.
     pub fn validate(&self) -> anyhow::Result<()> {
         if self.session.steps < 2 {
@@ -273,6 +252,8 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use protocol::app::TomlConfig;
+    use std::path::Path;
 
     #[test]
     fn unknown_key_is_named_with_the_file() {

@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 use learner_node::config::Config;
 use learner_node::demo::{default_session_root, run_demo, DemoOptions};
 use learner_node::session::{new_session_dir, run_session};
+use protocol::app::TomlConfig;
 use protocol::shm::{ShmClient, ShmConfig};
 use protocol::{ControlClient, Timeouts};
 
@@ -70,24 +71,9 @@ enum ConfigAction {
     },
 }
 
-fn init_logging(verbose: u8) {
-    let default = match verbose {
-        0 => "info",
-        1 => "debug",
-        _ => "trace",
-    };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
-}
-
 fn main() {
     let cli = Cli::parse();
-    init_logging(cli.verbose);
+    protocol::app::init_logging(cli.verbose);
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)) {

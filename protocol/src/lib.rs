@@ -24,6 +24,7 @@
 //! server.join().unwrap();
 //! ```
 
+pub mod app;
 pub mod client;
 pub mod error;
 pub mod image;
