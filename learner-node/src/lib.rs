@@ -19,6 +19,8 @@ pub mod operator;
 pub mod pose;
 pub mod ppo;
 pub mod recon;
+pub mod record;
+pub mod replay;
 pub mod report;
 pub mod reward;
 pub mod session;

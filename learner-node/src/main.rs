@@ -54,10 +54,43 @@ enum Command {
         #[arg(long)]
         session_dir: Option<PathBuf>,
     },
+    /// Inspect a session recording (`session.mcap`).
+    Record {
+        #[command(subcommand)]
+        action: RecordAction,
+    },
+    /// Train the reward model and the policy again from a recording, without
+    /// the arm, and write a new report.
+    Replay {
+        /// The recording (a session directory's `session.mcap`).
+        file: PathBuf,
+        /// New directory for the replayed session (default: a new one under ./sessions/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Learner TOML config; the recorded one when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Inspect the configuration.
     Config {
         #[command(subcommand)]
         action: ConfigAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum RecordAction {
+    /// Report the channels, message counts and time range of FILE, decoding
+    /// every message; a truncated or damaged file is recovered into a new one
+    /// (exit status 3 when the file was damaged).
+    Check {
+        file: PathBuf,
+        /// Where to write the recovered file (default: FILE with `.recovered.mcap`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -99,6 +132,33 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             action: ConfigAction::Show { config },
         } => {
             print!("{}", Config::load(config.as_deref())?.to_toml());
+        }
+        Command::Record {
+            action: RecordAction::Check { file, out, json },
+        } => {
+            let rec = learner_node::record::read(&file)?;
+            let report = learner_node::record::check(&rec);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{report}");
+            }
+            if rec.damage.is_some() {
+                let out = out.unwrap_or_else(|| file.with_extension("recovered.mcap"));
+                let n = learner_node::record::recover(&rec, &out)?;
+                eprintln!("recovered {n} whole messages into {}", out.display());
+                std::process::exit(3);
+            }
+        }
+        Command::Replay { file, out, config } => {
+            let config = match config {
+                Some(p) => Some(Config::load(Some(&p))?),
+                None => None,
+            };
+            let out = out.unwrap_or_else(|| new_session_dir(default_session_root()));
+            let report = learner_node::replay::replay(&file, &out, config, stop)?;
+            print!("{}", learner_node::report::markdown(&report));
+            println!("replayed session directory: {}", out.display());
         }
         Command::Demo {
             config,

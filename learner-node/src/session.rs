@@ -36,6 +36,7 @@ use crate::operator::{FileOperator, Operator, Query, Side, SyntheticOperator};
 use crate::ppo::Policy;
 use crate::recon::grid::{GridConfig, GridReconstructor};
 use crate::recon::{JobControl, ReconJob, Reconstructor, SceneModel, View};
+use crate::record::{self, Recorder};
 use crate::reward::{LabelledPair, RewardModel};
 use crate::store::{now, Preference, Segment, Store};
 
@@ -147,6 +148,20 @@ pub struct Session<'a, T: ClientTransport> {
     rounds: Vec<RoundRecord>,
     lpips: Option<crate::onnx::Lpips>,
     features: Box<dyn FeatureExtractor>,
+    /// `session.mcap` (none when replaying a recording).
+    recorder: Option<Recorder>,
+    /// The round whose captures are being taken.
+    round: u32,
+}
+
+/// Whether a session drives the arm or learns again from what a recording holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Captures, questions and reconstructions as they come; recorded to `session.mcap`.
+    Live,
+    /// Everything is already in the session directory (imported from a
+    /// recording): no new captures or questions, only learning and evaluation.
+    Replay,
 }
 
 /// Ids are viewpoint ids on the wire; the environment uses candidate indices.
@@ -176,6 +191,17 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                         tracing::info!("control node is back; the session continues");
                     }
                     let path = c.meta.path_length_m;
+                    // Recorded before it is cached: a capture the cache holds (and so
+                    // is never taken again) is always in the recording too.
+                    if let Some(r) = &mut self.recorder {
+                        let names: Vec<String> = self
+                            .description
+                            .joints
+                            .iter()
+                            .map(|j| j.name.clone())
+                            .collect();
+                        r.capture(&c, self.round, &names, &self.k)?;
+                    }
                     self.cache.insert(&c)?;
                     return Ok(path);
                 }
@@ -280,6 +306,17 @@ impl<'a, T: ClientTransport> Session<'a, T> {
         }
         self.store
             .set_reconstruction(seg, &path.display().to_string(), &scores)?;
+        if let Some(r) = &mut self.recorder {
+            r.json(
+                record::RECONSTRUCTION_TOPIC,
+                &record::ReconstructionRecord {
+                    segment: seg,
+                    backend: self.backend.name().to_string(),
+                    model_path: path.display().to_string(),
+                    scores,
+                },
+            )?;
+        }
         Ok(())
     }
 
@@ -291,13 +328,26 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             trajectories.len() as u64,
             &format!("round {round}: segments"),
         );
+        self.round = round;
         for ids in trajectories {
             for &id in &ids {
                 self.capture(id)?;
             }
-            let seg = self
-                .store
-                .add_segment(round, &ids, self.path_length(&ids))?;
+            let length = self.path_length(&ids);
+            let seg = self.store.add_segment(round, &ids, length)?;
+            if let Some(r) = &mut self.recorder {
+                r.json(
+                    record::SEGMENT_TOPIC,
+                    &Segment {
+                        id: seg,
+                        round,
+                        viewpoints: ids.clone(),
+                        path_length_m: length,
+                        model_path: None,
+                        scores: None,
+                    },
+                )?;
+            }
             if let Some((s, job)) = pending.take() {
                 self.finish(s, job)?;
             }
@@ -445,18 +495,22 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 "b": segs[j].viewpoints.iter().map(|id| self.description.viewpoint(*id).map(|v| v.0.world_from_camera)).collect::<Vec<_>>(),
             });
             // Durable before it is used.
-            self.store.add_preference(
-                &Preference {
-                    pair: q.pair,
-                    segment_a: segs[i].id,
-                    segment_b: segs[j].id,
-                    mu,
-                    operator: operator.name().into(),
-                    model_ids: ids.clone(),
-                    time: now(),
-                },
-                &poses,
-            )?;
+            let preference = Preference {
+                pair: q.pair,
+                segment_a: segs[i].id,
+                segment_b: segs[j].id,
+                mu,
+                operator: operator.name().into(),
+                model_ids: ids.clone(),
+                time: now(),
+            };
+            self.store.add_preference(&preference, &poses)?;
+            if let Some(r) = &mut self.recorder {
+                r.json(
+                    record::PREFERENCE_TOPIC,
+                    &record::PreferenceRecord { preference, poses },
+                )?;
+            }
         }
         Ok(())
     }
@@ -531,6 +585,9 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             segment_roi_psnr: MeanStd::of(&roi).map(|m| m.mean),
         };
         tracing::info!(round, preferences = rec.preferences, holdout_accuracy = ?rec.reward_holdout_accuracy, train_accuracy = rec.train_accuracy_fmt(), "reward model and policy trained");
+        if let Some(r) = &mut self.recorder {
+            r.json(record::ROUND_TOPIC, &rec)?;
+        }
         self.rounds.retain(|r| r.round != round);
         self.rounds.push(rec);
         write_json(&self.dir.join("rounds.json"), &self.rounds)?;
@@ -738,6 +795,17 @@ pub fn run_session<T: ClientTransport>(
     dir: &Path,
     stop: &AtomicBool,
 ) -> anyhow::Result<Report> {
+    run_session_in(client, cfg, dir, stop, Mode::Live)
+}
+
+/// [`run_session`], live or over a directory a recording was imported into.
+pub fn run_session_in<T: ClientTransport>(
+    client: &mut ControlClient<T>,
+    cfg: &Config,
+    dir: &Path,
+    stop: &AtomicBool,
+    mode: Mode,
+) -> anyhow::Result<Report> {
     let started = Instant::now();
     fs::create_dir_all(dir.join("recon"))
         .with_context(|| format!("cannot create session directory {}", dir.display()))?;
@@ -759,7 +827,27 @@ pub fn run_session<T: ClientTransport>(
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
     let k = description.intrinsics;
+    let recorder = match mode {
+        Mode::Live => {
+            let path = dir.join(record::FILE_NAME);
+            let resumed = path.exists();
+            let mut r = Recorder::open(&path)?;
+            r.json(
+                record::SESSION_TOPIC,
+                &record::SessionRecord {
+                    config: serde_json::to_value(cfg)?,
+                    description: description.clone(),
+                    resumed,
+                    version: env!("CARGO_PKG_VERSION").into(),
+                },
+            )?;
+            Some(r)
+        }
+        Mode::Replay => None,
+    };
     let mut s = Session {
+        recorder,
+        round: 0,
         client,
         cfg: cfg.clone(),
         dir: dir.to_path_buf(),
@@ -826,7 +914,7 @@ pub fn run_session<T: ClientTransport>(
         let mut ids: Vec<u32> = s.description.candidates.iter().map(|v| v.id).collect();
         ids.shuffle(&mut rng);
         ids.truncate(steps);
-        if t >= done {
+        if t >= done && mode == Mode::Live {
             explore.push(ids);
         }
     }
@@ -855,7 +943,7 @@ pub fn run_session<T: ClientTransport>(
     // Steps 3–5: questions, reward model, policy.
     let have = s.store.preferences()?.len();
     let first = cfg.rlhf.initial_queries as usize;
-    if have < first {
+    if have < first && mode == Mode::Live {
         s.ask(
             first - have,
             QuerySelection::Random,
@@ -884,14 +972,18 @@ pub fn run_session<T: ClientTransport>(
             .filter(|x| x.round == round)
             .count();
         let mut trajs = Vec::new();
-        for _ in have..cfg.rlhf.segments_per_round as usize {
+        let wanted = match mode {
+            Mode::Live => cfg.rlhf.segments_per_round as usize,
+            Mode::Replay => 0,
+        };
+        for _ in have..wanted {
             let start = rng.random_range(0..a);
             trajs.push(s.policy_trajectory(&policy, &data, start, false, &mut rng)?);
         }
         s.run_segments(round, trajs)?;
         let target = first + round as usize * cfg.rlhf.queries_per_round as usize;
         let have = s.store.preferences()?.len();
-        if have < target {
+        if have < target && mode == Mode::Live {
             s.ask(
                 target - have,
                 cfg.rlhf.query_selection,
@@ -920,6 +1012,10 @@ pub fn run_session<T: ClientTransport>(
         wall_s: started.elapsed().as_secs_f64(),
     };
     write_json(&dir.join("report.json"), &report)?;
+    if let Some(mut r) = s.recorder.take() {
+        r.json(record::REPORT_TOPIC, &report)?;
+        r.finish()?;
+    }
     fs::write(dir.join("report.md"), crate::report::markdown(&report))
         .context("cannot write report.md")?;
     crate::report::plots(

@@ -144,6 +144,26 @@ impl Store {
         Ok(self.conn.last_insert_rowid())
     }
 
+    /// Adds a segment under its own id (importing a recording); a segment
+    /// already there is left as it is.
+    pub fn import_segment(&self, s: &Segment) -> Result<(), StoreError> {
+        self.conn
+            .execute(
+                "INSERT OR IGNORE INTO segments (id, round, viewpoints, path_length_m, model_path, scores, created) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                params![
+                    s.id,
+                    s.round,
+                    serde_json::to_string(&s.viewpoints).unwrap(),
+                    s.path_length_m,
+                    s.model_path,
+                    s.scores.map(|x| serde_json::to_string(&x).unwrap()),
+                    now()
+                ],
+            )
+            .map_err(self.sq())?;
+        Ok(())
+    }
+
     /// Records a segment's reconstruction and scores.
     pub fn set_reconstruction(
         &self,

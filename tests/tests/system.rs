@@ -3,60 +3,9 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use tests::{bin, unique_prefix, Proc};
-
-fn tempdir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!(
-        "prefview-{name}-{}-{}",
-        std::process::id(),
-        unique_prefix("d").rsplit('-').next().unwrap()
-    ));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// A whole RLHF session in seconds: few, small segments and tiny models.
-fn small_learner_config(dir: &std::path::Path, trajectories: u32) -> std::path::PathBuf {
-    let p = dir.join("learner.toml");
-    std::fs::write(
-        &p,
-        format!(
-            "[session]\ntrajectories = {trajectories}\nsteps = 4\nseed = 3\n\n[link]\nconnect_timeout_s = 20\nreconnect_timeout_s = 60\n\n\
-             [rlhf]\ninitial_queries = 4\nrounds = 1\nsegments_per_round = 2\nqueries_per_round = 2\n\n\
-             [recon.grid]\ninner_voxels = 16\nz_voxels = 6\niterations = 30\ncoarse_iterations = 10\nbatch_rays = 512\n\n\
-             [ppo]\nlearning_rate = 1e-3\nn_steps = 64\nupdates_per_round = 2\n\n\
-             [evaluation]\ntrajectories = 1\noracle_candidates = 2\noracle_iterations = 10\n"
-        ),
-    )
-    .unwrap();
-    p
-}
-
-/// `learner-node demo` into `session` with the given learner and control configs.
-fn demo_command(
-    session: &std::path::Path,
-    learner: &std::path::Path,
-    control: &std::path::Path,
-) -> Command {
-    let mut cmd = Command::new(bin("learner-node"));
-    cmd.args(["demo", "--session-dir"])
-        .arg(session)
-        .arg("--config")
-        .arg(learner);
-    cmd.arg("--control-config")
-        .arg(control)
-        .arg("--control-bin")
-        .arg(bin("control-node"));
-    cmd
-}
-
-/// A control node with a small camera and viewpoint set.
-fn small_control_config(dir: &std::path::Path, time_scale: f64) -> std::path::PathBuf {
-    let p = dir.join("control.toml");
-    std::fs::write(&p, format!("[arm]\nsim_time_scale = {time_scale}\n\n[camera]\nwidth = 64\nheight = 48\n\n[viewpoints]\ncount = 20\nevaluation_count = 2\n")).unwrap();
-    p
-}
+use tests::{
+    bin, demo_command, small_control_config, small_learner_config, tempdir, unique_prefix, Proc,
+};
 
 #[test]
 fn demo_runs_a_session_and_writes_its_directory() {
