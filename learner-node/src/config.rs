@@ -26,6 +26,8 @@ pub struct Config {
     pub evaluation: EvaluationSection,
     /// Optional networks from files the user supplies.
     pub models: ModelsSection,
+    /// The operator's web page (`operator.kind = "web"`, `learner-node serve-ui`).
+    pub ui: crate::web::UiConfig,
 }
 
 /// `[models]`: user-supplied ONNX files (nothing is downloaded).
@@ -212,12 +214,13 @@ impl Config {
                 self.operator.mistake_rate
             );
         }
-        if self.operator.kind != "synthetic" && self.operator.kind != "file" {
+        if !["synthetic", "file", "web"].contains(&self.operator.kind.as_str()) {
             bail!(
-                "operator.kind must be \"synthetic\" or \"file\" (got {:?})",
+                "operator.kind must be \"synthetic\", \"file\" or \"web\" (got {:?})",
                 self.operator.kind
             );
         }
+        self.ui.check()?;
         match (self.recon.backend.as_str(), &self.recon.external) {
             ("grid", _) | ("external", Some(_)) => {}
             ("external", None) => bail!("recon.backend = \"external\" needs a [recon.external] table with name, train, render, work_dir, timeout_s"),

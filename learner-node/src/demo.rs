@@ -116,6 +116,23 @@ pub fn run_demo(opts: &DemoOptions, stop: &AtomicBool) -> anyhow::Result<Report>
         }
     };
     cmd.arg("--config").arg(&control_config);
+    // The control node is this demo's child: when the learner dies, even by
+    // SIGKILL, the kernel stops the arm's node too (SIGTERM: it stops cleanly).
+    #[cfg(target_os = "linux")]
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        let parent = libc::getpid();
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The parent may already be gone between fork and prctl.
+            if libc::getppid() != parent {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        });
+    }
     tracing::info!(control_bin = %bin.display(), %prefix, "starting the control node");
     let child = cmd
         .spawn()

@@ -10,16 +10,30 @@ use protocol::{Encoding, Image};
 /// Writes an `rgb8` or `mono8` image as PNG.
 pub fn write_png(path: &Path, image: &Image) -> anyhow::Result<()> {
     let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut enc = png::Encoder::new(BufWriter::new(file), image.width, image.height);
+    encode(BufWriter::new(file), image).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Encodes tightly packed rgb8 (3 channels) or mono8 bytes as PNG in memory.
+pub fn encode_png(
+    width: u32,
+    height: u32,
+    channels: usize,
+    data: &[u8],
+) -> anyhow::Result<Vec<u8>> {
+    let mut out = Vec::with_capacity(data.len() / 2);
+    encode(&mut out, &packed(width, height, channels, data)?)?;
+    Ok(out)
+}
+
+fn encode<W: std::io::Write>(out: W, image: &Image) -> anyhow::Result<()> {
+    let mut enc = png::Encoder::new(out, image.width, image.height);
     enc.set_color(match image.encoding {
         Encoding::Rgb8 => png::ColorType::Rgb,
         Encoding::Mono8 => png::ColorType::Grayscale,
     });
     enc.set_depth(png::BitDepth::Eight);
     enc.set_compression(png::Compression::Fast);
-    let mut w = enc
-        .write_header()
-        .with_context(|| format!("cannot write {}", path.display()))?;
+    let mut w = enc.write_header()?;
     let row = (image.width * image.encoding.bytes_per_pixel()) as usize;
     let data: Vec<u8> = if row == image.step as usize {
         image.data.to_vec()
@@ -30,11 +44,21 @@ pub fn write_png(path: &Path, image: &Image) -> anyhow::Result<()> {
             .flat_map(|r| r[..row].iter().copied())
             .collect()
     };
-    w.write_image_data(&data)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    w.finish()
-        .with_context(|| format!("cannot finish {}", path.display()))?;
+    w.write_image_data(&data)?;
+    w.finish()?;
     Ok(())
+}
+
+fn packed(width: u32, height: u32, channels: usize, data: &[u8]) -> anyhow::Result<Image> {
+    let encoding = if channels == 3 {
+        Encoding::Rgb8
+    } else {
+        Encoding::Mono8
+    };
+    Ok(Image::new(
+        protocol::ImageLayout::packed(width, height, encoding),
+        data.to_vec(),
+    )?)
 }
 
 /// Reads an 8-bit RGB or greyscale PNG: (width, height, channels, bytes).
@@ -72,14 +96,5 @@ pub fn write_raw_png(
     channels: usize,
     data: &[u8],
 ) -> anyhow::Result<()> {
-    let encoding = if channels == 3 {
-        Encoding::Rgb8
-    } else {
-        Encoding::Mono8
-    };
-    let image = Image::new(
-        protocol::ImageLayout::packed(width, height, encoding),
-        data.to_vec(),
-    )?;
-    write_png(path, &image)
+    write_png(path, &packed(width, height, channels, data)?)
 }

@@ -25,3 +25,4 @@ pub mod report;
 pub mod reward;
 pub mod session;
 pub mod store;
+pub mod web;

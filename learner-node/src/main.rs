@@ -71,6 +71,19 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Serve the operator's page for a session directory (a running session's,
+    /// or one whose questions are still open) until Ctrl-C.
+    ServeUi {
+        /// The session directory.
+        #[arg(long)]
+        session_dir: PathBuf,
+        /// Learner TOML config (its `[ui]` table); embedded defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Overrides `ui.port` (0: a free one).
+        #[arg(long)]
+        port: Option<u16>,
+    },
     /// Inspect the configuration.
     Config {
         #[command(subcommand)]
@@ -149,6 +162,22 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
                 eprintln!("recovered {n} whole messages into {}", out.display());
                 std::process::exit(3);
             }
+        }
+        Command::ServeUi {
+            session_dir,
+            config,
+            port,
+        } => {
+            let mut config = Config::load(config.as_deref())?;
+            if let Some(p) = port {
+                config.ui.port = p;
+            }
+            let ui = learner_node::web::UiServer::start(&config.ui, &session_dir)?;
+            eprintln!("operator page: {}", ui.url);
+            while !stop.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            ui.stop();
         }
         Command::Replay { file, out, config } => {
             let config = match config {

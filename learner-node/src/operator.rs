@@ -57,6 +57,9 @@ pub struct OperatorConfig {
     pub answer_timeout_s: f64,
     /// Seed of the synthetic operator's noise.
     pub seed: u64,
+    /// Asynchronous operators (the web page): answers to wait for before the
+    /// first reward model is trained; later rounds train on what is there.
+    pub min_answers_before_training: u32,
 }
 
 impl Default for OperatorConfig {
@@ -68,6 +71,7 @@ impl Default for OperatorConfig {
             indifference_db: 0.05,
             answer_timeout_s: 600.0,
             seed: 5,
+            min_answers_before_training: 4,
         }
     }
 }
@@ -78,6 +82,27 @@ pub trait Operator {
     fn name(&self) -> &str;
     /// The answer to `q`.
     fn answer(&mut self, q: &Query) -> anyhow::Result<f64>;
+    /// True when questions are posted to the store and answered elsewhere
+    /// (the web page) while the session goes on; [`Operator::answer`] is then never called.
+    fn asynchronous(&self) -> bool {
+        false
+    }
+}
+
+/// The person at the web page: questions are posted to the store, answers
+/// arrive there from the page (see [`crate::web`]).
+pub struct WebOperator;
+
+impl Operator for WebOperator {
+    fn name(&self) -> &str {
+        "web"
+    }
+    fn answer(&mut self, _q: &Query) -> anyhow::Result<f64> {
+        bail!("the web operator answers asynchronously through the page")
+    }
+    fn asynchronous(&self) -> bool {
+        true
+    }
 }
 
 /// The synthetic operator.

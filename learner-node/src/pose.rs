@@ -1,6 +1,6 @@
 //! Conversions between the wire pose and nalgebra.
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3};
 use protocol::Pose;
 
 /// `Pose` (quaternion x, y, z, w) to an isometry, refusing non-finite or non-unit rotations.
@@ -31,4 +31,21 @@ pub fn to_wire(iso: &Isometry3<f64>) -> Pose {
         translation: [iso.translation.x, iso.translation.y, iso.translation.z],
         rotation_xyzw: [q.i, q.j, q.k, q.w],
     }
+}
+
+/// The camera at `eye` looking at `target` in the optical frame (z forward,
+/// x right, y down) with base_link's z up (its x when looking straight down).
+pub fn look_at(eye: Point3<f64>, target: Point3<f64>) -> Isometry3<f64> {
+    let z = (target - eye).normalize();
+    let up = if z.cross(&Vector3::z()).norm() < 1e-6 {
+        Vector3::x()
+    } else {
+        Vector3::z()
+    };
+    let x = z.cross(&up).normalize();
+    let y = z.cross(&x);
+    Isometry3::from_parts(
+        Translation3::from(eye.coords),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_basis_unchecked(&[x, y, z])),
+    )
 }

@@ -32,13 +32,13 @@ use crate::coverage::Coverage;
 use crate::env::{EnvData, ReplayEnv};
 use crate::features::{FeatureExtractor, PooledFeatures};
 use crate::metrics::{score, Scores};
-use crate::operator::{FileOperator, Operator, Query, Side, SyntheticOperator};
+use crate::operator::{FileOperator, Operator, Query, Side, SyntheticOperator, WebOperator};
 use crate::ppo::Policy;
 use crate::recon::grid::{GridConfig, GridReconstructor};
 use crate::recon::{JobControl, ReconJob, Reconstructor, SceneModel, View};
 use crate::record::{self, Recorder};
 use crate::reward::{LabelledPair, RewardModel};
-use crate::store::{now, Preference, Segment, Store};
+use crate::store::{now, Preference, Question, Segment, Store};
 
 /// A new session directory name under `root`: `<root>/<UTC time>-<pid>`.
 pub fn new_session_dir(root: &Path) -> PathBuf {
@@ -150,6 +150,8 @@ pub struct Session<'a, T: ClientTransport> {
     features: Box<dyn FeatureExtractor>,
     /// `session.mcap` (none when replaying a recording).
     recorder: Option<Recorder>,
+    /// Answers already in the recording.
+    recorded_pairs: std::collections::HashSet<String>,
     /// The round whose captures are being taken.
     round: u32,
 }
@@ -446,6 +448,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             .preferences()?
             .into_iter()
             .map(|p| p.pair)
+            .chain(self.store.questions()?.into_iter().map(|q| q.0.pair))
             .collect();
         let mut candidates: Vec<(usize, usize)> = Vec::new();
         for i in 0..segs.len() {
@@ -489,11 +492,25 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 a: self.side(&segs[i]),
                 b: self.side(&segs[j]),
             };
-            let mu = operator.answer(&q)?;
             let poses = serde_json::json!({
                 "a": segs[i].viewpoints.iter().map(|id| self.description.viewpoint(*id).map(|v| v.0.world_from_camera)).collect::<Vec<_>>(),
                 "b": segs[j].viewpoints.iter().map(|id| self.description.viewpoint(*id).map(|v| v.0.world_from_camera)).collect::<Vec<_>>(),
             });
+            if operator.asynchronous() {
+                // Posted, not waited for: the page answers while the session goes on.
+                self.store.post_question(
+                    &Question {
+                        pair: q.pair,
+                        segment_a: segs[i].id,
+                        segment_b: segs[j].id,
+                        model_ids: ids.clone(),
+                        created: now(),
+                    },
+                    &poses,
+                )?;
+                continue;
+            }
+            let mu = operator.answer(&q)?;
             // Durable before it is used.
             let preference = Preference {
                 pair: q.pair,
@@ -505,14 +522,61 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 time: now(),
             };
             self.store.add_preference(&preference, &poses)?;
-            if let Some(r) = &mut self.recorder {
+            self.record_answers()?;
+        }
+        Ok(())
+    }
+
+    /// Records answers the recording does not hold yet (the page stores them
+    /// from its own thread; the synthetic and file operators through [`Self::ask`]).
+    fn record_answers(&mut self) -> anyhow::Result<()> {
+        let Some(r) = &mut self.recorder else {
+            return Ok(());
+        };
+        for p in self.store.preferences()? {
+            if self.recorded_pairs.insert(p.pair.clone()) {
+                let poses = self.store.poses(&p.pair)?;
                 r.json(
                     record::PREFERENCE_TOPIC,
-                    &record::PreferenceRecord { preference, poses },
+                    &record::PreferenceRecord {
+                        preference: p,
+                        poses,
+                    },
                 )?;
             }
         }
         Ok(())
+    }
+
+    /// Asynchronous operators: waits until `n` answers are stored (or every
+    /// posted question is answered), at most `operator.answer_timeout_s`.
+    fn wait_for_answers(&mut self, n: usize, what: &str) -> anyhow::Result<()> {
+        let started = Instant::now();
+        let mut told = false;
+        loop {
+            self.stopped()?;
+            let qs = self.store.questions()?;
+            let answered = qs.iter().filter(|q| q.1).count();
+            if answered >= n.min(qs.len()) {
+                return Ok(());
+            }
+            if !told {
+                tracing::info!(
+                    answered,
+                    waiting_for = n.min(qs.len()),
+                    "{what}: waiting for the operator's answers on the page"
+                );
+                told = true;
+            }
+            if started.elapsed().as_secs_f64() > self.cfg.operator.answer_timeout_s {
+                if answered >= 2 {
+                    tracing::warn!(answered, "no more answers within operator.answer_timeout_s; going on with what is there");
+                    return Ok(());
+                }
+                bail!("only {answered} of {} questions answered on the operator page within {:.0} s (operator.answer_timeout_s); the questions are kept — run again with the same --session-dir to go on", qs.len(), self.cfg.operator.answer_timeout_s);
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
     }
 
     fn labelled(&self, data: &EnvData) -> anyhow::Result<Vec<LabelledPair>> {
@@ -550,6 +614,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
         data: &EnvData,
         policy: &mut Policy,
     ) -> anyhow::Result<RewardModel> {
+        self.record_answers()?;
         let pairs = self.labelled(data)?;
         let mut reward = RewardModel::new(data.reward_input_dim(), &self.cfg.reward)?;
         let report = reward.train(&pairs, self.cfg.session.seed ^ round as u64)?;
@@ -788,6 +853,44 @@ fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     bar
 }
 
+struct StopOnDrop(Option<crate::web::UiServer>);
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        if let Some(ui) = self.0.take() {
+            ui.stop();
+        }
+    }
+}
+
+/// Pairs whose answers an earlier run already recorded.
+fn recorded_answers(path: &Path) -> std::collections::HashSet<String> {
+    record::read(path)
+        .map(|r| {
+            r.messages
+                .iter()
+                .filter(|m| m.channel.topic == record::PREFERENCE_TOPIC)
+                .filter_map(|m| serde_json::from_slice::<record::PreferenceRecord>(&m.data).ok())
+                .map(|p| p.preference.pair)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The reconstruction backend a configuration names.
+pub fn backend_for(cfg: &Config) -> Arc<dyn Reconstructor> {
+    match &cfg.recon.external {
+        Some(ext) if cfg.recon.backend == "external" => {
+            Arc::new(crate::recon::external::ExternalReconstructor {
+                config: ext.clone(),
+            })
+        }
+        _ => Arc::new(GridReconstructor {
+            config: cfg.recon.grid.clone(),
+        }),
+    }
+}
+
 /// Runs (or resumes) a whole session in `dir`; returns the report.
 pub fn run_session<T: ClientTransport>(
     client: &mut ControlClient<T>,
@@ -821,16 +924,28 @@ pub fn run_session_in<T: ClientTransport>(
     }
     write_json(&dir.join("description.json"), &description)?;
     let store = Store::open(&dir.join("preferences.sqlite"))?;
+    // The operator's page, for the whole session (stopped when it ends, however it ends).
+    let _ui = match (cfg.operator.kind.as_str(), mode) {
+        ("web", Mode::Live) => {
+            let ui = crate::web::UiServer::start(&cfg.ui, dir)?;
+            tracing::info!(url = %ui.url, "operator page");
+            eprintln!("operator page: {}", ui.url);
+            Some(StopOnDrop(Some(ui)))
+        }
+        _ => None,
+    };
     let cache = CaptureCache::open(&dir.join("captures"))?;
     let rounds: Vec<RoundRecord> = fs::read_to_string(dir.join("rounds.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
     let k = description.intrinsics;
+    let mut resumed_recording = false;
     let recorder = match mode {
         Mode::Live => {
             let path = dir.join(record::FILE_NAME);
             let resumed = path.exists();
+            resumed_recording = resumed;
             let mut r = Recorder::open(&path)?;
             r.json(
                 record::SESSION_TOPIC,
@@ -846,6 +961,10 @@ pub fn run_session_in<T: ClientTransport>(
         Mode::Replay => None,
     };
     let mut s = Session {
+        recorded_pairs: match &recorder {
+            Some(_) if resumed_recording => recorded_answers(&dir.join(record::FILE_NAME)),
+            _ => Default::default(),
+        },
         recorder,
         round: 0,
         client,
@@ -855,16 +974,7 @@ pub fn run_session_in<T: ClientTransport>(
         k,
         cache,
         store,
-        backend: match &cfg.recon.external {
-            Some(ext) if cfg.recon.backend == "external" => {
-                Arc::new(crate::recon::external::ExternalReconstructor {
-                    config: ext.clone(),
-                })
-            }
-            _ => Arc::new(GridReconstructor {
-                config: cfg.recon.grid.clone(),
-            }),
-        },
+        backend: backend_for(cfg),
         eval: vec![],
         rounds,
         lpips: match &cfg.models.lpips_onnx {
@@ -937,8 +1047,10 @@ pub fn run_session_in<T: ClientTransport>(
             &dir.join("queries"),
             Duration::from_secs_f64(cfg.operator.answer_timeout_s),
         )),
+        "web" => Box::new(WebOperator),
         _ => Box::new(SyntheticOperator::new(&cfg.operator)),
     };
+    let asynchronous = operator.asynchronous() && mode == Mode::Live;
 
     // Steps 3–5: questions, reward model, policy.
     let have = s.store.preferences()?.len();
@@ -961,6 +1073,10 @@ pub fn run_session_in<T: ClientTransport>(
     } else {
         Policy::new(obs_dim, a, cfg.ppo.hidden)?
     };
+    if asynchronous {
+        let n = cfg.operator.min_answers_before_training.max(2) as usize;
+        s.wait_for_answers(n, "first reward model")?;
+    }
     let mut reward = s.learn(0, &data, &mut policy)?;
 
     // Online rounds.
@@ -992,6 +1108,10 @@ pub fn run_session_in<T: ClientTransport>(
                 operator.as_mut(),
                 &mut rng,
             )?;
+        }
+        if asynchronous && round == cfg.rlhf.rounds {
+            // The last model learns from every question asked.
+            s.wait_for_answers(usize::MAX, "final reward model")?;
         }
         reward = s.learn(round, &data, &mut policy)?;
     }

@@ -99,6 +99,9 @@ impl Store {
                 )));
             }
         }
+        // The operator page answers from its own connection while the session reads.
+        conn.busy_timeout(std::time::Duration::from_secs(10))
+            .map_err(sq)?;
         conn.pragma_update(None, "journal_mode", "WAL")
             .map_err(sq)?;
         conn.pragma_update(None, "synchronous", "FULL")
@@ -112,7 +115,13 @@ impl Store {
              CREATE TABLE IF NOT EXISTS preferences (
                  id INTEGER PRIMARY KEY, pair TEXT NOT NULL UNIQUE,
                  segment_a INTEGER NOT NULL REFERENCES segments(id), segment_b INTEGER NOT NULL REFERENCES segments(id),
-                 mu REAL NOT NULL, operator TEXT NOT NULL, poses TEXT NOT NULL, model_ids TEXT NOT NULL, time REAL NOT NULL);",
+                 mu REAL NOT NULL, operator TEXT NOT NULL, poses TEXT NOT NULL, model_ids TEXT NOT NULL, time REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS questions (
+                 pair TEXT PRIMARY KEY, segment_a INTEGER NOT NULL REFERENCES segments(id),
+                 segment_b INTEGER NOT NULL REFERENCES segments(id), poses TEXT NOT NULL,
+                 model_ids TEXT NOT NULL, created REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS answer_keys (
+                 key TEXT PRIMARY KEY, pair TEXT NOT NULL, mu REAL NOT NULL);",
         )
         .map_err(sq)?;
         Ok(Self {
@@ -230,6 +239,21 @@ impl Store {
         Ok(n == 1)
     }
 
+    /// The camera poses stored with an answer (`{"a": [...], "b": [...]}`).
+    pub fn poses(&self, pair: &str) -> Result<serde_json::Value, StoreError> {
+        let t: Option<String> = self
+            .conn
+            .query_row(
+                "SELECT poses FROM preferences WHERE pair = ?1",
+                [pair],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(self.sq())?;
+        Ok(t.and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or(serde_json::Value::Null))
+    }
+
     /// All answers, oldest first.
     pub fn preferences(&self) -> Result<Vec<Preference>, StoreError> {
         let mut st = self.conn.prepare("SELECT pair, segment_a, segment_b, mu, operator, model_ids, time FROM preferences ORDER BY id").map_err(self.sq())?;
@@ -248,6 +272,148 @@ impl Store {
             })
             .map_err(self.sq())?;
         rows.collect::<Result<_, _>>().map_err(self.sq())
+    }
+}
+
+/// A question waiting for the operator (asynchronous operators: the web page).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Question {
+    pub pair: String,
+    pub segment_a: i64,
+    pub segment_b: i64,
+    pub model_ids: Vec<String>,
+    /// Unix seconds.
+    pub created: f64,
+}
+
+/// What became of one submitted answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AnswerOutcome {
+    /// Committed now.
+    Stored,
+    /// The same idempotency key was stored before: nothing new, the first answer stands.
+    Repeat,
+    /// The pair already has an answer under another key: refused.
+    AlreadyAnswered,
+    /// No such question.
+    UnknownPair,
+}
+
+impl Store {
+    /// Posts a question (idempotent: a pair posted or answered before is left alone).
+    pub fn post_question(
+        &self,
+        q: &Question,
+        poses: &serde_json::Value,
+    ) -> Result<bool, StoreError> {
+        for seg in [q.segment_a, q.segment_b] {
+            let known: Option<i64> = self
+                .conn
+                .query_row("SELECT id FROM segments WHERE id = ?1", [seg], |r| r.get(0))
+                .optional()
+                .map_err(self.sq())?;
+            if known.is_none() {
+                return Err(StoreError::UnknownSegment {
+                    pair: q.pair.clone(),
+                    segment: seg,
+                });
+            }
+        }
+        let n = self
+            .conn
+            .execute(
+                "INSERT OR IGNORE INTO questions (pair, segment_a, segment_b, poses, model_ids, created) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![q.pair, q.segment_a, q.segment_b, poses.to_string(), serde_json::to_string(&q.model_ids).unwrap(), q.created],
+            )
+            .map_err(self.sq())?;
+        Ok(n == 1)
+    }
+
+    /// Every posted question, oldest first, with whether it has an answer.
+    pub fn questions(&self) -> Result<Vec<(Question, bool)>, StoreError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT q.pair, q.segment_a, q.segment_b, q.model_ids, q.created, p.pair IS NOT NULL
+                 FROM questions q LEFT JOIN preferences p ON p.pair = q.pair ORDER BY q.created, q.pair",
+            )
+            .map_err(self.sq())?;
+        let rows = st
+            .query_map([], |r| {
+                let ids: String = r.get(3)?;
+                Ok((
+                    Question {
+                        pair: r.get(0)?,
+                        segment_a: r.get(1)?,
+                        segment_b: r.get(2)?,
+                        model_ids: serde_json::from_str(&ids).unwrap_or_default(),
+                        created: r.get(4)?,
+                    },
+                    r.get::<_, bool>(5)?,
+                ))
+            })
+            .map_err(self.sq())?;
+        rows.collect::<Result<_, _>>().map_err(self.sq())
+    }
+
+    /// Stores the operator's answer to a posted question under an idempotency
+    /// key, in one transaction committed (synchronous=FULL) before returning.
+    pub fn answer(
+        &mut self,
+        pair: &str,
+        mu: f64,
+        operator: &str,
+        key: &str,
+    ) -> Result<AnswerOutcome, StoreError> {
+        let path = self.path.clone();
+        let sq = move |source| StoreError::Sqlite {
+            path: path.clone(),
+            source,
+        };
+        let tx = self
+            .conn
+            .transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)
+            .map_err(&sq)?;
+        let seen: Option<String> = tx
+            .query_row("SELECT pair FROM answer_keys WHERE key = ?1", [key], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(&sq)?;
+        if let Some(p) = seen {
+            return Ok(if p == pair {
+                AnswerOutcome::Repeat
+            } else {
+                AnswerOutcome::AlreadyAnswered
+            });
+        }
+        let q: Option<(i64, i64, String, String)> = tx
+            .query_row(
+                "SELECT segment_a, segment_b, poses, model_ids FROM questions WHERE pair = ?1",
+                [pair],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
+            )
+            .optional()
+            .map_err(&sq)?;
+        let Some((a, b, poses, ids)) = q else {
+            return Ok(AnswerOutcome::UnknownPair);
+        };
+        let n = tx
+            .execute(
+                "INSERT OR IGNORE INTO preferences (pair, segment_a, segment_b, mu, operator, poses, model_ids, time) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![pair, a, b, mu, operator, poses, ids, now()],
+            )
+            .map_err(&sq)?;
+        if n == 0 {
+            return Ok(AnswerOutcome::AlreadyAnswered);
+        }
+        tx.execute(
+            "INSERT INTO answer_keys (key, pair, mu) VALUES (?1, ?2, ?3)",
+            params![key, pair, mu],
+        )
+        .map_err(&sq)?;
+        tx.commit().map_err(&sq)?;
+        Ok(AnswerOutcome::Stored)
     }
 }
 

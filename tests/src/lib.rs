@@ -3,6 +3,8 @@
 //! Helpers live here; the tests are in `tests/`. Every spawned process is
 //! killed when its [`Proc`] is dropped, so a failing test never leaves one behind.
 
+pub mod cdp;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

@@ -374,8 +374,24 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
     let mut first = run();
     // Kill the learner hard once the first answers are stored.
     first.wait_for_line("reward model and policy trained", Duration::from_secs(120));
+    let learner_pid = first.child.id();
     first.signal(libc::SIGKILL);
     let _ = first.finish(Duration::from_secs(10));
+    // Its control node does not outlive it (parent-death signal).
+    let pattern = format!("prefview/demo-{learner_pid} ");
+    let gone = Instant::now();
+    while Command::new("pgrep")
+        .args(["-f", &pattern])
+        .status()
+        .unwrap()
+        .success()
+    {
+        assert!(
+            gone.elapsed() < Duration::from_secs(10),
+            "the killed learner's control node is still running"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let (status, out) = run().finish(Duration::from_secs(300));
     assert!(status.success(), "resumed session failed:\n{out}");
     let report: serde_json::Value =

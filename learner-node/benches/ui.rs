@@ -1,0 +1,152 @@
+//! `cargo bench -p learner-node --bench ui`: how fast the operator page
+//! answers a view change.
+//!
+//! A real session (the demo's learner and control configs, the simulated arm
+//! in-process over the memory transport, the web operator) runs until its
+//! first questions are posted; then the page's render endpoint is asked, over
+//! HTTP as the browser asks it, for a sweep of orbit views of both sides of a
+//! pair at the page's 256×192, with and without the ROI highlight. Prints one
+//! JSON line per case: `p50_ms`, `p95_ms` (request to last byte) and the
+//! server's own `render_p50_ms`, and the first (cold, model load + ROI lift) request.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use learner_node::config::Config;
+use learner_node::demo::{DEMO_CONFIG, DEMO_CONTROL_CONFIG};
+use learner_node::session::run_session;
+use protocol::app::TomlConfig;
+use protocol::{memory, serve, ControlClient, ServeOptions, Timeouts};
+
+const TOKEN: &str = "bench-token-0123456789abcdef";
+
+/// GET `path`; returns (status, headers, body).
+fn get(port: u16, path: &str) -> (u16, String, Vec<u8>) {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-PrefView-Token: {TOKEN}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut buf = Vec::new();
+    s.read_to_end(&mut buf).unwrap();
+    let split = buf
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("HTTP response");
+    let head = String::from_utf8_lossy(&buf[..split]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (status, head, buf[split + 4..].to_vec())
+}
+
+fn pct(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn main() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut cfg = Config::parse(DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
+    cfg.operator.kind = "web".into();
+    cfg.ui.port = port;
+    cfg.ui.token = TOKEN.into();
+    let control = control_node::config::Config::parse(
+        DEMO_CONTROL_CONFIG,
+        std::path::Path::new("demo-control.toml"),
+    )
+    .unwrap();
+    let dir = std::env::temp_dir().join(format!("prefview-bench-ui-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (client_end, server_end) = memory::pair();
+    let mut service = control_node::rig::sim_service(&control).expect("simulated arm");
+    let server = std::thread::spawn(move || {
+        let _ = serve(server_end, &mut service, &ServeOptions::default());
+    });
+    let stop = Arc::new(AtomicBool::new(false));
+    let session = {
+        let (stop, dir, cfg) = (stop.clone(), dir.clone(), cfg.clone());
+        std::thread::spawn(move || {
+            let mut client = ControlClient::new(client_end, Timeouts::default());
+            let _ = run_session(&mut client, &cfg, &dir, &stop);
+        })
+    };
+    let started = Instant::now();
+    let pair = loop {
+        std::thread::sleep(Duration::from_millis(500));
+        if started.elapsed() > Duration::from_secs(900) {
+            panic!("no question posted in 15 min");
+        }
+        if TcpStream::connect(("127.0.0.1", port)).is_err() {
+            continue;
+        }
+        let (code, _, body) = get(port, "/api/state");
+        if code != 200 {
+            continue;
+        }
+        let state: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        if let Some(p) = state["pending"].as_array().and_then(|p| p.first()) {
+            break p["pair"].as_str().unwrap().to_string();
+        }
+    };
+    eprintln!(
+        "first question after {:.0} s; measuring",
+        started.elapsed().as_secs_f64()
+    );
+    let t = Instant::now();
+    let (code, _, _) = get(port, &format!("/api/render?pair={pair}&side=a"));
+    assert_eq!(code, 200);
+    let cold_ms = t.elapsed().as_secs_f64() * 1e3;
+    let _ = get(port, &format!("/api/render?pair={pair}&side=b"));
+    for roi in [false, true] {
+        let (mut total, mut server) = (vec![], vec![]);
+        for i in 0..40 {
+            let side = if i % 2 == 0 { "a" } else { "b" };
+            let az = -60.0 + 3.0 * i as f64;
+            let el = 40.0 + (i % 7) as f64 * 4.0;
+            let path = format!(
+                "/api/render?pair={pair}&side={side}&az={az}&el={el}&dist=0.5&roi={}",
+                roi as u8
+            );
+            let t = Instant::now();
+            let (code, head, body) = get(port, &path);
+            total.push(t.elapsed().as_secs_f64() * 1e3);
+            assert_eq!(code, 200, "{head}");
+            assert!(body.starts_with(b"\x89PNG"));
+            if i == 10 {
+                let p =
+                    std::env::temp_dir().join(format!("prefview-ui-bench-roi{}.png", roi as u8));
+                std::fs::write(&p, &body).unwrap();
+            }
+            let ms = head
+                .lines()
+                .find_map(|l| l.strip_prefix("X-Render-Ms: "))
+                .and_then(|v| v.trim().parse::<f64>().ok())
+                .unwrap_or(f64::NAN);
+            server.push(ms);
+        }
+        println!(
+            "{}",
+            serde_json::json!({"case": if roi {"render 256x192 with ROI"} else {"render 256x192"},
+                "requests": total.len(),
+                "p50_ms": (pct(&mut total, 0.5) * 10.0).round() / 10.0,
+                "p95_ms": (pct(&mut total, 0.95) * 10.0).round() / 10.0,
+                "render_p50_ms": (pct(&mut server, 0.5) * 10.0).round() / 10.0,
+                "cold_first_ms": cold_ms.round()})
+        );
+    }
+    stop.store(true, Ordering::Relaxed);
+    let _ = session.join();
+    let _ = server.join();
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,738 @@
+//! The operator's web page: two reconstructions side by side, rotatable and
+//! zoomable, the ROI highlighted on demand, each segment's viewpoints drawn
+//! as a line in their order, and left / right / can't tell.
+//!
+//! Views are rendered on the server from the reconstruction backend (the
+//! models the session saved), so what the operator judges is what the reward
+//! is learned from. Questions and answers live in the preference store: the
+//! page answers from its own SQLite connection, each answer committed before
+//! the page shows it as saved, one answer per idempotency key, so a double
+//! click or a resubmitted request stores one answer and a learner restart
+//! loses no question.
+//!
+//! Security for a LAN tool: a token (printed at start) is required for every
+//! request that reads models or writes answers; the Host header must name
+//! this server (no DNS rebinding); writes are POSTs whose Origin, when sent,
+//! must be this server. Anything else is 403, with a JSON body saying why.
+
+use std::collections::HashSet;
+use std::io::{Cursor, Read};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use nalgebra::{Isometry3, Point3, Vector3};
+use protocol::{CameraIntrinsics, Description};
+use serde::{Deserialize, Serialize};
+use tiny_http::{Header, Method, Request, Response, Server};
+
+use crate::recon::{Reconstructor, SceneModel};
+use crate::store::{AnswerOutcome, Store};
+
+const PAGE: &str = include_str!("../assets/ui/index.html");
+
+/// `[ui]`: where the page is served and how it renders.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UiConfig {
+    /// Address to bind; 127.0.0.1 keeps the page on this host. For the lab LAN
+    /// bind 0.0.0.0 and list the names the operator's browser uses in `allowed_hosts`.
+    pub bind: String,
+    /// TCP port; 0 picks a free one (printed at start).
+    pub port: u16,
+    /// The access token; a random one is made at start when empty.
+    pub token: String,
+    /// Extra `host[:port]` values accepted in the Host header (e.g. `inspect-pc.lab:8765`).
+    pub allowed_hosts: Vec<String>,
+    /// Size of the rendered views, pixels.
+    pub render_width: u32,
+    pub render_height: u32,
+    /// Request threads (renders run on rayon inside each).
+    pub workers: usize,
+}
+
+impl Default for UiConfig {
+    fn default() -> Self {
+        Self {
+            bind: "127.0.0.1".into(),
+            port: 8765,
+            token: String::new(),
+            allowed_hosts: vec![],
+            render_width: 256,
+            render_height: 192,
+            workers: 4,
+        }
+    }
+}
+
+impl UiConfig {
+    /// Checks the values, naming the key.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.bind.parse::<std::net::IpAddr>().is_err() {
+            bail!(
+                "ui.bind must be an IP address such as \"127.0.0.1\" or \"0.0.0.0\" (got {:?})",
+                self.bind
+            );
+        }
+        if !(16..=2048).contains(&self.render_width) || !(16..=2048).contains(&self.render_height) {
+            bail!("ui.render_width and ui.render_height must be within 16..=2048 pixels");
+        }
+        if self.workers == 0 {
+            bail!("ui.workers must be at least 1");
+        }
+        if !self.token.is_empty() && self.token.len() < 16 {
+            bail!("ui.token must be at least 16 characters (or empty for a random one)");
+        }
+        Ok(())
+    }
+}
+
+/// A camera on an orbit around `target`: azimuth/elevation in degrees, distance in metres.
+pub fn orbit_pose(target: Point3<f64>, az_deg: f64, el_deg: f64, dist: f64) -> Isometry3<f64> {
+    let (az, el) = (az_deg.to_radians(), el_deg.to_radians());
+    let eye = target + Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * dist;
+    crate::pose::look_at(eye, target)
+}
+
+/// The orbit (az, el, dist) that sees `target` from `eye`.
+pub fn orbit_of(target: Point3<f64>, eye: Point3<f64>) -> (f64, f64, f64) {
+    let v = eye - target;
+    let dist = v.norm().max(1e-6);
+    (
+        v.y.atan2(v.x).to_degrees(),
+        (v.z / dist).clamp(-1.0, 1.0).asin().to_degrees(),
+        dist,
+    )
+}
+
+const ROI_CELL_M: f64 = 0.006;
+
+fn cell(p: &Point3<f64>) -> (i32, i32, i32) {
+    (
+        (p.x / ROI_CELL_M).floor() as i32,
+        (p.y / ROI_CELL_M).floor() as i32,
+        (p.z / ROI_CELL_M).floor() as i32,
+    )
+}
+
+/// One side's model with what the page draws over it.
+pub struct Loaded {
+    model: Box<dyn SceneModel>,
+    /// Surface cells inside the ROI: masked pixels of the segment's captures
+    /// lifted to 3D with the model's own depth.
+    roi: HashSet<(i32, i32, i32)>,
+    /// Camera centres of the segment's viewpoints, in order.
+    path: Vec<Point3<f64>>,
+}
+
+/// What a render request asks for.
+#[derive(Debug, Clone, Copy)]
+pub struct ViewRequest {
+    pub az_deg: f64,
+    pub el_deg: f64,
+    pub dist_m: f64,
+    pub roi: bool,
+}
+
+/// Shared state of the page's request threads.
+pub struct App {
+    dir: PathBuf,
+    store: Mutex<Store>,
+    description: Description,
+    backend: Arc<dyn Reconstructor>,
+    models: Mutex<Vec<(i64, Arc<Loaded>)>>,
+    token: String,
+    hosts: Vec<String>,
+    k: CameraIntrinsics,
+    target: Point3<f64>,
+    initial: (f64, f64, f64),
+}
+
+#[derive(Debug, Serialize)]
+struct SideInfo {
+    segment: i64,
+    viewpoints: Vec<u32>,
+    path_length_m: f64,
+    round: u32,
+}
+
+#[derive(Debug, Serialize)]
+struct PairInfo {
+    pair: String,
+    a: SideInfo,
+    b: SideInfo,
+}
+
+#[derive(Debug, Serialize)]
+struct State {
+    scene: String,
+    answered: usize,
+    total: usize,
+    pending: Vec<PairInfo>,
+    initial_view: [f64; 3],
+    render_size: [u32; 2],
+}
+
+#[derive(Debug, Deserialize)]
+struct AnswerBody {
+    pair: String,
+    /// `left` (= a), `right` (= b) or `equal`.
+    choice: String,
+    /// Idempotency key: the page makes one per pair and resends it on retry.
+    key: String,
+}
+
+fn json_response<T: Serialize>(status: u16, body: &T) -> Response<Cursor<Vec<u8>>> {
+    Response::from_data(serde_json::to_vec(body).expect("JSON"))
+        .with_status_code(status)
+        .with_header(header("Content-Type", "application/json"))
+        .with_header(header("Cache-Control", "no-store"))
+}
+
+fn error(status: u16, message: impl Into<String>) -> Response<Cursor<Vec<u8>>> {
+    json_response(status, &serde_json::json!({ "error": message.into() }))
+}
+
+fn header(name: &str, value: &str) -> Header {
+    Header::from_bytes(name.as_bytes(), value.as_bytes()).expect("valid header")
+}
+
+fn query(url: &str) -> Vec<(String, String)> {
+    url.split_once('?')
+        .map(|(_, q)| {
+            q.split('&')
+                .map(|kv| {
+                    let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+                    (k.to_string(), percent_decode(v))
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn percent_decode(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        match b[i] {
+            b'%' if i + 2 < b.len() => match u8::from_str_radix(&s[i + 1..i + 3], 16) {
+                Ok(v) => {
+                    out.push(v);
+                    i += 3;
+                    continue;
+                }
+                Err(_) => out.push(b'%'),
+            },
+            b'+' => out.push(b' '),
+            c => out.push(c),
+        }
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn constant_time_eq(a: &str, b: &str) -> bool {
+    a.len() == b.len()
+        && a.bytes()
+            .zip(b.bytes())
+            .fold(0u8, |acc, (x, y)| acc | (x ^ y))
+            == 0
+}
+
+fn random_token() -> String {
+    use rand::Rng;
+    let mut rng = rand::rng();
+    (0..32)
+        .map(|_| format!("{:x}", rng.random_range(0..16u8)))
+        .collect()
+}
+
+impl App {
+    /// Opens the session directory the page serves (its description, config and store).
+    pub fn open(dir: &Path, cfg: &UiConfig, token: String, port: u16) -> anyhow::Result<Self> {
+        let description: Description = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("description.json")).with_context(|| {
+                format!(
+                    "{} has no description.json: is it a session directory?",
+                    dir.display()
+                )
+            })?,
+        )
+        .context("description.json")?;
+        let config: crate::config::Config = match std::fs::read_to_string(dir.join("config.json")) {
+            Ok(t) => serde_json::from_str(&t).context("config.json")?,
+            Err(_) => crate::config::Config::default(),
+        };
+        let store = Store::open(&dir.join("preferences.sqlite"))?;
+        let target = crate::session::look_at_target(&description);
+        let first = description
+            .candidates
+            .first()
+            .context("the session's description has no candidate viewpoints")?;
+        let eye = crate::pose::from_wire(&first.world_from_camera)
+            .map_err(anyhow::Error::msg)?
+            .translation
+            .vector;
+        // Farther out than the cameras were, so their path is in front of the view.
+        let (az, el, d) = orbit_of(target, Point3::from(eye));
+        let initial = (az, el.max(45.0), d * 2.5);
+        let s = cfg.render_width as f64 / description.intrinsics.width as f64;
+        let k = CameraIntrinsics {
+            width: cfg.render_width,
+            height: cfg.render_height,
+            fx: description.intrinsics.fx * s,
+            fy: description.intrinsics.fy * s,
+            cx: cfg.render_width as f64 / 2.0,
+            cy: cfg.render_height as f64 / 2.0,
+        };
+        let mut hosts: Vec<String> = ["127.0.0.1", "localhost", "[::1]"]
+            .iter()
+            .map(|h| format!("{h}:{port}"))
+            .collect();
+        hosts.push(format!("{}:{port}", cfg.bind));
+        hosts.extend(cfg.allowed_hosts.iter().cloned());
+        Ok(Self {
+            dir: dir.into(),
+            store: Mutex::new(store),
+            backend: crate::session::backend_for(&config),
+            description,
+            models: Mutex::new(vec![]),
+            token,
+            hosts,
+            k,
+            target,
+            initial,
+        })
+    }
+
+    fn segment(&self, id: i64) -> anyhow::Result<crate::store::Segment> {
+        self.store
+            .lock()
+            .unwrap()
+            .segments()?
+            .into_iter()
+            .find(|s| s.id == id)
+            .with_context(|| format!("no segment {id}"))
+    }
+
+    /// The model of a segment, loaded once (the last few are kept).
+    pub fn loaded(&self, segment: i64) -> anyhow::Result<Arc<Loaded>> {
+        if let Some((_, l)) = self
+            .models
+            .lock()
+            .unwrap()
+            .iter()
+            .find(|(s, _)| *s == segment)
+        {
+            return Ok(l.clone());
+        }
+        let seg = self.segment(segment)?;
+        let path = seg
+            .model_path
+            .clone()
+            .with_context(|| format!("segment {segment} has no reconstruction yet"))?;
+        let model = self
+            .backend
+            .load(Path::new(&path))
+            .with_context(|| format!("loading the reconstruction of segment {segment}"))?;
+        let mut roi = HashSet::new();
+        let mut path_points = vec![];
+        for vp in &seg.viewpoints {
+            let Some((v, _)) = self.description.viewpoint(*vp) else {
+                continue;
+            };
+            let pose = crate::pose::from_wire(&v.world_from_camera).map_err(anyhow::Error::msg)?;
+            path_points.push(Point3::from(pose.translation.vector));
+            let Ok((mw, mh, 1, mask)) = crate::imageio::read_png(
+                &self.dir.join("captures").join(format!("vp{vp}-roi.png")),
+            ) else {
+                continue;
+            };
+            let kk = self.description.intrinsics;
+            if (mw, mh) != (kk.width, kk.height) {
+                continue;
+            }
+            let r = model.render(&pose, &kk);
+            for y in 0..mh as usize {
+                for x in 0..mw as usize {
+                    let j = y * mw as usize + x;
+                    if mask[j] > 127 && r.opacity[j] > 0.5 {
+                        let (o, d) = crate::recon::ray(&pose, &kk, x as f64 + 0.5, y as f64 + 0.5);
+                        roi.insert(cell(&(o + d * r.depth[j] as f64)));
+                    }
+                }
+            }
+        }
+        let l = Arc::new(Loaded {
+            model,
+            roi,
+            path: path_points,
+        });
+        let mut models = self.models.lock().unwrap();
+        models.retain(|(s, _)| *s != segment);
+        models.push((segment, l.clone()));
+        if models.len() > 8 {
+            models.remove(0);
+        }
+        Ok(l)
+    }
+
+    /// Renders one side: the reconstruction, the ROI tint, the viewpoint path. Returns rgb8.
+    pub fn render(&self, l: &Loaded, v: &ViewRequest) -> Vec<u8> {
+        let pose = orbit_pose(self.target, v.az_deg, v.el_deg, v.dist_m);
+        let k = &self.k;
+        let r = l.model.render(&pose, k);
+        let (w, h) = (k.width as usize, k.height as usize);
+        let mut rgb = r.rgb;
+        if v.roi && !l.roi.is_empty() {
+            for y in 0..h {
+                for x in 0..w {
+                    let j = y * w + x;
+                    if r.opacity[j] < 0.5 {
+                        continue;
+                    }
+                    let (o, d) = crate::recon::ray(&pose, k, x as f64 + 0.5, y as f64 + 0.5);
+                    let (cx, cy, cz) = cell(&(o + d * r.depth[j] as f64));
+                    // One cell of slack: two models' surfaces differ by millimetres.
+                    let near = (-1..=1).any(|i| {
+                        (-1..=1)
+                            .any(|k| (-1..=1).any(|m| l.roi.contains(&(cx + i, cy + k, cz + m))))
+                    });
+                    if near {
+                        let p = &mut rgb[j * 3..j * 3 + 3];
+                        p[0] = ((p[0] as u16 + 255) / 2) as u8;
+                        p[1] = (p[1] as u16 / 3) as u8;
+                        p[2] = ((p[2] as u16 + 255) / 2) as u8;
+                    }
+                }
+            }
+        }
+        // The viewpoints in their order: a yellow line, green start, red end.
+        let camera_from_world = pose.inverse();
+        let px: Vec<Option<(f64, f64)>> = l
+            .path
+            .iter()
+            .map(|p| {
+                let c = camera_from_world * p;
+                (c.z > 1e-3).then(|| (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy))
+            })
+            .collect();
+        let mut put = |x: i64, y: i64, c: [u8; 3]| {
+            if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
+                let j = (y as usize * w + x as usize) * 3;
+                rgb[j..j + 3].copy_from_slice(&c);
+            }
+        };
+        for pair in px.windows(2) {
+            if let (Some(a), Some(b)) = (pair[0], pair[1]) {
+                let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 4096);
+                for s in 0..=n {
+                    let t = s as f64 / n as f64;
+                    let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+                    put(x as i64, y as i64, [255, 220, 0]);
+                    put(x as i64 + 1, y as i64, [255, 220, 0]);
+                }
+            }
+        }
+        let last = px.len().saturating_sub(1);
+        for (i, p) in px.iter().enumerate() {
+            if let Some((x, y)) = p {
+                let c = match i {
+                    0 => [0, 230, 0],
+                    i if i == last => [255, 40, 40],
+                    _ => [255, 220, 0],
+                };
+                for dy in -3i64..=3 {
+                    for dx in -3i64..=3 {
+                        if dx * dx + dy * dy <= 9 {
+                            put(*x as i64 + dx, *y as i64 + dy, c);
+                        }
+                    }
+                }
+            }
+        }
+        rgb
+    }
+
+    fn state(&self) -> anyhow::Result<State> {
+        let store = self.store.lock().unwrap();
+        let segs: std::collections::HashMap<i64, crate::store::Segment> =
+            store.segments()?.into_iter().map(|s| (s.id, s)).collect();
+        let questions = store.questions()?;
+        let side = |id: i64| {
+            let s = &segs[&id];
+            SideInfo {
+                segment: id,
+                viewpoints: s.viewpoints.clone(),
+                path_length_m: s.path_length_m,
+                round: s.round,
+            }
+        };
+        Ok(State {
+            scene: self.description.scene.clone(),
+            answered: questions.iter().filter(|q| q.1).count(),
+            total: questions.len(),
+            pending: questions
+                .iter()
+                .filter(|q| !q.1)
+                .map(|(q, _)| PairInfo {
+                    pair: q.pair.clone(),
+                    a: side(q.segment_a),
+                    b: side(q.segment_b),
+                })
+                .collect(),
+            initial_view: [self.initial.0, self.initial.1, self.initial.2],
+            render_size: [self.k.width, self.k.height],
+        })
+    }
+
+    fn pair_segments(&self, pair: &str) -> anyhow::Result<Option<(i64, i64)>> {
+        Ok(self
+            .store
+            .lock()
+            .unwrap()
+            .questions()?
+            .into_iter()
+            .find(|(q, _)| q.pair == pair)
+            .map(|(q, _)| (q.segment_a, q.segment_b)))
+    }
+
+    /// Answers one HTTP request.
+    pub fn handle(&self, req: &mut Request) -> Response<Cursor<Vec<u8>>> {
+        let host = req
+            .headers()
+            .iter()
+            .find(|h| h.field.equiv("Host"))
+            .map(|h| h.value.as_str().to_string());
+        let Some(host) = host.filter(|h| self.hosts.iter().any(|a| a.eq_ignore_ascii_case(h)))
+        else {
+            return error(403, "the Host header does not name this server; add the name you use to ui.allowed_hosts");
+        };
+        let url = req.url().to_string();
+        let path = url.split('?').next().unwrap_or("").to_string();
+        let q = query(&url);
+        let get = |k: &str| q.iter().find(|(n, _)| n == k).map(|(_, v)| v.as_str());
+        let token = req
+            .headers()
+            .iter()
+            .find(|h| h.field.equiv("X-PrefView-Token"))
+            .map(|h| h.value.as_str().to_string())
+            .or_else(|| get("token").map(str::to_string));
+        let authorised = token.is_some_and(|t| constant_time_eq(&t, &self.token));
+        match (req.method(), path.as_str()) {
+            (Method::Get, "/") | (Method::Get, "/index.html") => Response::from_string(PAGE)
+                .with_header(header("Content-Type", "text/html; charset=utf-8"))
+                .with_header(header(
+                    "Content-Security-Policy",
+                    "default-src 'self'; img-src 'self' blob:; style-src 'unsafe-inline'; script-src 'unsafe-inline'; connect-src 'self'",
+                ))
+                .with_header(header("Cache-Control", "no-store")),
+            (_, "/api/state" | "/api/render" | "/api/answer") if !authorised => error(
+                403,
+                "missing or wrong token: open the address the learner printed at start (it ends in ?token=…)",
+            ),
+            (Method::Get, "/api/state") => match self.state() {
+                Ok(s) => json_response(200, &s),
+                Err(e) => error(500, format!("{e:#}")),
+            },
+            (Method::Get, "/api/render") => {
+                let num = |k: &str, d: f64| get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(d);
+                let Some(pair) = get("pair") else {
+                    return error(400, "render needs ?pair=");
+                };
+                let side = get("side").unwrap_or("");
+                let segs = match self.pair_segments(pair) {
+                    Ok(Some(s)) => s,
+                    Ok(None) => return error(404, format!("unknown pair {pair:?}")),
+                    Err(e) => return error(500, format!("{e:#}")),
+                };
+                let seg = match side {
+                    "a" => segs.0,
+                    "b" => segs.1,
+                    _ => return error(400, "side must be \"a\" or \"b\""),
+                };
+                let v = ViewRequest {
+                    az_deg: num("az", self.initial.0),
+                    el_deg: num("el", self.initial.1).clamp(-89.0, 89.0),
+                    dist_m: num("dist", self.initial.2).clamp(0.05, 5.0),
+                    roi: get("roi") == Some("1"),
+                };
+                let t = Instant::now();
+                let l = match self.loaded(seg) {
+                    Ok(l) => l,
+                    Err(e) => return error(409, format!("{e:#}")),
+                };
+                let rgb = self.render(&l, &v);
+                let png = match crate::imageio::encode_png(self.k.width, self.k.height, 3, &rgb) {
+                    Ok(p) => p,
+                    Err(e) => return error(500, format!("{e:#}")),
+                };
+                Response::from_data(png)
+                    // A Content-Length, not chunks: the image is whole in memory.
+                    .with_chunked_threshold(usize::MAX)
+                    .with_header(header("Content-Type", "image/png"))
+                    .with_header(header("Cache-Control", "no-store"))
+                    .with_header(header(
+                        "X-Render-Ms",
+                        &format!("{:.1}", t.elapsed().as_secs_f64() * 1e3),
+                    ))
+            }
+            (Method::Post, "/api/answer") => {
+                let origin = req
+                    .headers()
+                    .iter()
+                    .find(|h| h.field.equiv("Origin"))
+                    .map(|h| h.value.as_str().to_string());
+                if let Some(o) = origin {
+                    if !o.eq_ignore_ascii_case(&format!("http://{host}")) {
+                        return error(403, format!("cross-origin write from {o} refused"));
+                    }
+                }
+                let mut body = String::new();
+                if req
+                    .as_reader()
+                    .take(64 * 1024)
+                    .read_to_string(&mut body)
+                    .is_err()
+                {
+                    return error(400, "the body is not UTF-8 text");
+                }
+                let a: AnswerBody = match serde_json::from_str(&body) {
+                    Ok(a) => a,
+                    Err(e) => {
+                        return error(
+                            400,
+                            format!("the body must be JSON {{\"pair\", \"choice\", \"key\"}}: {e}"),
+                        )
+                    }
+                };
+                let mu = match a.choice.as_str() {
+                    "left" | "a" => 1.0,
+                    "right" | "b" => 0.0,
+                    "equal" => 0.5,
+                    other => {
+                        return error(
+                            400,
+                            format!("choice must be \"left\", \"right\" or \"equal\" (got {other:?})"),
+                        )
+                    }
+                };
+                if a.key.is_empty() || a.key.len() > 200 {
+                    return error(400, "key (the idempotency key) must be 1 to 200 characters");
+                }
+                let outcome = self.store.lock().unwrap().answer(&a.pair, mu, "web", &a.key);
+                let progress = self.state().map(|s| (s.answered, s.total)).unwrap_or((0, 0));
+                match outcome {
+                    Ok(AnswerOutcome::Stored) => {
+                        tracing::info!(pair = %a.pair, choice = %a.choice, "answer stored");
+                        json_response(200, &serde_json::json!({"stored": true, "repeat": false, "answered": progress.0, "total": progress.1}))
+                    }
+                    Ok(AnswerOutcome::Repeat) => json_response(200, &serde_json::json!({"stored": true, "repeat": true, "answered": progress.0, "total": progress.1})),
+                    Ok(AnswerOutcome::AlreadyAnswered) => error(409, format!("pair {} already has an answer; it was kept", a.pair)),
+                    Ok(AnswerOutcome::UnknownPair) => error(404, format!("unknown pair {:?}", a.pair)),
+                    Err(e) => error(500, format!("the answer was NOT stored: {e}")),
+                }
+            }
+            (_, "/" | "/index.html" | "/api/state" | "/api/render") => {
+                error(405, "use GET").with_header(header("Allow", "GET"))
+            }
+            (_, "/api/answer") => error(405, "answers are POSTs").with_header(header("Allow", "POST")),
+            _ => error(404, format!("no such page {path}")),
+        }
+    }
+}
+
+/// The running page.
+pub struct UiServer {
+    /// `http://host:port/?token=…`, what the operator opens.
+    pub url: String,
+    pub token: String,
+    pub port: u16,
+    server: Arc<Server>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl UiServer {
+    /// Binds and serves `dir` until [`UiServer::stop`].
+    pub fn start(cfg: &UiConfig, dir: &Path) -> anyhow::Result<Self> {
+        cfg.check()?;
+        let addr = format!("{}:{}", cfg.bind, cfg.port);
+        let server = Server::http(&addr).map_err(|e| {
+            anyhow::anyhow!("cannot serve the operator page on {addr}: {e} (another program on the port? set ui.port, or 0 for a free one)")
+        })?;
+        let port = server
+            .server_addr()
+            .to_ip()
+            .map(|a| a.port())
+            .unwrap_or(cfg.port);
+        let token = if cfg.token.is_empty() {
+            random_token()
+        } else {
+            cfg.token.clone()
+        };
+        let app = Arc::new(App::open(dir, cfg, token.clone(), port)?);
+        let server = Arc::new(server);
+        let threads = (0..cfg.workers)
+            .map(|_| {
+                let (server, app) = (server.clone(), app.clone());
+                std::thread::spawn(move || {
+                    for mut req in server.incoming_requests() {
+                        let resp = app.handle(&mut req);
+                        let _ = req.respond(resp);
+                    }
+                })
+            })
+            .collect();
+        let shown = if cfg.bind == "0.0.0.0" {
+            "127.0.0.1"
+        } else {
+            &cfg.bind
+        };
+        Ok(Self {
+            url: format!("http://{shown}:{port}/?token={token}"),
+            token,
+            port,
+            server,
+            threads,
+        })
+    }
+
+    /// Stops serving and waits for the request threads.
+    pub fn stop(self) {
+        for _ in &self.threads {
+            self.server.unblock();
+        }
+        for t in self.threads {
+            let _ = t.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn orbit_round_trips_and_looks_at_the_target() {
+        let target = Point3::new(0.4, 0.1, 0.05);
+        let pose = orbit_pose(target, 30.0, 50.0, 0.35);
+        let (az, el, d) = orbit_of(target, Point3::from(pose.translation.vector));
+        assert!((az - 30.0).abs() < 1e-9 && (el - 50.0).abs() < 1e-9 && (d - 0.35).abs() < 1e-12);
+        // Optical z points at the target.
+        let fwd = pose.rotation * Vector3::z();
+        let to = (target - Point3::from(pose.translation.vector)).normalize();
+        assert!((fwd - to).norm() < 1e-9);
+    }
+
+    #[test]
+    fn queries_decode_and_tokens_compare_in_full() {
+        let q = query("/api/render?pair=seg1-seg2&az=-12.5&x=a%20b+c");
+        assert_eq!(q[0], ("pair".into(), "seg1-seg2".into()));
+        assert_eq!(q[2].1, "a b c");
+        assert!(constant_time_eq("abc", "abc"));
+        assert!(!constant_time_eq("abc", "abd") && !constant_time_eq("abc", "ab"));
+        assert_eq!(random_token().len(), 32);
+    }
+}
