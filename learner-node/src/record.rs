@@ -567,21 +567,34 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
         mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into());
     match stream {
         Ok(stream) => {
-            for m in stream {
-                match m {
-                    Ok(m) => messages.push(m),
-                    Err(e) => {
-                        damage = Some(match e {
-                            mcap::McapError::UnexpectedEof => format!(
-                                "the file ends in the middle of a record after {} whole messages (truncated: the writer was killed or the disk filled)",
-                                messages.len()
-                            ),
-                            e => format!("{e} after {} whole messages", messages.len()),
-                        });
-                        break;
+            // mcap 0.26 can panic on a corrupt record length (an unchecked
+            // addition in its reader): a damaged file must still be reported.
+            let hook = std::panic::take_hook();
+            std::panic::set_hook(Box::new(|_| {}));
+            let walked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                for m in stream {
+                    match m {
+                        Ok(m) => messages.push(m),
+                        Err(e) => {
+                            return Some(match e {
+                                mcap::McapError::UnexpectedEof => format!(
+                                    "the file ends in the middle of a record after {} whole messages (truncated: the writer was killed or the disk filled)",
+                                    messages.len()
+                                ),
+                                e => format!("{e} after {} whole messages", messages.len()),
+                            });
+                        }
                     }
                 }
-            }
+                None
+            }));
+            std::panic::set_hook(hook);
+            damage = walked.unwrap_or_else(|_| {
+                Some(format!(
+                    "a corrupt record after {} whole messages (the MCAP reader could not parse it)",
+                    messages.len()
+                ))
+            });
         }
         Err(e) => damage = Some(e.to_string()),
     }
@@ -763,6 +776,36 @@ mod tests {
         assert_eq!(fs::read(&p).unwrap(), b"not a recording at all");
         let e = read(&d.join("absent.mcap")).err().unwrap().to_string();
         assert!(e.contains("cannot read"), "{e}");
+        let _ = fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_corrupt_record_stops_reading_there_and_what_came_before_is_kept() {
+        let d = tmp("corrupt");
+        let p = d.join(FILE_NAME);
+        let mut r = Recorder::open(&p).unwrap();
+        for i in 0..10 {
+            r.json(ROUND_TOPIC, &serde_json::json!({ "round": i })).unwrap();
+        }
+        r.finish().unwrap();
+        let good = read(&p).unwrap();
+        assert!(good.complete && good.messages.len() == 10);
+        // Overwrite the opcode and length of the 6th message with garbage.
+        let mut bytes = fs::read(&p).unwrap();
+        let needle = br#"{"round":5}"#;
+        let at = bytes.windows(needle.len()).position(|w| w == needle).unwrap();
+        let record_start = at - (1 + 8 + 2 + 4 + 8 + 8);
+        bytes[record_start] = 0x05; // a chunk opcode
+        bytes[record_start + 1..record_start + 9].copy_from_slice(&u64::MAX.to_le_bytes());
+        fs::write(&p, &bytes).unwrap();
+        let bad = read(&p).unwrap();
+        assert_eq!(bad.messages.len(), 5);
+        assert!(bad.damage.is_some());
+        let out = d.join("recovered.mcap");
+        assert_eq!(recover(&bad, &out).unwrap(), 5);
+        let back = read(&out).unwrap();
+        assert!(back.complete && back.damage.is_none() && back.messages.len() == 5);
+        assert!(recover(&bad, &out).is_err(), "never overwrites");
         let _ = fs::remove_dir_all(&d);
     }
 
