@@ -30,6 +30,10 @@ services:
       - control-node
     command: ["learner-node", "session", "--config", "/etc/prefview/learner.toml"]
     restart: "no"
+    # The operator's page (operator.kind = "web"): published on the host's
+    # loopback only; the container binds 0.0.0.0 (see learner.toml [ui]).
+    ports:
+      - "127.0.0.1:8765:8765"
 
 volumes:
   sessions:
