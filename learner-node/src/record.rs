@@ -785,7 +785,8 @@ mod tests {
         let p = d.join(FILE_NAME);
         let mut r = Recorder::open(&p).unwrap();
         for i in 0..10 {
-            r.json(ROUND_TOPIC, &serde_json::json!({ "round": i })).unwrap();
+            r.json(ROUND_TOPIC, &serde_json::json!({ "round": i }))
+                .unwrap();
         }
         r.finish().unwrap();
         let good = read(&p).unwrap();
@@ -793,7 +794,10 @@ mod tests {
         // Overwrite the opcode and length of the 6th message with garbage.
         let mut bytes = fs::read(&p).unwrap();
         let needle = br#"{"round":5}"#;
-        let at = bytes.windows(needle.len()).position(|w| w == needle).unwrap();
+        let at = bytes
+            .windows(needle.len())
+            .position(|w| w == needle)
+            .unwrap();
         let record_start = at - (1 + 8 + 2 + 4 + 8 + 8);
         bytes[record_start] = 0x05; // a chunk opcode
         bytes[record_start + 1..record_start + 9].copy_from_slice(&u64::MAX.to_le_bytes());

@@ -726,6 +726,113 @@ mod tests {
         assert!((fwd - to).norm() < 1e-9);
     }
 
+    /// The plane z = 0, grey, fully opaque.
+    struct Plane;
+    impl SceneModel for Plane {
+        fn backend(&self) -> &str {
+            "plane"
+        }
+        fn render(&self, pose: &Isometry3<f64>, k: &CameraIntrinsics) -> crate::recon::Rendered {
+            let n = (k.width * k.height) as usize;
+            let mut depth = vec![0f32; n];
+            for y in 0..k.height as usize {
+                for x in 0..k.width as usize {
+                    let (o, d) = crate::recon::ray(pose, k, x as f64 + 0.5, y as f64 + 0.5);
+                    depth[y * k.width as usize + x] = (-o.z / d.z) as f32;
+                }
+            }
+            crate::recon::Rendered {
+                width: k.width,
+                height: k.height,
+                rgb: vec![100; n * 3],
+                depth,
+                opacity: vec![1.0; n],
+            }
+        }
+        fn save(&self, _: &Path) -> Result<(), crate::recon::ReconError> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn the_roi_is_tinted_on_demand_and_the_path_is_drawn_in_order() {
+        use protocol::ControlService;
+        let d = std::env::temp_dir().join(format!("prefview-web-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let description = protocol::testing::PatternService::default()
+            .describe()
+            .unwrap();
+        let k = CameraIntrinsics {
+            width: 64,
+            height: 48,
+            fx: 60.0,
+            fy: 60.0,
+            cx: 32.0,
+            cy: 24.0,
+        };
+        let target = Point3::new(0.3, 0.0, 0.0);
+        let app = App {
+            dir: d.clone(),
+            store: Mutex::new(Store::open(&d.join("p.sqlite")).unwrap()),
+            description,
+            backend: Arc::new(crate::recon::grid::GridReconstructor::default()),
+            models: Mutex::new(vec![]),
+            token: "t".repeat(16),
+            hosts: vec![],
+            k,
+            target,
+            initial: (0.0, 60.0, 0.5),
+        };
+        // ROI: a 3 cm square of the plane around the target.
+        let mut roi = HashSet::new();
+        for i in -5..5 {
+            for j in -5..5 {
+                roi.insert(cell(&Point3::new(
+                    0.3 + i as f64 * 0.003,
+                    j as f64 * 0.003,
+                    0.0,
+                )));
+            }
+        }
+        let l = Loaded {
+            model: Box::new(Plane),
+            roi,
+            // Two camera centres in front of the orbit camera: a start and an end.
+            path: vec![
+                Point3::new(0.25, -0.05, 0.05),
+                Point3::new(0.35, 0.05, 0.05),
+            ],
+        };
+        let v = |roi| ViewRequest {
+            az_deg: 0.0,
+            el_deg: 60.0,
+            dist_m: 0.5,
+            roi,
+        };
+        let count = |img: &[u8], c: [u8; 3]| img.chunks(3).filter(|p| *p == c).count();
+        let plain = app.render(&l, &v(false));
+        let tinted = app.render(&l, &v(true));
+        let magenta = [177, 33, 177];
+        assert_eq!(count(&plain, magenta), 0);
+        let t = count(&tinted, magenta);
+        assert!(t > 20 && t < 64 * 48 / 4, "{t} tinted pixels");
+        // The target (image centre) is in the ROI; a far corner is not.
+        let at = |img: &[u8], x: usize, y: usize| {
+            [
+                img[(y * 64 + x) * 3],
+                img[(y * 64 + x) * 3 + 1],
+                img[(y * 64 + x) * 3 + 2],
+            ]
+        };
+        assert_eq!(at(&tinted, 32, 24), magenta);
+        assert_eq!(at(&tinted, 2, 2), [100, 100, 100]);
+        // Start green, end red, a yellow line between.
+        assert!(count(&plain, [0, 230, 0]) > 5);
+        assert!(count(&plain, [255, 40, 40]) > 5);
+        assert!(count(&plain, [255, 220, 0]) > 5);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
     #[test]
     fn queries_decode_and_tokens_compare_in_full() {
         let q = query("/api/render?pair=seg1-seg2&az=-12.5&x=a%20b+c");
