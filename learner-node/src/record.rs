@@ -562,7 +562,7 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
     }
     let complete = buf.ends_with(MAGIC) && mcap::read::footer(&buf).is_ok();
     let mut messages = Vec::new();
-    let mut damage = None;
+    let mut damage: Option<String>;
     let stream =
         mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into());
     match stream {
