@@ -209,14 +209,9 @@ impl Store {
         rows.collect::<Result<_, _>>().map_err(self.sq())
     }
 
-    /// Stores an answer durably (committed before returning). Storing the same
-    /// pair again is a no-op that returns `false`: answers are idempotent.
-    pub fn add_preference(
-        &self,
-        p: &Preference,
-        poses: &serde_json::Value,
-    ) -> Result<bool, StoreError> {
-        for seg in [p.segment_a, p.segment_b] {
+    /// Refuses a pair naming a segment the store does not hold.
+    fn known_segments(&self, pair: &str, segments: [i64; 2]) -> Result<(), StoreError> {
+        for seg in segments {
             let known: Option<i64> = self
                 .conn
                 .query_row("SELECT id FROM segments WHERE id = ?1", [seg], |r| r.get(0))
@@ -224,11 +219,22 @@ impl Store {
                 .map_err(self.sq())?;
             if known.is_none() {
                 return Err(StoreError::UnknownSegment {
-                    pair: p.pair.clone(),
+                    pair: pair.to_string(),
                     segment: seg,
                 });
             }
         }
+        Ok(())
+    }
+
+    /// Stores an answer durably (committed before returning). Storing the same
+    /// pair again is a no-op that returns `false`: answers are idempotent.
+    pub fn add_preference(
+        &self,
+        p: &Preference,
+        poses: &serde_json::Value,
+    ) -> Result<bool, StoreError> {
+        self.known_segments(&p.pair, [p.segment_a, p.segment_b])?;
         let n = self
             .conn
             .execute(
@@ -306,19 +312,7 @@ impl Store {
         q: &Question,
         poses: &serde_json::Value,
     ) -> Result<bool, StoreError> {
-        for seg in [q.segment_a, q.segment_b] {
-            let known: Option<i64> = self
-                .conn
-                .query_row("SELECT id FROM segments WHERE id = ?1", [seg], |r| r.get(0))
-                .optional()
-                .map_err(self.sq())?;
-            if known.is_none() {
-                return Err(StoreError::UnknownSegment {
-                    pair: q.pair.clone(),
-                    segment: seg,
-                });
-            }
-        }
+        self.known_segments(&q.pair, [q.segment_a, q.segment_b])?;
         let n = self
             .conn
             .execute(

@@ -23,6 +23,27 @@ fn web_config(dir: &Path, token: Option<&str>) -> PathBuf {
     p
 }
 
+/// The address in an "operator page: URL" line.
+fn page_address(line: &str) -> String {
+    line.split("operator page: ")
+        .nth(1)
+        .unwrap()
+        .trim()
+        .to_string()
+}
+
+/// The port of `http://host:port/...`.
+fn port_of(url: &str) -> u16 {
+    url.split(':')
+        .nth(2)
+        .unwrap()
+        .split('/')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
 /// Starts the session and returns it with the page address it printed.
 fn start(dir: &Path, token: Option<&str>) -> (Proc, String, PathBuf) {
     let session = dir.join("s");
@@ -32,12 +53,7 @@ fn start(dir: &Path, token: Option<&str>) -> (Proc, String, PathBuf) {
         &small_control_config(dir, 0.0),
     ));
     let line = p.wait_for_line("operator page: http", Duration::from_secs(120));
-    let url = line
-        .split("operator page: ")
-        .nth(1)
-        .unwrap()
-        .trim()
-        .to_string();
+    let url = page_address(&line);
     p.wait_for_line(
         "waiting for the operator's answers",
         Duration::from_secs(180),
@@ -204,15 +220,7 @@ fn the_page_refuses_what_it_must_and_stores_each_answer_once() {
     let dir = tempdir("web-http");
     let token = "test-token-0123456789abcdef";
     let (learner, url, session) = start(&dir, Some(token));
-    let port: u16 = url
-        .split(':')
-        .nth(2)
-        .unwrap()
-        .split('/')
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap();
+    let port = port_of(&url);
     let t = ("X-PrefView-Token", token);
     // The page itself needs no token; models and answers do.
     assert_eq!(http(port, "GET", "/", &[], "").0, 200);
@@ -283,79 +291,34 @@ fn the_page_refuses_what_it_must_and_stores_each_answer_once() {
         http(port, "GET", "/api/render?pair=seg98-seg99&side=a", &[t], "").0,
         404
     );
+    let post =
+        |headers: &[(&str, &str)], body: &str| http(port, "POST", "/api/answer", headers, body);
     let body = |choice: &str, key: &str, p: &str| {
         format!(r#"{{"pair":"{p}","choice":"{choice}","key":"{key}"}}"#)
     };
     // Writes: POST only, same-origin only, token required.
     assert_eq!(http(port, "GET", "/api/answer", &[t], "").0, 405);
-    let (code, b) = http(
-        port,
-        "POST",
-        "/api/answer",
+    let (code, b) = post(
         &[t, ("Origin", "http://attacker.example")],
         &body("left", "k1", &pair),
     );
     assert_eq!(code, 403, "{b}");
-    assert_eq!(
-        http(port, "POST", "/api/answer", &[], &body("left", "k1", &pair)).0,
-        403
-    );
-    assert_eq!(http(port, "POST", "/api/answer", &[t], "{not json").0, 400);
-    assert_eq!(
-        http(port, "POST", "/api/answer", &[t], &body("up", "k1", &pair)).0,
-        400
-    );
-    assert_eq!(
-        http(
-            port,
-            "POST",
-            "/api/answer",
-            &[t],
-            &body("left", "k1", "seg98-seg99")
-        )
-        .0,
-        404
-    );
+    assert_eq!(post(&[], &body("left", "k1", &pair)).0, 403);
+    assert_eq!(post(&[t], "{not json").0, 400);
+    assert_eq!(post(&[t], &body("up", "k1", &pair)).0, 400);
+    assert_eq!(post(&[t], &body("left", "k1", "seg98-seg99")).0, 404);
     // Stored once: the same key again is a harmless repeat, another key for the pair a conflict.
     let origin = format!("http://127.0.0.1:{port}");
-    let (code, b) = http(
-        port,
-        "POST",
-        "/api/answer",
-        &[t, ("Origin", &origin)],
-        &body("left", "k1", &pair),
-    );
+    let (code, b) = post(&[t, ("Origin", &origin)], &body("left", "k1", &pair));
     assert_eq!(code, 200, "{b}");
     assert!(b.contains("\"repeat\":false"), "{b}");
-    let (code, b) = http(
-        port,
-        "POST",
-        "/api/answer",
-        &[t],
-        &body("left", "k1", &pair),
-    );
+    let (code, b) = post(&[t], &body("left", "k1", &pair));
     assert_eq!(code, 200, "{b}");
     assert!(b.contains("\"repeat\":true"), "{b}");
-    let (code, b) = http(
-        port,
-        "POST",
-        "/api/answer",
-        &[t],
-        &body("right", "k2", &pair),
-    );
+    let (code, b) = post(&[t], &body("right", "k2", &pair));
     assert_eq!(code, 409, "{b}");
     // A key already used for another pair is refused too.
-    assert_eq!(
-        http(
-            port,
-            "POST",
-            "/api/answer",
-            &[t],
-            &body("right", "k1", &other)
-        )
-        .0,
-        409
-    );
+    assert_eq!(post(&[t], &body("right", "k1", &other)).0, 409);
     let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
     let prefs = store.preferences().unwrap();
     assert_eq!(prefs.len(), 1, "{prefs:?}");
@@ -370,21 +333,8 @@ fn the_page_refuses_what_it_must_and_stores_each_answer_once() {
         c
     });
     let line = ui.wait_for_line("operator page: http", Duration::from_secs(30));
-    let url = line
-        .split("operator page: ")
-        .nth(1)
-        .unwrap()
-        .trim()
-        .to_string();
-    let port: u16 = url
-        .split(':')
-        .nth(2)
-        .unwrap()
-        .split('/')
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap();
+    let url = page_address(&line);
+    let port = port_of(&url);
     let tok = url.split("token=").nth(1).unwrap().to_string();
     let (code, b) = http(port, "GET", &format!("/api/state?token={tok}"), &[], "");
     assert_eq!(code, 200, "{b}");
