@@ -459,17 +459,14 @@ impl Recorder {
             ros::IMAGE_TOPIC,
             index,
             t,
-            &ros::to_cdr(&ros::RosImage::from_image(
-                &c.image,
-                header(ros::CAMERA_FRAME),
-            )),
+            &ros::image_to_cdr(&c.image, header(ros::CAMERA_FRAME)),
         )?;
         if let Some(m) = &c.roi_mask {
             self.put(
                 ros::ROI_MASK_TOPIC,
                 index,
                 t,
-                &ros::to_cdr(&ros::RosImage::from_image(m, header(ros::CAMERA_FRAME))),
+                &ros::image_to_cdr(m, header(ros::CAMERA_FRAME)),
             )?;
         }
         self.put(

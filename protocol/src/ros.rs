@@ -363,6 +363,29 @@ pub fn to_cdr<M: Serialize>(msg: &M) -> Vec<u8> {
     out
 }
 
+/// `sensor_msgs/msg/Image` of a protocol image as CDR, copying the pixels
+/// once (the same bytes as `to_cdr(&RosImage::from_image(..))`).
+pub fn image_to_cdr(image: &Image, header: Header) -> Vec<u8> {
+    let head = RosImage {
+        header,
+        height: image.height,
+        width: image.width,
+        encoding: image.encoding.ros_name().to_string(),
+        is_bigendian: 0,
+        step: image.step,
+        data: vec![],
+    };
+    let mut out = Vec::with_capacity(64 + image.data.len());
+    out.extend_from_slice(&CDR_LE_HEADER);
+    cdr_encoding::to_writer::<_, byteorder::LittleEndian, _>(&mut out, &head)
+        .expect("CDR encoding into memory cannot fail");
+    // `data` is the last field: its sequence length (u32, already aligned) ends the bytes.
+    let n = out.len();
+    out[n - 4..].copy_from_slice(&(image.data.len() as u32).to_le_bytes());
+    out.extend_from_slice(&image.data);
+    out
+}
+
 /// Why a CDR payload could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum CdrError {
@@ -457,6 +480,26 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("not little-endian plain CDR"), "{e}");
+    }
+
+    #[test]
+    fn image_to_cdr_is_the_serde_encoding_with_one_copy() {
+        for (w, h) in [(3, 2), (5, 1), (4, 4)] {
+            let layout = crate::ImageLayout::packed(w, h, crate::Encoding::Rgb8);
+            let img = Image::new(
+                layout,
+                (0..layout.len()).map(|i| i as u8).collect::<Vec<_>>(),
+            )
+            .unwrap();
+            let header = Header {
+                stamp: Time { sec: 7, nanosec: 9 },
+                frame_id: "f".repeat(w as usize),
+            };
+            assert_eq!(
+                image_to_cdr(&img, header.clone()),
+                to_cdr(&RosImage::from_image(&img, header))
+            );
+        }
     }
 
     #[test]
