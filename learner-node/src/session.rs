@@ -527,6 +527,20 @@ impl<'a, T: ClientTransport> Session<'a, T> {
         Ok(())
     }
 
+    /// Questions asked so far: answered ones and, for an asynchronous
+    /// operator, those still waiting on the page (so a resumed session or a
+    /// slow operator never makes the session ask more than configured).
+    fn asked(&self) -> anyhow::Result<usize> {
+        let mut pairs: std::collections::HashSet<String> = self
+            .store
+            .preferences()?
+            .into_iter()
+            .map(|p| p.pair)
+            .collect();
+        pairs.extend(self.store.questions()?.into_iter().map(|q| q.0.pair));
+        Ok(pairs.len())
+    }
+
     /// Records answers the recording does not hold yet (the page stores them
     /// from its own thread; the synthetic and file operators through [`Self::ask`]).
     fn record_answers(&mut self) -> anyhow::Result<()> {
@@ -1053,7 +1067,7 @@ pub fn run_session_in<T: ClientTransport>(
     let asynchronous = operator.asynchronous() && mode == Mode::Live;
 
     // Steps 3–5: questions, reward model, policy.
-    let have = s.store.preferences()?.len();
+    let have = s.asked()?;
     let first = cfg.rlhf.initial_queries as usize;
     if have < first && mode == Mode::Live {
         s.ask(
@@ -1098,7 +1112,7 @@ pub fn run_session_in<T: ClientTransport>(
         }
         s.run_segments(round, trajs)?;
         let target = first + round as usize * cfg.rlhf.queries_per_round as usize;
-        let have = s.store.preferences()?.len();
+        let have = s.asked()?;
         if have < target && mode == Mode::Live {
             s.ask(
                 target - have,

@@ -343,5 +343,22 @@ fn the_page_refuses_what_it_must_and_stores_each_answer_once() {
     assert_eq!(state["total"], 4, "{state}");
     assert_eq!(state["pending"].as_array().unwrap().len(), 3, "{state}");
     drop(ui);
+
+    // A resumed session asks its remaining questions again, and no new ones.
+    let (_learner, url, _) = start(&dir, Some(token));
+    let (code, b) = http(
+        port_of(&url),
+        "GET",
+        &format!("/api/state?token={token}"),
+        &[],
+        "",
+    );
+    assert_eq!(code, 200, "{b}");
+    let state: serde_json::Value = serde_json::from_str(&b).unwrap();
+    assert_eq!(
+        (state["answered"].as_u64(), state["total"].as_u64()),
+        (Some(1), Some(4)),
+        "{state}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
