@@ -234,6 +234,43 @@ impl Browser {
         self.mouse("mouseReleased", x + dx, y + dy, 0, 1);
     }
 
+    /// Touch: fingers start at the centre of `selector` offset by `from`,
+    /// and move to `to` (one entry per finger) in `steps` moves.
+    pub fn touch(&mut self, selector: &str, from: &[(f64, f64)], to: &[(f64, f64)], steps: u32) {
+        let (x, y) = self.centre(selector);
+        self.call(
+            "Emulation.setTouchEmulationEnabled",
+            json!({"enabled": true, "maxTouchPoints": 2}),
+        );
+        let points = |p: &[(f64, f64)]| -> Value {
+            p.iter()
+                .enumerate()
+                .map(|(i, (dx, dy))| json!({"x": x + dx, "y": y + dy, "id": i}))
+                .collect()
+        };
+        self.call(
+            "Input.dispatchTouchEvent",
+            json!({"type": "touchStart", "touchPoints": points(from)}),
+        );
+        for s in 1..=steps {
+            let t = s as f64 / steps as f64;
+            let now: Vec<(f64, f64)> = from
+                .iter()
+                .zip(to)
+                .map(|(a, b)| (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t))
+                .collect();
+            self.call(
+                "Input.dispatchTouchEvent",
+                json!({"type": "touchMove", "touchPoints": points(&now)}),
+            );
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        self.call(
+            "Input.dispatchTouchEvent",
+            json!({"type": "touchEnd", "touchPoints": []}),
+        );
+    }
+
     /// Presses and releases a key (`key` as in KeyboardEvent.key, with its code and key code).
     pub fn key(&mut self, key: &str, code: &str, key_code: u32) {
         for kind in ["keyDown", "keyUp"] {

@@ -104,6 +104,26 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
     std::thread::sleep(Duration::from_millis(500));
     let rotated = b.screenshot(&shots.join("02-rotated.png"));
     assert_ne!(first, rotated, "the view did not change when dragged");
+    // Touch: one finger rotates, two fingers spread apart zoom in.
+    let az = b.eval("window.prefview.view.az").as_f64().unwrap();
+    b.touch(".view[data-side=b]", &[(0.0, 0.0)], &[(-90.0, 0.0)], 6);
+    let az2 = b.eval("window.prefview.view.az").as_f64().unwrap();
+    assert!(
+        az2 > az + 20.0,
+        "a touch drag did not rotate: {az} -> {az2}"
+    );
+    let dist = b.eval("window.prefview.view.dist").as_f64().unwrap();
+    b.touch(
+        ".view[data-side=b]",
+        &[(-20.0, 0.0), (20.0, 0.0)],
+        &[(-80.0, 0.0), (80.0, 0.0)],
+        6,
+    );
+    let dist2 = b.eval("window.prefview.view.dist").as_f64().unwrap();
+    assert!(
+        dist2 < dist * 0.6,
+        "a pinch did not zoom in: {dist} -> {dist2}"
+    );
     // The ROI highlight, by key.
     b.key("r", "KeyR", 82);
     assert_eq!(
