@@ -97,6 +97,7 @@ enum RecordAction {
     /// every message; a truncated or damaged file is recovered into a new one
     /// (exit status 3 when the file was damaged).
     Check {
+        /// The MCAP file (e.g. a session directory's `session.mcap`).
         file: PathBuf,
         /// Where to write the recovered file (default: FILE with `.recovered.mcap`).
         #[arg(long)]
