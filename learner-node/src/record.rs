@@ -257,6 +257,8 @@ pub struct Recorder {
     sync: File,
     channels: BTreeMap<&'static str, u16>,
     next_index: u32,
+    /// Pairs whose answers the file holds (an earlier run's included).
+    answers: std::collections::HashSet<String>,
     /// Bytes handed to the file so far (for the overhead figures).
     pub bytes_written: u64,
 }
@@ -286,6 +288,13 @@ impl Recorder {
                 .map(|m| m.sequence + 1)
                 .max()
                 .unwrap_or(0);
+            rec.answers = prev
+                .messages
+                .iter()
+                .filter(|m| m.channel.topic == PREFERENCE_TOPIC)
+                .filter_map(|m| serde_json::from_slice::<PreferenceRecord>(&m.data).ok())
+                .map(|p| p.preference.pair)
+                .collect();
         }
         rec.flush()?;
         rec.sync.sync_all().map_err(|e| RecordError::Write {
@@ -320,6 +329,7 @@ impl Recorder {
             sync,
             channels: BTreeMap::new(),
             next_index: 0,
+            answers: Default::default(),
             bytes_written: 0,
         };
         if !channels {
@@ -437,6 +447,26 @@ impl Recorder {
         let data = serde_json::to_vec(value).expect("records serialise to JSON");
         self.put(topic, 0, unix_ns(), &data)?;
         self.flush()
+    }
+
+    /// Whether the answer to `pair` is in the file.
+    pub fn has_answer(&self, pair: &str) -> bool {
+        self.answers.contains(pair)
+    }
+
+    /// Records an answer once (a second call for the same pair writes nothing).
+    pub fn answer(
+        &mut self,
+        preference: Preference,
+        poses: serde_json::Value,
+    ) -> Result<(), RecordError> {
+        if self.answers.contains(&preference.pair) {
+            return Ok(());
+        }
+        let pair = preference.pair.clone();
+        self.json(PREFERENCE_TOPIC, &PreferenceRecord { preference, poses })?;
+        self.answers.insert(pair);
+        Ok(())
     }
 
     /// Records a capture: image, mask, camera info, joint states, tf, camera pose and the action.
@@ -637,7 +667,7 @@ pub struct CheckReport {
 }
 
 /// Whether a payload decodes as its schema (ROS messages this project knows, or JSON).
-fn decodes(schema: &str, encoding: &str, data: &[u8]) -> bool {
+pub fn decodes(schema: &str, encoding: &str, data: &[u8]) -> bool {
     use protocol::ros::{from_cdr, CameraInfo, JointState, PoseStamped, RosImage, TfMessage};
     match (encoding, schema) {
         ("json", _) => serde_json::from_slice::<serde_json::Value>(data).is_ok(),

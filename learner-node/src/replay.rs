@@ -95,18 +95,6 @@ pub fn decode(rec: &Recording) -> anyhow::Result<Recorded> {
                         masks.insert(m.sequence, image_from(&msg, Encoding::Mono8).map_err(bad)?);
                     }
                 }
-                ros::CAMERA_INFO_TOPIC => {
-                    ros::from_cdr::<ros::CameraInfo>(&m.data).map_err(|e| bad(e.to_string()))?;
-                }
-                ros::JOINT_STATES_TOPIC => {
-                    ros::from_cdr::<ros::JointState>(&m.data).map_err(|e| bad(e.to_string()))?;
-                }
-                ros::TF_TOPIC => {
-                    ros::from_cdr::<ros::TfMessage>(&m.data).map_err(|e| bad(e.to_string()))?;
-                }
-                ros::CAMERA_POSE_TOPIC => {
-                    ros::from_cdr::<ros::PoseStamped>(&m.data).map_err(|e| bad(e.to_string()))?;
-                }
                 record::SEGMENT_TOPIC => {
                     let s: Segment = serde_json::from_slice(&m.data).map_err(json)?;
                     segments.insert(s.id, s);
@@ -132,7 +120,13 @@ pub fn decode(rec: &Recording) -> anyhow::Result<Recorded> {
                 record::REPORT_TOPIC => {
                     report = Some(serde_json::from_slice(&m.data).map_err(json)?);
                 }
-                _ => {}
+                _ => {
+                    let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
+                    if !record::decodes(schema.unwrap_or(""), &m.channel.message_encoding, &m.data)
+                    {
+                        return Err(bad("does not decode as its schema".into()));
+                    }
+                }
             }
             Ok(())
         })();

@@ -150,8 +150,6 @@ pub struct Session<'a, T: ClientTransport> {
     features: Box<dyn FeatureExtractor>,
     /// `session.mcap` (none when replaying a recording).
     recorder: Option<Recorder>,
-    /// Answers already in the recording.
-    recorded_pairs: std::collections::HashSet<String>,
     /// The round whose captures are being taken.
     round: u32,
 }
@@ -443,13 +441,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             .into_iter()
             .filter(|s| s.scores.is_some())
             .collect();
-        let asked: std::collections::HashSet<String> = self
-            .store
-            .preferences()?
-            .into_iter()
-            .map(|p| p.pair)
-            .chain(self.store.questions()?.into_iter().map(|q| q.0.pair))
-            .collect();
+        let asked = self.asked_pairs()?;
         let mut candidates: Vec<(usize, usize)> = Vec::new();
         for i in 0..segs.len() {
             for j in i + 1..segs.len() {
@@ -530,15 +522,14 @@ impl<'a, T: ClientTransport> Session<'a, T> {
     /// Questions asked so far: answered ones and, for an asynchronous
     /// operator, those still waiting on the page (so a resumed session or a
     /// slow operator never makes the session ask more than configured).
-    fn asked(&self) -> anyhow::Result<usize> {
-        let mut pairs: std::collections::HashSet<String> = self
+    fn asked_pairs(&self) -> anyhow::Result<std::collections::HashSet<String>> {
+        Ok(self
             .store
             .preferences()?
             .into_iter()
             .map(|p| p.pair)
-            .collect();
-        pairs.extend(self.store.questions()?.into_iter().map(|q| q.0.pair));
-        Ok(pairs.len())
+            .chain(self.store.questions()?.into_iter().map(|q| q.0.pair))
+            .collect())
     }
 
     /// Records answers the recording does not hold yet (the page stores them
@@ -548,15 +539,9 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             return Ok(());
         };
         for p in self.store.preferences()? {
-            if self.recorded_pairs.insert(p.pair.clone()) {
+            if !r.has_answer(&p.pair) {
                 let poses = self.store.poses(&p.pair)?;
-                r.json(
-                    record::PREFERENCE_TOPIC,
-                    &record::PreferenceRecord {
-                        preference: p,
-                        poses,
-                    },
-                )?;
+                r.answer(p, poses)?;
             }
         }
         Ok(())
@@ -877,20 +862,6 @@ impl Drop for StopOnDrop {
     }
 }
 
-/// Pairs whose answers an earlier run already recorded.
-fn recorded_answers(path: &Path) -> std::collections::HashSet<String> {
-    record::read(path)
-        .map(|r| {
-            r.messages
-                .iter()
-                .filter(|m| m.channel.topic == record::PREFERENCE_TOPIC)
-                .filter_map(|m| serde_json::from_slice::<record::PreferenceRecord>(&m.data).ok())
-                .map(|p| p.preference.pair)
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
 /// The reconstruction backend a configuration names.
 pub fn backend_for(cfg: &Config) -> Arc<dyn Reconstructor> {
     match &cfg.recon.external {
@@ -954,12 +925,10 @@ pub fn run_session_in<T: ClientTransport>(
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
     let k = description.intrinsics;
-    let mut resumed_recording = false;
     let recorder = match mode {
         Mode::Live => {
             let path = dir.join(record::FILE_NAME);
             let resumed = path.exists();
-            resumed_recording = resumed;
             let mut r = Recorder::open(&path)?;
             r.json(
                 record::SESSION_TOPIC,
@@ -975,10 +944,6 @@ pub fn run_session_in<T: ClientTransport>(
         Mode::Replay => None,
     };
     let mut s = Session {
-        recorded_pairs: match &recorder {
-            Some(_) if resumed_recording => recorded_answers(&dir.join(record::FILE_NAME)),
-            _ => Default::default(),
-        },
         recorder,
         round: 0,
         client,
@@ -1067,7 +1032,7 @@ pub fn run_session_in<T: ClientTransport>(
     let asynchronous = operator.asynchronous() && mode == Mode::Live;
 
     // Steps 3–5: questions, reward model, policy.
-    let have = s.asked()?;
+    let have = s.asked_pairs()?.len();
     let first = cfg.rlhf.initial_queries as usize;
     if have < first && mode == Mode::Live {
         s.ask(
@@ -1112,7 +1077,7 @@ pub fn run_session_in<T: ClientTransport>(
         }
         s.run_segments(round, trajs)?;
         let target = first + round as usize * cfg.rlhf.queries_per_round as usize;
-        let have = s.asked()?;
+        let have = s.asked_pairs()?.len();
         if have < target && mode == Mode::Live {
             s.ask(
                 target - have,
