@@ -39,4 +39,4 @@ pub use error::ControlError;
 pub use image::{Encoding, Image, ImageData, ImageLayout};
 pub use messages::*;
 pub use server::{serve, ControlService, FrameBuffers, FrameSink, ServeOptions};
-pub use transport::{memory, shm, ClientTransport, Incoming, Response, ServerTransport};
+pub use transport::{memory, ros2, shm, ClientTransport, Incoming, Response, ServerTransport};

@@ -27,7 +27,7 @@ pub const TF_TOPIC: &str = "/tf";
 pub const CAMERA_POSE_TOPIC: &str = "/prefview/camera_pose";
 
 /// `builtin_interfaces/msg/Time`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default, Serialize, Deserialize)]
 pub struct Time {
     pub sec: i32,
     pub nanosec: u32,

@@ -12,6 +12,17 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 /// A unique service prefix for one test, so parallel tests never meet.
+/// A ROS 2 domain id for one test process (100..=199), so concurrent test
+/// binaries rarely share discovery traffic; namespaces keep them apart anyway.
+pub fn test_ros_domain() -> u16 {
+    100 + (std::process::id() % 100) as u16
+}
+
+/// A ROS 2 namespace no other test uses.
+pub fn unique_namespace(test: &str) -> String {
+    format!("/{}", unique_prefix(test).replace(['/', '-'], "_"))
+}
+
 pub fn unique_prefix(test: &str) -> String {
     use std::sync::atomic::{AtomicU32, Ordering};
     static N: AtomicU32 = AtomicU32::new(0);

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use protocol::memory::{self, MemoryClient};
+use protocol::ros2::{Ros2Client, Ros2Config};
 use protocol::shm::{ShmClient, ShmConfig};
 use protocol::testing::{
     first_pattern_mismatch, PatternService, HANGING_VIEWPOINT, LARGE_VIEWPOINT, SMALL_VIEWPOINTS,
@@ -14,7 +15,7 @@ use protocol::testing::{
 use protocol::{
     serve, ClientTransport, ControlClient, ControlError, Encoding, ServeOptions, Timeouts,
 };
-use tests::{bin, unique_prefix, Proc};
+use tests::{bin, test_ros_domain, unique_namespace, unique_prefix, Proc};
 
 /// What the suite needs from a transport: a peer it can start and kill, and clients.
 trait Fixture {
@@ -81,6 +82,45 @@ impl Fixture for ShmFixture {
     }
     fn after_restart(&mut self, old: ShmClient) -> ShmClient {
         old // the same client carries on: names, not connections, identify the peer
+    }
+}
+
+struct Ros2Fixture {
+    config: Ros2Config,
+    peer: Option<Proc>,
+}
+
+impl Ros2Fixture {
+    fn new(test: &str) -> Self {
+        Self {
+            config: Ros2Config::loopback(test_ros_domain(), unique_namespace(test)),
+            peer: None,
+        }
+    }
+}
+
+impl Fixture for Ros2Fixture {
+    type Client = Ros2Client;
+    fn start_peer(&mut self) {
+        let mut cmd = Command::new(bin("conformance-peer"));
+        cmd.arg("ros2")
+            .arg(self.config.domain_id.to_string())
+            .arg(&self.config.namespace);
+        let mut p = Proc::spawn(cmd);
+        p.wait_for_line("ready on", Duration::from_secs(20));
+        self.peer = Some(p);
+    }
+    fn killer(&mut self) -> Box<dyn FnOnce() + Send> {
+        let pid = self.peer.as_ref().expect("peer").child.id() as i32;
+        Box::new(move || unsafe {
+            libc::kill(pid, libc::SIGKILL);
+        })
+    }
+    fn connect(&mut self) -> Ros2Client {
+        Ros2Client::connect(&self.config, Duration::from_secs(20)).expect("connect")
+    }
+    fn after_restart(&mut self, old: Ros2Client) -> Ros2Client {
+        old // names, not connections: the same client finds the new control node
     }
 }
 
@@ -274,3 +314,4 @@ suite!(
         peer: None
     }
 );
+suite!(ros2, Ros2Fixture::new("conformance"));

@@ -1,7 +1,8 @@
 //! The transports: how requests and replies travel.
 //!
 //! - [`memory`]: in-process channels, for tests and single-binary use;
-//! - [`shm`]: iceoryx2 zero-copy shared memory between processes on one host.
+//! - [`shm`]: iceoryx2 zero-copy shared memory between processes on one host;
+//! - [`ros2`]: ROS 2 (DDS) between the hosts of a lab LAN.
 //!
 //! A transport moves a [`Request`] one way and a [`Response`] back; it knows
 //! nothing about arms or cameras.
@@ -13,6 +14,7 @@ use serde::{de::DeserializeOwned, Serialize};
 use crate::{ControlError, FrameSink, Image, Reply, Request};
 
 pub mod memory;
+pub mod ros2;
 pub mod shm;
 
 /// What comes back for one request.

@@ -1,6 +1,11 @@
-//! Serves the deterministic pattern service over iceoryx2 on the prefix given
-//! as the first argument: the peer process of the shared-memory conformance tests.
+//! Serves the deterministic pattern service: the peer process of the
+//! conformance tests.
+//!
+//! `conformance-peer PREFIX` serves over iceoryx2 on PREFIX;
+//! `conformance-peer ros2 DOMAIN NAMESPACE [ADDRESS]` over ROS 2 (loopback,
+//! or the interface with ADDRESS).
 
+use protocol::ros2::{Ros2Config, Ros2Server};
 use protocol::shm::{ShmConfig, ShmServer};
 use protocol::testing::PatternService;
 use protocol::{serve, ServeOptions};
@@ -9,21 +14,41 @@ fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .init();
-    let prefix = std::env::args()
-        .nth(1)
-        .ok_or_else(|| anyhow::anyhow!("usage: conformance-peer PREFIX"))?;
-    let server = match ShmServer::bind(&ShmConfig::new(&prefix)) {
-        Ok(s) => s,
-        Err(e) => {
-            println!("bind failed: {e}");
-            std::process::exit(2);
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: conformance-peer PREFIX | conformance-peer ros2 DOMAIN NAMESPACE [ADDRESS]";
+    let options = ServeOptions::default();
+    let mut service = PatternService::default();
+    match args.first().map(String::as_str) {
+        Some("ros2") => {
+            let (Some(domain), Some(ns)) = (args.get(1), args.get(2)) else {
+                anyhow::bail!(usage);
+            };
+            let mut config = Ros2Config::loopback(domain.parse()?, ns.as_str());
+            if let Some(addr) = args.get(3) {
+                config.only_networks = vec![addr.parse()?];
+            }
+            let server = match Ros2Server::bind(&config, "conformance_peer") {
+                Ok(s) => s,
+                Err(e) => {
+                    println!("bind failed: {e}");
+                    std::process::exit(2);
+                }
+            };
+            println!("ready on {ns}");
+            serve(server, &mut service, &options)?;
         }
-    };
-    println!("ready on {prefix}");
-    serve(
-        server,
-        &mut PatternService::default(),
-        &ServeOptions::default(),
-    )?;
+        Some(prefix) => {
+            let server = match ShmServer::bind(&ShmConfig::new(prefix)) {
+                Ok(s) => s,
+                Err(e) => {
+                    println!("bind failed: {e}");
+                    std::process::exit(2);
+                }
+            };
+            println!("ready on {prefix}");
+            serve(server, &mut service, &options)?;
+        }
+        None => anyhow::bail!(usage),
+    }
     Ok(())
 }

@@ -1,0 +1,1260 @@
+//! The two-host transport: ROS 2 over DDS with ros2-client (pure Rust, no ROS
+//! installation needed on either host).
+//!
+//! On the ROS graph, under the configured namespace (default `/prefview`):
+//!
+//! - service `<ns>/control` of type `prefview_interfaces/srv/Control`: one
+//!   request, one response; a capture's response carries the colour image and
+//!   the ROI mask as `sensor_msgs/msg/Image`. Request and response QoS:
+//!   reliable, volatile, keep-last 8, so nothing is silently dropped. The
+//!   service is written as its two DDS topics (`rq<ns>/controlRequest`,
+//!   `rr<ns>/controlReply`) in rmw_cyclonedds' mapping (a 16-byte header of
+//!   client GUID half and sequence number before the message), not through
+//!   ros2-client's `Server`: RustDDS 0.15 mis-sizes a fragmented sample that
+//!   carries inline QoS (the related-sample identity a service reply has), so
+//!   every reply over 64 KB was lost. Plain samples fragment correctly.
+//! - topic `<ns>/heartbeat` (`prefview_interfaces/msg/Heartbeat`, best effort,
+//!   keep-last 1): the control node's pulse every [`Ros2Config::heartbeat_period`].
+//!   A learner that hears none for [`Ros2Config::peer_timeout`] reports
+//!   [`ControlError::PeerGone`] — within about a second instead of after DDS's
+//!   participant lease. The heartbeat also says which request the control
+//!   node received last, so a request written before discovery matched the
+//!   two ends is sent again (the control node drops the duplicate).
+//! - after each capture: `<ns>/camera_pose` (`geometry_msgs/msg/PoseStamped`)
+//!   and, when [`Ros2Config::publish_sensor_topics`] is on (the simulated arm,
+//!   where no driver publishes them), `/tf`, `/joint_states`,
+//!   `/camera/camera/color/{image_raw,camera_info,roi_mask}`.
+//!
+//! The interface definitions ship as a colcon package in
+//! `deploy/ros2/prefview_interfaces`, so `ros2 service list`, `ros2 topic echo
+//! /prefview/heartbeat` and `ros2 interface show` work on the lab's machines.
+//!
+//! Large replies are paced by a token bucket ([`Ros2Config::max_bytes_per_s`]):
+//! unpaced bursts of megabyte samples overrun the receiver's socket buffer
+//! (clamped by the kernel's `rmem_max`) and stall reliable delivery.
+
+use std::collections::VecDeque;
+use std::net::IpAddr;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use futures::future::{select, Either};
+use ros2_client::{
+    qos::{Durability, History, WhenFull},
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
+    Subscription,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::image::Encoding;
+use crate::ros::{
+    CameraInfo, Header, JointState, PoseStamped, RosImage, RosPose, TfMessage, Time, CAMERA_FRAME,
+    CAMERA_INFO_TOPIC, IMAGE_TOPIC, JOINT_STATES_TOPIC, ROI_MASK_TOPIC, TF_TOPIC, WORLD_FRAME,
+};
+use crate::server::{FrameBuffers, FrameSink};
+use crate::transport::{decode, encode, ReplyFn};
+use crate::{
+    ClientTransport, ControlError, Description, Image, ImageLayout, Incoming, MoveAndCapture,
+    Reply, Request, Response, ServerTransport,
+};
+
+/// The ROS 2 package of the interfaces below (`deploy/ros2/prefview_interfaces`).
+pub const INTERFACE_PACKAGE: &str = "prefview_interfaces";
+/// Highest domain id ROS 2 allows on Linux (ports stay below 65535).
+pub const MAX_DOMAIN_ID: u16 = 232;
+
+/// How a node joins the ROS 2 graph and how the link behaves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ros2Config {
+    /// DDS domain; [`domain_from_env`] gives the `ROS_DOMAIN_ID` one.
+    pub domain_id: u16,
+    /// Namespace of the service and topics, e.g. `/prefview` or `/lab1/prefview`.
+    pub namespace: String,
+    /// Interfaces (by address) that discovery and multicast use; empty: all.
+    /// The lab sets the arm LAN's address so nothing goes out on other networks.
+    pub only_networks: Vec<IpAddr>,
+    /// The control node's pulse.
+    pub heartbeat_period: Duration,
+    /// A learner that hears no pulse for this long reports the control node gone.
+    pub peer_timeout: Duration,
+    /// Sustained rate of large replies, bytes per second (token bucket).
+    pub max_bytes_per_s: f64,
+    /// Bytes that may go out at once before pacing starts.
+    pub burst_bytes: f64,
+    /// Socket receive buffer requested from the kernel (clamped by `net.core.rmem_max`).
+    pub socket_buffer_bytes: usize,
+    /// Also publish `/tf`, `/joint_states` and the camera topics after each
+    /// capture (on for the simulated arm; off where ur_robot_driver and
+    /// realsense2_camera publish them).
+    pub publish_sensor_topics: bool,
+}
+
+impl Ros2Config {
+    /// Defaults in `namespace` on `domain_id`: 100 ms pulse, 1 s peer timeout,
+    /// 80 MB/s sustained with 8 MB bursts, 8 MiB socket buffers.
+    pub fn new(domain_id: u16, namespace: impl Into<String>) -> Self {
+        Self {
+            domain_id,
+            namespace: namespace.into(),
+            only_networks: vec![],
+            heartbeat_period: Duration::from_millis(100),
+            peer_timeout: Duration::from_secs(1),
+            max_bytes_per_s: 80e6,
+            burst_bytes: 8e6,
+            socket_buffer_bytes: 8 << 20,
+            publish_sensor_topics: false,
+        }
+    }
+
+    /// Loopback only: for tests and for both nodes on one host.
+    pub fn loopback(domain_id: u16, namespace: impl Into<String>) -> Self {
+        Self {
+            only_networks: vec![IpAddr::from([127, 0, 0, 1])],
+            ..Self::new(domain_id, namespace)
+        }
+    }
+
+    fn check(&self) -> Result<(), ControlError> {
+        if self.domain_id > MAX_DOMAIN_ID {
+            return Err(ControlError::transport(format!(
+                "ROS 2 domain id {} is out of range: use 0..={MAX_DOMAIN_ID}",
+                self.domain_id
+            )));
+        }
+        if !self.namespace.starts_with('/')
+            || self.namespace.ends_with('/') && self.namespace.len() > 1
+        {
+            return Err(ControlError::transport(format!(
+                "ROS 2 namespace '{}' must start with '/' and not end with one, e.g. '/prefview'",
+                self.namespace
+            )));
+        }
+        if self.peer_timeout <= self.heartbeat_period * 2 {
+            return Err(ControlError::transport(format!(
+                "peer timeout {:?} must exceed two heartbeat periods ({:?})",
+                self.peer_timeout, self.heartbeat_period
+            )));
+        }
+        if !(self.max_bytes_per_s > 0.0 && self.burst_bytes > 0.0) {
+            return Err(ControlError::transport(
+                "max_bytes_per_s and burst_bytes must be positive",
+            ));
+        }
+        Ok(())
+    }
+
+    fn topic(&self, name: &str) -> String {
+        if self.namespace == "/" {
+            format!("/{name}")
+        } else {
+            format!("{}/{name}", self.namespace)
+        }
+    }
+}
+
+/// The domain named by `ROS_DOMAIN_ID` (0 when unset or empty), as every ROS 2 node reads it.
+pub fn domain_from_env() -> Result<u16, ControlError> {
+    parse_domain(std::env::var("ROS_DOMAIN_ID").ok().as_deref())
+}
+
+fn parse_domain(value: Option<&str>) -> Result<u16, ControlError> {
+    match value.map(str::trim) {
+        None | Some("") => Ok(0),
+        Some(v) => v
+            .parse::<u16>()
+            .ok()
+            .filter(|d| *d <= MAX_DOMAIN_ID)
+            .ok_or_else(|| {
+                ControlError::transport(format!(
+                    "ROS_DOMAIN_ID='{v}' is not a ROS 2 domain id: set it to a number in 0..={MAX_DOMAIN_ID} or unset it"
+                ))
+            }),
+    }
+}
+
+// ---------------------------------------------------------------------------
+// The interfaces (their .msg/.srv text is in deploy/ros2/prefview_interfaces)
+
+/// `prefview_interfaces/srv/Control` request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlRequest {
+    /// Random id of the learner that asks.
+    pub client_id: u64,
+    /// The learner's number for this request (a resend keeps it).
+    pub request_id: u64,
+    /// `describe`, `move_and_capture`, `hold`, `home` or `ping`.
+    pub request: String,
+    /// The viewpoint of a `move_and_capture`.
+    pub viewpoint_id: u32,
+}
+impl ros2_client::Message for ControlRequest {}
+
+/// `prefview_interfaces/srv/Control` response.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlResponse {
+    /// Echo of the request's ids.
+    pub client_id: u64,
+    /// Echo of the request's ids.
+    pub request_id: u64,
+    /// False when the control node refused (`reply` then holds the error).
+    pub ok: bool,
+    /// For people and `ros2 service call`: what happened, in words.
+    pub text: String,
+    /// The reply (ok) or the error (not ok), postcard-encoded.
+    #[serde(with = "serde_bytes")]
+    pub reply: Vec<u8>,
+    /// The colour image of a capture (0×0 otherwise).
+    pub image: RosImage,
+    /// The ROI mask of a capture (0×0 when none).
+    pub roi_mask: RosImage,
+}
+impl ros2_client::Message for ControlResponse {}
+
+/// `prefview_interfaces/msg/Heartbeat`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Heartbeat {
+    pub stamp: Time,
+    /// Node name.
+    pub node: String,
+    /// Random per start: a change means the control node restarted.
+    pub instance_id: u64,
+    /// Period of this pulse.
+    pub period_ms: u32,
+    /// Client and request ids of the request received last.
+    pub last_client_id: u64,
+    pub last_request_id: u64,
+    /// Requests received since start.
+    pub requests_received: u64,
+}
+impl ros2_client::Message for Heartbeat {}
+
+/// The header rmw_cyclonedds puts before a service request or reply: the
+/// second half of the client's request-writer GUID and the request's sequence number.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ServiceHeader {
+    pub guid_second_half: [u8; 8],
+    pub sequence_number_high: i32,
+    pub sequence_number_low: u32,
+}
+
+/// A service sample on the wire: header, then the message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServiceSample<T> {
+    pub header: ServiceHeader,
+    pub body: T,
+}
+impl<T: Serialize + serde::de::DeserializeOwned> ros2_client::Message for ServiceSample<T> {}
+
+impl ros2_client::Message for RosImage {}
+impl ros2_client::Message for CameraInfo {}
+impl ros2_client::Message for JointState {}
+impl ros2_client::Message for PoseStamped {}
+impl ros2_client::Message for TfMessage {}
+
+fn empty_image() -> RosImage {
+    RosImage {
+        header: Header::default(),
+        height: 0,
+        width: 0,
+        encoding: String::new(),
+        is_bigendian: 0,
+        step: 0,
+        data: vec![],
+    }
+}
+
+fn image_from_ros(m: RosImage, what: &str) -> Result<Option<Image>, ControlError> {
+    if m.height == 0 && m.width == 0 && m.data.is_empty() {
+        return Ok(None);
+    }
+    let encoding = match m.encoding.as_str() {
+        "rgb8" => Encoding::Rgb8,
+        "mono8" => Encoding::Mono8,
+        other => {
+            return Err(ControlError::malformed(format!(
+                "{what} has encoding '{other}'; this learner reads rgb8 and mono8"
+            )))
+        }
+    };
+    if m.is_bigendian != 0 && encoding.bytes_per_pixel() > 1 {
+        return Err(ControlError::malformed(format!("{what} is big-endian")));
+    }
+    let layout = ImageLayout {
+        width: m.width,
+        height: m.height,
+        step: m.step,
+        encoding,
+    };
+    Image::new(layout, m.data)
+        .map(Some)
+        .map_err(|e| ControlError::malformed(format!("{what}: {e}")))
+}
+
+fn request_to_ros(client_id: u64, request_id: u64, r: &Request) -> ControlRequest {
+    ControlRequest {
+        client_id,
+        request_id,
+        request: r.name().to_string(),
+        viewpoint_id: match r {
+            Request::MoveAndCapture(m) => m.viewpoint_id,
+            _ => 0,
+        },
+    }
+}
+
+fn request_from_ros(r: &ControlRequest) -> Result<Request, ControlError> {
+    Ok(match r.request.as_str() {
+        "describe" => Request::Describe,
+        "move_and_capture" => Request::MoveAndCapture(MoveAndCapture {
+            viewpoint_id: r.viewpoint_id,
+        }),
+        "hold" => Request::Hold,
+        "home" => Request::Home,
+        "ping" => Request::Ping,
+        other => {
+            return Err(ControlError::malformed(format!(
+                "unknown request '{other}': use describe, move_and_capture, hold, home or ping"
+            )))
+        }
+    })
+}
+
+fn reliable(depth: usize) -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_secs(2)))
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth })
+}
+
+fn best_effort() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_best_effort()
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 1 })
+}
+
+fn ros_err<E: std::fmt::Debug>(what: String) -> impl FnOnce(E) -> ControlError {
+    move |e| ControlError::transport(format!("{what}: {e:?}"))
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+fn random_u64() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(now_ns() as u128 ^ ((std::process::id() as u128) << 64));
+    h.finish()
+}
+
+/// A participant on the configured domain and networks, and a node on it.
+fn node(config: &Ros2Config, name: &str) -> Result<(Context, Node), ControlError> {
+    config.check()?;
+    let mut builder = rustdds::DomainParticipantBuilder::new(config.domain_id)
+        .socket_receive_buffer_size(config.socket_buffer_bytes)
+        .socket_send_buffer_size(config.socket_buffer_bytes);
+    if !config.only_networks.is_empty() {
+        builder = builder.with_only_networks(config.only_networks.clone());
+    }
+    let participant = builder.build().map_err(ros_err(format!(
+        "cannot join ROS 2 domain {} (DDS participant)",
+        config.domain_id
+    )))?;
+    let context = Context::from_domain_participant(participant)
+        .map_err(ros_err("cannot create the ROS 2 context".into()))?;
+    let node_name = NodeName::new(&config.namespace, name).map_err(|e| {
+        ControlError::transport(format!(
+            "'{}' is not a ROS 2 namespace: {e:?}",
+            config.namespace
+        ))
+    })?;
+    let node = context
+        .new_node(
+            node_name,
+            NodeOptions::new()
+                .enable_rosout(false)
+                .start_parameter_services(false),
+        )
+        .map_err(ros_err(format!("cannot create ROS 2 node '{name}'")))?;
+    Ok((context, node))
+}
+
+fn name(config: &Ros2Config, base: &str) -> Result<Name, ControlError> {
+    Name::new(&config.namespace, base).map_err(|e| {
+        ControlError::transport(format!(
+            "'{}/{base}' is not a ROS 2 name: {e:?}",
+            config.namespace
+        ))
+    })
+}
+
+/// A topic by its DDS name and DDS type name (services' `rq`/`rr` topics,
+/// whose `srv` type names ros2-client's `MessageTypeName` cannot spell).
+fn dds_topic(
+    context: &Context,
+    dds_name: &str,
+    dds_type: &str,
+    qos: &QosProfile,
+) -> Result<rustdds::Topic, ControlError> {
+    context
+        .domain_participant()
+        .create_topic(
+            dds_name.to_string(),
+            dds_type.to_string(),
+            &qos.into(),
+            rustdds::TopicKind::NoKey,
+        )
+        .map_err(ros_err(format!("cannot create DDS topic {dds_name}")))
+}
+
+/// DDS topic name and type of each entity we use, for the type check.
+fn expected_types(config: &Ros2Config) -> Vec<(String, String)> {
+    let ns = if config.namespace == "/" {
+        ""
+    } else {
+        &config.namespace
+    };
+    vec![
+        (
+            format!("rq{ns}/controlRequest"),
+            format!("{INTERFACE_PACKAGE}::srv::dds_::Control_Request_"),
+        ),
+        (
+            format!("rr{ns}/controlReply"),
+            format!("{INTERFACE_PACKAGE}::srv::dds_::Control_Response_"),
+        ),
+        (
+            format!("rt{ns}/heartbeat"),
+            format!("{INTERFACE_PACKAGE}::msg::dds_::Heartbeat_"),
+        ),
+    ]
+}
+
+/// Every discovered topic of ours whose type is not the one we speak.
+pub fn type_conflicts(context: &Context, expected: &[(String, String)]) -> Vec<String> {
+    let topics: Vec<(String, String)> = context
+        .discovered_topics()
+        .into_iter()
+        .map(|t| (t.name, t.type_name))
+        .collect();
+    let mut out = vec![];
+    for (topic, ty) in expected {
+        for t in topics.iter().filter(|t| &t.0 == topic && &t.1 != ty) {
+            out.push(format!(
+                "a peer offers type '{}' on DDS topic '{}', this node speaks '{ty}'",
+                t.1, t.0
+            ));
+        }
+    }
+    out.sort();
+    out.dedup();
+    out
+}
+
+// ---------------------------------------------------------------------------
+// The learner's end
+
+#[derive(Debug, Clone)]
+struct Seen {
+    at: Instant,
+    beat: Heartbeat,
+}
+
+/// The learner's end: calls the control node's `<ns>/control` service.
+pub struct Ros2Client {
+    config: Ros2Config,
+    // Field order: ports before the node that owns them.
+    requests: Publisher<ServiceSample<ControlRequest>>,
+    replies: Subscription<ServiceSample<ControlResponse>>,
+    guid_half: [u8; 8],
+    sequence: i64,
+    heartbeat: Subscription<Heartbeat>,
+    _node: Node,
+    context: Context,
+    client_id: u64,
+    next_id: u64,
+    last: Option<Seen>,
+}
+
+impl Ros2Client {
+    /// Joins the graph and waits at most `wait` for a control node's heartbeat.
+    ///
+    /// [`ControlError::Timeout`] when none is heard (the message lists any
+    /// peer that offers our names with another interface type).
+    pub fn connect(config: &Ros2Config, wait: Duration) -> Result<Self, ControlError> {
+        let (context, mut node) = node(config, &format!("learner_{:08x}", random_u64() as u32))?;
+        let types = expected_types(config);
+        let rq = dds_topic(&context, &types[0].0, &types[0].1, &reliable(8))?;
+        let rr = dds_topic(&context, &types[1].0, &types[1].1, &reliable(8))?;
+        let requests = node
+            .create_publisher::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
+            .map_err(ros_err(format!(
+                "cannot create the client of {}",
+                config.topic("control")
+            )))?;
+        let replies = node
+            .create_subscription::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
+            .map_err(ros_err(format!(
+                "cannot create the client of {}",
+                config.topic("control")
+            )))?;
+        let mut guid_half = [0u8; 8];
+        guid_half.copy_from_slice(&requests.guid().to_bytes()[8..16]);
+        let topic = node
+            .create_topic(
+                &name(config, "heartbeat")?,
+                MessageTypeName::new(INTERFACE_PACKAGE, "Heartbeat"),
+                &best_effort(),
+            )
+            .map_err(ros_err("cannot create the heartbeat topic".into()))?;
+        let heartbeat = node
+            .create_subscription::<Heartbeat>(&topic, Some(best_effort()))
+            .map_err(ros_err("cannot subscribe to the heartbeat".into()))?;
+        let mut me = Self {
+            config: config.clone(),
+            requests,
+            replies,
+            guid_half,
+            sequence: 0,
+            heartbeat,
+            _node: node,
+            context,
+            client_id: random_u64(),
+            next_id: 1,
+            last: None,
+        };
+        let started = Instant::now();
+        loop {
+            me.drain_heartbeats()?;
+            if me.alive() {
+                tracing::debug!(
+                    node = %me.last.as_ref().unwrap().beat.node,
+                    domain = config.domain_id,
+                    "control node found over ROS 2"
+                );
+                return Ok(me);
+            }
+            if started.elapsed() >= wait {
+                let conflicts = type_conflicts(&me.context, &expected_types(config));
+                let why = if conflicts.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", conflicts.join("; "))
+                };
+                return Err(ControlError::Timeout {
+                    what: format!(
+                        "a control node's heartbeat on {} in ROS 2 domain {}{why}: is the control node running with the same domain (ROS_DOMAIN_ID) and namespace?",
+                        config.topic("heartbeat"),
+                        config.domain_id
+                    ),
+                    after_ms: wait.as_millis() as u64,
+                });
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// The last heartbeat heard, if any.
+    pub fn last_heartbeat(&self) -> Option<&Heartbeat> {
+        self.last.as_ref().map(|s| &s.beat)
+    }
+
+    fn drain_heartbeats(&mut self) -> Result<(), ControlError> {
+        loop {
+            match self.heartbeat.take() {
+                Ok(Some((beat, _info))) => {
+                    let newer = self
+                        .last
+                        .as_ref()
+                        .is_none_or(|s| beat.instance_id != s.beat.instance_id || beat.stamp >= s.beat.stamp);
+                    if newer {
+                        self.last = Some(Seen {
+                            at: Instant::now(),
+                            beat,
+                        });
+                    }
+                }
+                Ok(None) => return Ok(()),
+                Err(e) => {
+                    return Err(ControlError::malformed(format!(
+                        "a message on {} does not decode as {INTERFACE_PACKAGE}/msg/Heartbeat: {e:?} (a peer with another interface version?)",
+                        self.config.topic("heartbeat")
+                    )))
+                }
+            }
+        }
+    }
+
+    fn alive(&self) -> bool {
+        self.last
+            .as_ref()
+            .is_some_and(|s| s.at.elapsed() < self.config.peer_timeout)
+    }
+
+    fn silent_for(&self) -> String {
+        match &self.last {
+            Some(s) => format!("{} ms", s.at.elapsed().as_millis()),
+            None => "ever".into(),
+        }
+    }
+}
+
+impl ClientTransport for Ros2Client {
+    fn call(&mut self, request: &Request, timeout: Duration) -> Result<Response, ControlError> {
+        let topic = self.config.topic("control");
+        self.drain_heartbeats()?;
+        // A control node that (re)started moments ago is heard once discovery
+        // has matched us: give it one peer timeout before calling it gone.
+        let waited = Instant::now();
+        while !self.alive() && waited.elapsed() < self.config.peer_timeout {
+            std::thread::sleep(Duration::from_millis(10));
+            self.drain_heartbeats()?;
+        }
+        if !self.alive() {
+            return Err(ControlError::peer_gone(format!(
+                "no heartbeat from the control node on {} for {} (stopped, crashed or unreachable) — '{}' not sent",
+                self.config.topic("heartbeat"),
+                self.silent_for(),
+                request.name()
+            )));
+        }
+        let instance = self.last.as_ref().map(|s| s.beat.instance_id);
+        let id = self.next_id;
+        self.next_id += 1;
+        let message = request_to_ros(self.client_id, id, request);
+        let send = |me: &mut Self| {
+            me.sequence += 1;
+            let sample = ServiceSample {
+                header: ServiceHeader {
+                    guid_second_half: me.guid_half,
+                    sequence_number_high: (me.sequence >> 32) as i32,
+                    sequence_number_low: me.sequence as u32,
+                },
+                body: message.clone(),
+            };
+            me.requests.publish(sample).map_err(|e| {
+                ControlError::transport(format!(
+                    "cannot send '{}' on {topic}: {e:?}",
+                    request.name()
+                ))
+            })
+        };
+        send(self)?;
+        let started = Instant::now();
+        let mut sent_at = started;
+        let mut acknowledged = false;
+        let mut poll = Duration::from_micros(100);
+        loop {
+            match self.replies.take() {
+                Ok(Some((ServiceSample { body: r, .. }, _))) if r.client_id == self.client_id && r.request_id == id => {
+                    return response_from_ros(r, &topic)
+                }
+                Ok(Some(_)) => continue, // another learner's, or a late answer to a timed-out request
+                Ok(None) => {}
+                Err(e) => {
+                    return Err(ControlError::malformed(format!(
+                        "the reply to '{}' on {topic} does not decode as {INTERFACE_PACKAGE}/srv/Control: {e:?} (a control node with another interface version?)",
+                        request.name()
+                    )))
+                }
+            }
+            let elapsed = started.elapsed();
+            if elapsed >= timeout {
+                return Err(ControlError::Timeout {
+                    what: format!("'{}' on {topic}", request.name()),
+                    after_ms: timeout.as_millis() as u64,
+                });
+            }
+            self.drain_heartbeats()?;
+            if !self.alive() {
+                return Err(ControlError::peer_gone(format!(
+                    "no heartbeat from the control node on {} for {} during '{}' (crashed, or the link is down)",
+                    self.config.topic("heartbeat"),
+                    self.silent_for(),
+                    request.name()
+                )));
+            }
+            if let Some(s) = &self.last {
+                if Some(s.beat.instance_id) != instance {
+                    return Err(ControlError::peer_gone(format!(
+                        "the control node restarted during '{}'",
+                        request.name()
+                    )));
+                }
+                if s.beat.last_client_id == self.client_id && s.beat.last_request_id >= id {
+                    acknowledged = true;
+                }
+            }
+            // Written before the two ends matched (discovery after a restart or a
+            // cut link): say it again; the control node drops duplicates.
+            if !acknowledged && sent_at.elapsed() > self.config.heartbeat_period * 4 {
+                tracing::debug!(
+                    request = request.name(),
+                    id,
+                    "no receipt in the heartbeat: resending"
+                );
+                send(self)?;
+                sent_at = Instant::now();
+            }
+            std::thread::sleep(poll.min(timeout - elapsed));
+            poll = (poll * 2).min(Duration::from_millis(1));
+        }
+    }
+}
+
+fn response_from_ros(r: ControlResponse, topic: &str) -> Result<Response, ControlError> {
+    if !r.ok {
+        let error: ControlError = decode(&r.reply, "error")
+            .unwrap_or_else(|_| ControlError::malformed(format!("refused on {topic}: {}", r.text)));
+        return Ok(Response {
+            reply: Err(error),
+            image: None,
+            mask: None,
+        });
+    }
+    let reply: Reply = decode(&r.reply, "reply")?;
+    Ok(Response {
+        reply: Ok(reply),
+        image: image_from_ros(r.image, &format!("the image on {topic}"))?,
+        mask: image_from_ros(r.roi_mask, &format!("the ROI mask on {topic}"))?,
+    })
+}
+
+// ---------------------------------------------------------------------------
+// The control node's end
+
+/// What the heartbeat tells about requests.
+#[derive(Default)]
+struct Receipts {
+    last_client_id: AtomicU64,
+    last_request_id: AtomicU64,
+    received: AtomicU64,
+}
+
+/// Token bucket over reply bytes.
+#[derive(Debug)]
+pub struct Pacer {
+    rate: f64,
+    burst: f64,
+    tokens: f64,
+    at: Instant,
+}
+
+impl Pacer {
+    /// `rate` bytes per second sustained, `burst` at once.
+    pub fn new(rate: f64, burst: f64) -> Self {
+        Self {
+            rate,
+            burst,
+            tokens: burst,
+            at: Instant::now(),
+        }
+    }
+
+    /// How long to wait before `bytes` may go (and takes them).
+    pub fn delay_for(&mut self, bytes: usize, now: Instant) -> Duration {
+        self.tokens = (self.tokens + (now - self.at).as_secs_f64() * self.rate).min(self.burst);
+        self.at = now;
+        self.tokens -= bytes as f64;
+        if self.tokens >= 0.0 {
+            Duration::ZERO
+        } else {
+            Duration::from_secs_f64(-self.tokens / self.rate)
+        }
+    }
+}
+
+struct SensorTopics {
+    tf: Publisher<TfMessage>,
+    joints: Publisher<JointState>,
+    image: Publisher<RosImage>,
+    mask: Publisher<RosImage>,
+    info: Publisher<CameraInfo>,
+}
+
+/// The control node's end: serves `<ns>/control` and beats `<ns>/heartbeat`.
+pub struct Ros2Server {
+    config: Ros2Config,
+    requests: Subscription<ServiceSample<ControlRequest>>,
+    replies: Publisher<ServiceSample<ControlResponse>>,
+    camera_pose: Publisher<PoseStamped>,
+    sensors: Option<SensorTopics>,
+    receipts: Arc<Receipts>,
+    stop: Arc<AtomicBool>,
+    beat: Option<std::thread::JoinHandle<()>>,
+    pending: Mutex<std::collections::HashMap<u64, (ServiceHeader, ControlRequest)>>,
+    recent: VecDeque<(u64, u64)>,
+    next_incoming: u64,
+    pacer: Pacer,
+    description: Option<Description>,
+    node: Node,
+}
+
+impl Ros2Server {
+    /// Joins the graph, creates the service and starts the heartbeat.
+    ///
+    /// Two control nodes in one namespace cannot be told apart by a learner:
+    /// refused with [`ControlError::Busy`] when another one's heartbeat is heard.
+    pub fn bind(config: &Ros2Config, node_name: &str) -> Result<Self, ControlError> {
+        let (context, mut node) = node(config, node_name)?;
+        let hb_topic = node
+            .create_topic(
+                &name(config, "heartbeat")?,
+                MessageTypeName::new(INTERFACE_PACKAGE, "Heartbeat"),
+                &best_effort(),
+            )
+            .map_err(ros_err("cannot create the heartbeat topic".into()))?;
+        // Another control node here? Listen for one period and a half first.
+        let listen = node
+            .create_subscription::<Heartbeat>(&hb_topic, Some(best_effort()))
+            .map_err(ros_err("cannot subscribe to the heartbeat".into()))?;
+        let until = Instant::now() + config.heartbeat_period * 3;
+        while Instant::now() < until {
+            if let Ok(Some((beat, _))) = listen.take() {
+                return Err(ControlError::Busy {
+                    reason: format!(
+                        "control node '{}' already serves {} in ROS 2 domain {}: stop it, or give this one another namespace",
+                        beat.node,
+                        config.topic("control"),
+                        config.domain_id
+                    ),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        drop(listen);
+        let conflicts = type_conflicts(&context, &expected_types(config));
+        if !conflicts.is_empty() {
+            return Err(ControlError::transport(format!(
+                "cannot serve {}: {}",
+                config.topic("control"),
+                conflicts.join("; ")
+            )));
+        }
+        let types = expected_types(config);
+        let rq = dds_topic(&context, &types[0].0, &types[0].1, &reliable(8))?;
+        let rr = dds_topic(&context, &types[1].0, &types[1].1, &reliable(8))?;
+        let what = || format!("cannot create the service {}", config.topic("control"));
+        let requests = node
+            .create_subscription::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
+            .map_err(ros_err(what()))?;
+        let replies = node
+            .create_publisher::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
+            .map_err(ros_err(what()))?;
+        let publisher = |node: &mut Node, topic: &str, pkg: &str, ty: &str, qos: QosProfile| {
+            let (ns, base) = topic.rsplit_once('/').expect("absolute topic");
+            let ns = if ns.is_empty() { "/" } else { ns };
+            let n = Name::new(ns, base)
+                .map_err(|e| ControlError::transport(format!("bad topic name {topic}: {e:?}")))?;
+            let t = node
+                .create_topic(&n, MessageTypeName::new(pkg, ty), &qos)
+                .map_err(ros_err(format!("cannot create topic {topic}")))?;
+            Ok::<_, ControlError>((t, qos))
+        };
+        let (pose_topic, qos) = publisher(
+            &mut node,
+            &config.topic("camera_pose"),
+            "geometry_msgs",
+            "PoseStamped",
+            reliable(8),
+        )?;
+        let camera_pose = node
+            .create_publisher::<PoseStamped>(&pose_topic, Some(qos))
+            .map_err(ros_err("cannot publish the camera pose".into()))?;
+        let sensors = if config.publish_sensor_topics {
+            let mut make = |topic: &str, pkg: &str, ty: &str, depth: usize| {
+                publisher(&mut node, topic, pkg, ty, reliable(depth))
+            };
+            let tf = make(TF_TOPIC, "tf2_msgs", "TFMessage", 100)?;
+            let joints = make(JOINT_STATES_TOPIC, "sensor_msgs", "JointState", 10)?;
+            let image = make(IMAGE_TOPIC, "sensor_msgs", "Image", 2)?;
+            let mask = make(ROI_MASK_TOPIC, "sensor_msgs", "Image", 2)?;
+            let info = make(CAMERA_INFO_TOPIC, "sensor_msgs", "CameraInfo", 10)?;
+            let e = |what: &str| ros_err(format!("cannot publish {what}"));
+            Some(SensorTopics {
+                tf: node
+                    .create_publisher(&tf.0, Some(tf.1))
+                    .map_err(e(TF_TOPIC))?,
+                joints: node
+                    .create_publisher(&joints.0, Some(joints.1))
+                    .map_err(e(JOINT_STATES_TOPIC))?,
+                image: node
+                    .create_publisher(&image.0, Some(image.1))
+                    .map_err(e(IMAGE_TOPIC))?,
+                mask: node
+                    .create_publisher(&mask.0, Some(mask.1))
+                    .map_err(e(ROI_MASK_TOPIC))?,
+                info: node
+                    .create_publisher(&info.0, Some(info.1))
+                    .map_err(e(CAMERA_INFO_TOPIC))?,
+            })
+        } else {
+            None
+        };
+        let heartbeat = node
+            .create_publisher::<Heartbeat>(&hb_topic, Some(best_effort()))
+            .map_err(ros_err("cannot publish the heartbeat".into()))?;
+        let receipts = Arc::new(Receipts::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let beat = {
+            let (receipts, stop) = (receipts.clone(), stop.clone());
+            let period = config.heartbeat_period;
+            let node_name = node.fully_qualified_name();
+            let instance_id = random_u64();
+            std::thread::Builder::new()
+                .name("ros2-heartbeat".into())
+                .spawn(move || {
+                    while !stop.load(Ordering::Relaxed) {
+                        let beat = Heartbeat {
+                            stamp: Time::from_ns(now_ns()),
+                            node: node_name.clone(),
+                            instance_id,
+                            period_ms: period.as_millis() as u32,
+                            last_client_id: receipts.last_client_id.load(Ordering::Acquire),
+                            last_request_id: receipts.last_request_id.load(Ordering::Acquire),
+                            requests_received: receipts.received.load(Ordering::Relaxed),
+                        };
+                        if let Err(e) = heartbeat.publish(beat) {
+                            tracing::warn!(error = ?e, "cannot publish the heartbeat");
+                        }
+                        std::thread::sleep(period);
+                    }
+                })
+                .map_err(|e| ControlError::transport(format!("cannot start the heartbeat: {e}")))?
+        };
+        tracing::info!(
+            service = %config.topic("control"),
+            domain = config.domain_id,
+            "serving over ROS 2"
+        );
+        Ok(Self {
+            pacer: Pacer::new(config.max_bytes_per_s, config.burst_bytes),
+            config: config.clone(),
+            requests,
+            replies,
+            camera_pose,
+            sensors,
+            receipts,
+            stop,
+            beat: Some(beat),
+            pending: Mutex::new(Default::default()),
+            recent: VecDeque::new(),
+            next_incoming: 1,
+            description: None,
+            node,
+        })
+    }
+
+    /// Fully qualified name of the node.
+    pub fn node_name(&self) -> String {
+        self.node.fully_qualified_name()
+    }
+
+    fn publish_capture(
+        &self,
+        meta: &crate::CaptureMeta,
+        image: &Option<Image>,
+        mask: &Option<Image>,
+    ) {
+        let stamp = Time::from_ns(if meta.stamp_ns > 0 {
+            meta.stamp_ns
+        } else {
+            now_ns()
+        });
+        let header = |frame: &str| Header {
+            stamp,
+            frame_id: frame.into(),
+        };
+        let pose = PoseStamped {
+            header: header(WORLD_FRAME),
+            pose: RosPose::from(&meta.world_from_camera),
+        };
+        if let Err(e) = self.camera_pose.publish(pose) {
+            tracing::warn!(error = ?e, topic = %self.config.topic("camera_pose"), "cannot publish");
+        }
+        let Some(s) = &self.sensors else { return };
+        let warn = |topic: &str, r: Result<(), String>| {
+            if let Err(e) = r {
+                tracing::warn!(error = %e, topic, "cannot publish");
+            }
+        };
+        let tf = TfMessage::single(stamp, WORLD_FRAME, CAMERA_FRAME, &meta.world_from_camera);
+        warn(TF_TOPIC, s.tf.publish(tf).map_err(|e| format!("{e:?}")));
+        if let Some(d) = &self.description {
+            let joints = JointState {
+                header: header(""),
+                name: d.joints.iter().map(|j| j.name.clone()).collect(),
+                position: meta.joint_positions.clone(),
+                velocity: vec![],
+                effort: vec![],
+            };
+            warn(
+                JOINT_STATES_TOPIC,
+                s.joints.publish(joints).map_err(|e| format!("{e:?}")),
+            );
+            let info = CameraInfo::pinhole(&d.intrinsics, header(CAMERA_FRAME));
+            warn(
+                CAMERA_INFO_TOPIC,
+                s.info.publish(info).map_err(|e| format!("{e:?}")),
+            );
+        }
+        if let Some(i) = image {
+            let m = RosImage::from_image(i, header(CAMERA_FRAME));
+            warn(
+                IMAGE_TOPIC,
+                s.image.publish(m).map_err(|e| format!("{e:?}")),
+            );
+        }
+        if let Some(i) = mask {
+            let m = RosImage::from_image(i, header(CAMERA_FRAME));
+            warn(
+                ROI_MASK_TOPIC,
+                s.mask.publish(m).map_err(|e| format!("{e:?}")),
+            );
+        }
+    }
+}
+
+impl Drop for Ros2Server {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(b) = self.beat.take() {
+            let _ = b.join();
+        }
+    }
+}
+
+#[derive(Default)]
+struct VecFrame {
+    image: Option<(ImageLayout, Vec<u8>)>,
+    mask: Option<(ImageLayout, Vec<u8>)>,
+}
+
+impl FrameSink for VecFrame {
+    fn buffers(
+        &mut self,
+        image: ImageLayout,
+        mask: Option<ImageLayout>,
+    ) -> Result<FrameBuffers<'_>, ControlError> {
+        self.image = Some((image, vec![0; image.len()]));
+        self.mask = mask.map(|m| (m, vec![0; m.len()]));
+        Ok(FrameBuffers {
+            image: &mut self.image.as_mut().unwrap().1,
+            mask: self.mask.as_mut().map(|m| m.1.as_mut_slice()),
+        })
+    }
+}
+
+fn ros_image(p: Option<(ImageLayout, Vec<u8>)>) -> RosImage {
+    match p {
+        Some((l, data)) => RosImage {
+            header: Header::default(),
+            height: l.height,
+            width: l.width,
+            encoding: l.encoding.ros_name().into(),
+            is_bigendian: 0,
+            step: l.step,
+            data,
+        },
+        None => empty_image(),
+    }
+}
+
+impl ServerTransport for Ros2Server {
+    fn next_request(&mut self, timeout: Duration) -> Result<Option<Incoming>, ControlError> {
+        let topic = self.config.topic("control");
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let got = futures::executor::block_on(async {
+                let receive = std::pin::pin!(self.requests.async_take());
+                match select(receive, futures_timer::Delay::new(left)).await {
+                    Either::Left((r, _)) => Some(r),
+                    Either::Right(_) => None,
+                }
+            });
+            let (header, message) = match got {
+                None => return Ok(None),
+                Some(Ok((sample, _info))) => (sample.header, sample.body),
+                Some(Err(e)) => {
+                    // Its sender cannot be answered: name the problem and go on.
+                    tracing::error!(topic = %topic, error = ?e, "a request does not decode as {INTERFACE_PACKAGE}/srv/Control (a learner with another interface version?); dropped");
+                    continue;
+                }
+            };
+            let key = (message.client_id, message.request_id);
+            if self.recent.contains(&key) {
+                tracing::debug!(?key, "duplicate request dropped");
+                continue;
+            }
+            if self.recent.len() >= 64 {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(key);
+            self.receipts.last_client_id.store(key.0, Ordering::Release);
+            self.receipts
+                .last_request_id
+                .store(key.1, Ordering::Release);
+            self.receipts.received.fetch_add(1, Ordering::Relaxed);
+            let id = self.next_incoming;
+            self.next_incoming += 1;
+            let request = request_from_ros(&message);
+            self.pending
+                .lock()
+                .unwrap()
+                .insert(id, (header, message.clone()));
+            return Ok(Some(Incoming {
+                id,
+                client: message.client_id,
+                request,
+            }));
+        }
+    }
+
+    fn respond(
+        &mut self,
+        incoming: &Incoming,
+        reply: &mut ReplyFn<'_>,
+    ) -> Result<(), ControlError> {
+        let Some((header, message)) = self.pending.lock().unwrap().remove(&incoming.id) else {
+            return Err(ControlError::transport(format!(
+                "no pending ROS 2 request {}",
+                incoming.id
+            )));
+        };
+        let mut frame = VecFrame::default();
+        let reply = reply(&mut frame);
+        let (ok, text, bytes, image, mask) = match &reply {
+            Ok(r) => {
+                if let Reply::Description(d) = r {
+                    self.description = Some((**d).clone());
+                }
+                let text = match r {
+                    Reply::Description(d) => format!(
+                        "{} candidates, {} evaluation viewpoints ({} on {})",
+                        d.candidates.len(),
+                        d.evaluation.len(),
+                        d.arm,
+                        d.backend
+                    ),
+                    Reply::Captured(m) => format!(
+                        "captured viewpoint {} (sequence {}, path {:.3} m)",
+                        m.viewpoint_id, m.sequence, m.path_length_m
+                    ),
+                    Reply::State(_) => "arm state".into(),
+                    Reply::Pong(l) => format!("{} up {:.1} s", l.node, l.uptime_s),
+                };
+                (true, text, encode(r)?, frame.image, frame.mask)
+            }
+            Err(e) => (false, e.to_string(), encode(e)?, None, None),
+        };
+        if let Ok(Reply::Captured(meta)) = &reply {
+            let to = |p: &Option<(ImageLayout, Vec<u8>)>| {
+                p.as_ref().and_then(|(l, d)| Image::new(*l, d.clone()).ok())
+            };
+            if self.sensors.is_some() {
+                self.publish_capture(meta, &to(&image), &to(&mask));
+            } else {
+                self.publish_capture(meta, &None, &None);
+            }
+        }
+        let size = image.as_ref().map_or(0, |i| i.1.len()) + mask.as_ref().map_or(0, |m| m.1.len());
+        let wait = self.pacer.delay_for(size, Instant::now());
+        if !wait.is_zero() {
+            std::thread::sleep(wait);
+        }
+        let response = ControlResponse {
+            client_id: message.client_id,
+            request_id: message.request_id,
+            ok,
+            text,
+            reply: bytes,
+            image: ros_image(image),
+            roi_mask: ros_image(mask),
+        };
+        let topic = self.config.topic("control");
+        tracing::debug!(bytes = size, request = %message.request, "sending reply");
+        futures::executor::block_on(self.replies.async_publish(ServiceSample {
+            header,
+            body: response,
+        }))
+        .map_err(|e| {
+            // The learner may have gone: not this request's error, but say so.
+            ControlError::transport(format!("cannot send the reply on {topic}: {e:?}"))
+        })
+        .or_else(|e| {
+            tracing::warn!(error = %e, "reply not delivered");
+            Ok(())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn domain_id_from_the_environment_value() {
+        assert_eq!(parse_domain(None).unwrap(), 0);
+        assert_eq!(parse_domain(Some("")).unwrap(), 0);
+        assert_eq!(parse_domain(Some("42")).unwrap(), 42);
+        let e = parse_domain(Some("233")).unwrap_err().to_string();
+        assert!(
+            e.contains("ROS_DOMAIN_ID='233'") && e.contains("0..=232"),
+            "{e}"
+        );
+        assert!(parse_domain(Some("lab")).is_err());
+    }
+
+    #[test]
+    fn pacer_lets_a_burst_through_then_holds_to_the_rate() {
+        let t0 = Instant::now();
+        let mut p = Pacer::new(1e6, 2e6);
+        assert_eq!(p.delay_for(1_000_000, t0), Duration::ZERO);
+        assert_eq!(p.delay_for(1_000_000, t0), Duration::ZERO);
+        let d = p.delay_for(500_000, t0);
+        assert!((d.as_secs_f64() - 0.5).abs() < 1e-6, "{d:?}");
+        // After a quiet second the bucket has refilled by the rate.
+        let d = p.delay_for(500_000, t0 + Duration::from_secs(1));
+        assert_eq!(d, Duration::ZERO);
+    }
+
+    #[test]
+    fn requests_round_trip_through_their_ros_form() {
+        for r in [
+            Request::Describe,
+            Request::MoveAndCapture(MoveAndCapture { viewpoint_id: 7 }),
+            Request::Hold,
+            Request::Home,
+            Request::Ping,
+        ] {
+            assert_eq!(request_from_ros(&request_to_ros(1, 2, &r)).unwrap(), r);
+        }
+        let bad = ControlRequest {
+            client_id: 1,
+            request_id: 1,
+            request: "dance".into(),
+            viewpoint_id: 0,
+        };
+        assert!(request_from_ros(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("unknown request 'dance'"));
+    }
+
+    #[test]
+    fn bad_namespace_and_domain_are_refused_with_the_fix() {
+        let e = Ros2Config::new(300, "/x").check().unwrap_err().to_string();
+        assert!(e.contains("0..=232"), "{e}");
+        let e = Ros2Config::new(1, "prefview")
+            .check()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("must start with '/'"), "{e}");
+    }
+}
