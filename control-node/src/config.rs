@@ -10,8 +10,12 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    /// Which transport serves the learner.
+    pub link: LinkSection,
     /// The one-host link (iceoryx2).
     pub shm: ShmSection,
+    /// The two-host link (ROS 2): domain, namespace, interfaces, pacing.
+    pub ros2: protocol::app::Ros2Section,
     /// Which arm and how it moves.
     pub arm: ArmSection,
     /// The colour camera.
@@ -55,6 +59,14 @@ impl HandEyeSection {
             nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
         )
     }
+}
+
+/// `[link]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkSection {
+    /// `shm` (iceoryx2, one host) or `ros2` (two hosts on the lab LAN).
+    pub transport: protocol::app::TransportKind,
 }
 
 /// `[shm]`
@@ -260,6 +272,9 @@ impl Config {
         let e = self.viewpoints.evaluation_distance_m;
         if !(e[0] > 0.05 && e[0] <= e[1]) {
             bail!("viewpoints.evaluation_distance_m must be [min, max] with 0.05 < min ≤ max (got {e:?})");
+        }
+        if self.link.transport == protocol::app::TransportKind::Ros2 {
+            self.ros2.resolve()?;
         }
         if self.shm.prefix.trim_matches('/').is_empty() {
             bail!("shm.prefix must not be empty");

@@ -11,7 +11,8 @@ use control_node::config::{Backend, Config};
 use control_node::rig;
 use control_node::service::EVALUATION_ID_BASE;
 use control_node::viewpoints::ViewpointSet;
-use protocol::app::TomlConfig;
+use protocol::app::{TomlConfig, TransportKind};
+use protocol::ros2::Ros2Server;
 use protocol::shm::{ShmConfig, ShmServer};
 use protocol::{serve, Encoding, Image, ImageLayout, ServeOptions};
 
@@ -49,13 +50,19 @@ impl CellArgs {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Serve the arm over iceoryx2 until Ctrl-C or SIGTERM.
+    /// Serve the arm over iceoryx2 or ROS 2 (`link.transport`) until Ctrl-C or SIGTERM.
     Serve {
         #[command(flatten)]
         cell: CellArgs,
         /// Overrides `shm.prefix`.
         #[arg(long)]
         prefix: Option<String>,
+        /// Overrides `link.transport`: shm or ros2.
+        #[arg(long)]
+        transport: Option<TransportKind>,
+        /// Overrides `ros2.namespace`.
+        #[arg(long)]
+        namespace: Option<String>,
         /// Overrides `arm.backend`.
         #[arg(long, value_enum)]
         arm: Option<Backend>,
@@ -116,10 +123,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", Config::load(config.as_deref())?.to_toml());
             Ok(())
         }
-        Command::Serve { cell, prefix, arm } => {
+        Command::Serve {
+            cell,
+            prefix,
+            transport,
+            namespace,
+            arm,
+        } => {
             let mut cfg = cell.load()?;
             if let Some(p) = prefix {
                 cfg.shm.prefix = p;
+            }
+            if let Some(t) = transport {
+                cfg.link.transport = t;
+            }
+            if let Some(n) = namespace {
+                cfg.ros2.namespace = n;
             }
             if let Some(a) = arm {
                 cfg.arm.backend = a;
@@ -141,30 +160,52 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
     let flag = stop.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
         .context("cannot install the Ctrl-C handler")?;
-    // Claim the prefix before the (slow) viewpoint set, so a second node fails at once.
-    let c = &cfg.camera;
-    let shm = ShmConfig {
-        max_frame_bytes: (c.width * c.height * 4) as usize + 16 * 1024,
-        ..ShmConfig::new(&cfg.shm.prefix)
-    };
-    let server = ShmServer::bind(&shm)
-        .with_context(|| format!("cannot serve on shm prefix '{}'", cfg.shm.prefix))?;
-    let mut service = match cfg.arm.backend {
-        Backend::Sim => rig::sim_service(cfg)?,
-    };
-    tracing::info!(prefix = %cfg.shm.prefix, backend = ?cfg.arm.backend, "control-node serving");
     let options = ServeOptions {
         node_name: "control-node".into(),
         stop,
         ..Default::default()
     };
-    let stats = serve(server, &mut service, &options)?;
+    // Claim the link before the (slow) viewpoint set, so a second node fails at once.
+    let stats = match cfg.link.transport {
+        TransportKind::Shm => {
+            let c = &cfg.camera;
+            let shm = ShmConfig {
+                max_frame_bytes: (c.width * c.height * 4) as usize + 16 * 1024,
+                ..ShmConfig::new(&cfg.shm.prefix)
+            };
+            let server = ShmServer::bind(&shm)
+                .with_context(|| format!("cannot serve on shm prefix '{}'", cfg.shm.prefix))?;
+            let mut service = backend_service(cfg)?;
+            tracing::info!(prefix = %cfg.shm.prefix, backend = ?cfg.arm.backend, "control-node serving over iceoryx2");
+            serve(server, &mut *service, &options)?
+        }
+        TransportKind::Ros2 => {
+            let mut ros = cfg.ros2.resolve()?;
+            // Only the simulated arm publishes what a driver would (tf, joints, camera).
+            ros.publish_sensor_topics = cfg.arm.backend == Backend::Sim;
+            let server = Ros2Server::bind(&ros, "control_node").with_context(|| {
+                format!(
+                    "cannot serve on ROS 2 namespace '{}' (domain {})",
+                    ros.namespace, ros.domain_id
+                )
+            })?;
+            let mut service = backend_service(cfg)?;
+            tracing::info!(namespace = %ros.namespace, domain = ros.domain_id, backend = ?cfg.arm.backend, "control-node serving over ROS 2");
+            serve(server, &mut *service, &options)?
+        }
+    };
     tracing::info!(
         requests = stats.requests,
         refused = stats.errors,
         "control-node stopped"
     );
     Ok(())
+}
+
+fn backend_service(cfg: &Config) -> anyhow::Result<Box<dyn protocol::ControlService>> {
+    Ok(match cfg.arm.backend {
+        Backend::Sim => Box::new(rig::sim_service(cfg)?),
+    })
 }
 
 fn build_set(cfg: &Config) -> anyhow::Result<(control_node::scene::Scene, ViewpointSet)> {

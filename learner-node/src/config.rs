@@ -10,6 +10,8 @@ use serde::{Deserialize, Serialize};
 pub struct Config {
     /// How to reach the control node.
     pub link: LinkSection,
+    /// The two-host link (ROS 2): domain, namespace, interfaces.
+    pub ros2: protocol::app::Ros2Section,
     /// What one session does.
     pub session: SessionSection,
     /// Rounds, queries and their selection.
@@ -138,6 +140,8 @@ impl Default for EvaluationSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkSection {
+    /// `shm` (iceoryx2, one host) or `ros2` (two hosts on the lab LAN).
+    pub transport: protocol::app::TransportKind,
     /// iceoryx2 service prefix of the control node (ignored by `demo`, which picks its own).
     pub prefix: String,
     /// How long to wait for a control node to appear, seconds.
@@ -151,6 +155,7 @@ pub struct LinkSection {
 impl Default for LinkSection {
     fn default() -> Self {
         Self {
+            transport: Default::default(),
             prefix: "prefview/default".into(),
             connect_timeout_s: 30.0,
             move_timeout_s: 60.0,

@@ -11,6 +11,8 @@ use learner_node::config::Config;
 use learner_node::demo::{default_session_root, run_demo, DemoOptions};
 use learner_node::session::{new_session_dir, run_session};
 use protocol::app::TomlConfig;
+use protocol::app::TransportKind;
+use protocol::ros2::Ros2Client;
 use protocol::shm::{ShmClient, ShmConfig};
 use protocol::{ControlClient, Timeouts};
 
@@ -50,6 +52,12 @@ enum Command {
         /// Overrides `link.prefix`.
         #[arg(long)]
         prefix: Option<String>,
+        /// Overrides `link.transport`: shm or ros2.
+        #[arg(long)]
+        transport: Option<protocol::app::TransportKind>,
+        /// Overrides `ros2.namespace`.
+        #[arg(long)]
+        namespace: Option<String>,
         /// Session directory (default: a new one under ./sessions/).
         #[arg(long)]
         session_dir: Option<PathBuf>,
@@ -220,25 +228,42 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
         Command::Session {
             config,
             prefix,
+            transport,
+            namespace,
             session_dir,
         } => {
             let mut config = Config::load(config.as_deref())?;
             if let Some(p) = prefix {
                 config.link.prefix = p;
             }
+            if let Some(t) = transport {
+                config.link.transport = t;
+            }
+            if let Some(n) = namespace {
+                config.ros2.namespace = n;
+            }
             let session_dir =
                 session_dir.unwrap_or_else(|| new_session_dir(default_session_root()));
-            let transport = ShmClient::connect(
-                &ShmConfig::new(&config.link.prefix),
-                Duration::from_secs_f64(config.link.connect_timeout_s),
-            )
-            .context("no control node to talk to")?;
             let timeouts = Timeouts {
                 move_and_capture: Duration::from_secs_f64(config.link.move_timeout_s),
                 ..Timeouts::default()
             };
-            let mut client = ControlClient::new(transport, timeouts);
-            let report = run_session(&mut client, &config, &session_dir, stop)?;
+            let wait = Duration::from_secs_f64(config.link.connect_timeout_s);
+            let report = match config.link.transport {
+                TransportKind::Shm => {
+                    let transport = ShmClient::connect(&ShmConfig::new(&config.link.prefix), wait)
+                        .context("no control node to talk to")?;
+                    let mut client = ControlClient::new(transport, timeouts);
+                    run_session(&mut client, &config, &session_dir, stop)?
+                }
+                TransportKind::Ros2 => {
+                    let ros = config.ros2.resolve()?;
+                    let transport = Ros2Client::connect(&ros, wait)
+                        .context("no control node to talk to over ROS 2")?;
+                    let mut client = ControlClient::new(transport, timeouts);
+                    run_session(&mut client, &config, &session_dir, stop)?
+                }
+            };
             print!("{}", learner_node::report::markdown(&report));
             println!("session directory: {}", session_dir.display());
         }

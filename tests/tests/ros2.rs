@@ -1,0 +1,199 @@
+//! Both nodes over ROS 2 as real processes: on two "hosts" (network
+//! namespaces joined by a veth pair, made and removed by the tests), the same
+//! session as over iceoryx2, and a cut cable mid-session.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use tests::netns::NetPair;
+use tests::{
+    bin, small_control_config, small_learner_config, tempdir, test_ros_domain, unique_namespace,
+    unique_prefix, Proc,
+};
+
+fn with_ros2(config: &Path, domain: u16, namespace: &str, address: &str) {
+    let mut text = std::fs::read_to_string(config).unwrap();
+    text.push_str(&format!(
+        "\n[ros2]\ndomain_id = {domain}\nnamespace = \"{namespace}\"\ninterfaces = [\"{address}\"]\n"
+    ));
+    std::fs::write(config, text).unwrap();
+}
+
+fn pair_or_skip(tag: &str) -> Option<NetPair> {
+    match NetPair::create(tag) {
+        Ok(p) => Some(p),
+        Err(e) => {
+            println!(
+                "skipped: cannot make two network namespaces here ({e}); run as root with iproute2"
+            );
+            None
+        }
+    }
+}
+
+/// Control node in `a`, learner in `b`, over ROS 2; returns the learner's
+/// process (already running) and the control node's.
+fn start_two_hosts(
+    pair: &NetPair,
+    dir: &Path,
+    control_cfg: &Path,
+    trajectories: u32,
+) -> (Proc, Proc, PathBuf) {
+    let domain = test_ros_domain();
+    let ns = unique_namespace("twohost");
+    with_ros2(control_cfg, domain, &ns, &pair.addr_a);
+    let learner_cfg = small_learner_config(dir, trajectories);
+    with_ros2(&learner_cfg, domain, &ns, &pair.addr_b);
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--transport", "ros2", "--config"])
+        .arg(control_cfg);
+    let mut control = Proc::spawn(NetPair::exec(&pair.a, &control));
+    control.wait_for_line("control-node serving over ROS 2", Duration::from_secs(30));
+    let session = dir.join("ros2-session");
+    let mut learner = Command::new(bin("learner-node"));
+    learner
+        .args(["session", "--transport", "ros2", "--session-dir"])
+        .arg(&session)
+        .arg("--config")
+        .arg(&learner_cfg);
+    (
+        Proc::spawn(NetPair::exec(&pair.b, &learner)),
+        control,
+        session,
+    )
+}
+
+fn report(session: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap()).unwrap()
+}
+
+fn captures(session: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<_> = std::fs::read_dir(session.join("captures"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "png"))
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
+    let Some(pair) = pair_or_skip("s") else {
+        return;
+    };
+    let dir = tempdir("ros2-two-hosts");
+
+    // The reference: the same session over iceoryx2 on one host.
+    let shm_dir = dir.join("shm");
+    std::fs::create_dir_all(&shm_dir).unwrap();
+    let prefix = unique_prefix("twohost");
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--prefix", &prefix, "--config"])
+        .arg(small_control_config(&shm_dir, 0.0));
+    let mut control = Proc::spawn(control);
+    control.wait_for_line("control-node serving", Duration::from_secs(30));
+    let mut learner = Command::new(bin("learner-node"));
+    learner
+        .args(["session", "--prefix", &prefix, "--session-dir"])
+        .arg(shm_dir.join("session"))
+        .arg("--config")
+        .arg(small_learner_config(&shm_dir, 3));
+    let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(400));
+    assert!(status.success(), "{out}");
+    drop(control);
+
+    let ros_dir = dir.join("ros2");
+    std::fs::create_dir_all(&ros_dir).unwrap();
+    let control_cfg = small_control_config(&ros_dir, 0.0);
+    let (learner, mut control, session) = start_two_hosts(&pair, &ros_dir, &control_cfg, 3);
+    let (status, out) = learner.finish(Duration::from_secs(400));
+    assert!(status.success(), "{out}");
+    assert!(out.contains("| RLHF (ours) |"), "{out}");
+
+    // The same captures, byte for byte, wherever both took one.
+    let a = captures(&shm_dir.join("session"));
+    let b = captures(&session);
+    let common: Vec<_> = a
+        .iter()
+        .filter_map(|(n, x)| b.iter().find(|(m, _)| m == n).map(|(_, y)| (n, x, y)))
+        .collect();
+    assert!(
+        common.len() >= 12,
+        "only {} captures in common",
+        common.len()
+    );
+    for (name, x, y) in &common {
+        assert!(x == y, "capture {name} differs between iceoryx2 and ROS 2");
+    }
+    // The seeded policies (random, coverage, oracle) give the same numbers.
+    let (ra, rb) = (report(&shm_dir.join("session")), report(&session));
+    for policy in ["random", "coverage", "oracle"] {
+        assert_eq!(
+            ra["policies"][policy], rb["policies"][policy],
+            "{policy} differs between the transports"
+        );
+    }
+    assert_eq!(ra["preference_queries"], rb["preference_queries"]);
+
+    // The control node saw the requests come over ROS 2 and stops cleanly.
+    control.signal(libc::SIGINT);
+    let (status, out) = control.finish(Duration::from_secs(10));
+    assert!(status.success(), "{out}");
+    assert!(out.contains("control-node stopped"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
+    let Some(pair) = pair_or_skip("c") else {
+        return;
+    };
+    let dir = tempdir("ros2-cut");
+    // Real-time motion, so the session is mid-move when the cable is cut.
+    let control_cfg = small_control_config(&dir, 1.0);
+    let (mut learner, _control, session) = start_two_hosts(&pair, &dir, &control_cfg, 3);
+    std::thread::sleep(Duration::from_secs(3));
+    pair.set_link_a(false).unwrap();
+    let t = std::time::Instant::now();
+    learner.wait_for_line(
+        "session is paused until it is back",
+        Duration::from_secs(10),
+    );
+    let noticed = t.elapsed();
+    println!("link cut noticed after {noticed:?}");
+    std::thread::sleep(Duration::from_secs(3));
+    pair.set_link_a(true).unwrap();
+    learner.wait_for_line("control node is back", Duration::from_secs(60));
+    let (status, out) = learner.finish(Duration::from_secs(400));
+    assert!(status.success(), "{out}");
+    assert!(out.contains("| RLHF (ours) |"), "{out}");
+    // The cut was noticed by the heartbeat, not after DDS's lease.
+    assert!(
+        noticed < Duration::from_secs(5),
+        "noticed after {noticed:?}"
+    );
+    // Nothing lost: every capture the session made is in its cache and in its recording.
+    let r = report(&session);
+    assert_eq!(r["preference_queries"], 6, "{r}");
+    let check = Command::new(bin("learner-node"))
+        .args(["record", "check"])
+        .arg(session.join("session.mcap"))
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}",
+        String::from_utf8_lossy(&check.stdout)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
