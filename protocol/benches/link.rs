@@ -6,6 +6,11 @@
 //! `cargo bench -p protocol --bench link` prints one JSON object per line:
 //! `transport, width, height, p50_us, p99_us, fps, lost`, then the ratios.
 //!
+//! ROS 2 rows (640×480 rgb8 + nothing else, the `Ros2Client` / `Ros2Server`
+//! path): `ros2-loopback` and `ros2-veth` (two network namespaces joined by a
+//! veth pair, made for the run; skipped with a message where that cannot be
+//! made) ask at the camera's 30 Hz; `ros2-loopback-unpaced` back to back.
+//!
 //! On iceoryx2 the control node renders straight into the loaned shared
 //! memory, so the bench's service writes only a frame counter into a frame
 //! that is already there; the TCP server sends a pre-rendered frame of the
@@ -16,6 +21,8 @@ use std::net::{TcpListener, TcpStream};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use protocol::netns::NetPair;
+use protocol::ros2::{Ros2Client, Ros2Config, Ros2Server};
 use protocol::shm::{ShmClient, ShmConfig, ShmServer};
 use protocol::{
     serve, ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlClient, ControlError,
@@ -85,7 +92,7 @@ impl ControlService for FrameService {
 }
 
 struct Stats {
-    transport: &'static str,
+    transport: String,
     width: u32,
     height: u32,
     p50_us: f64,
@@ -95,7 +102,7 @@ struct Stats {
 }
 
 fn stats(
-    transport: &'static str,
+    transport: &str,
     (width, height): (u32, u32),
     mut rtt_us: Vec<f64>,
     wall: Duration,
@@ -104,7 +111,7 @@ fn stats(
     rtt_us.sort_by(f64::total_cmp);
     let pick = |q: f64| rtt_us[((rtt_us.len() - 1) as f64 * q).round() as usize];
     Stats {
-        transport,
+        transport: transport.to_string(),
         width,
         height,
         p50_us: pick(0.5),
@@ -132,9 +139,23 @@ impl Drop for Peer {
 }
 
 fn spawn_peer(role: &str, arg: &str) -> (Peer, String) {
-    let mut child = Command::new(std::env::current_exe().unwrap())
+    spawn_peer_in(None, role, &[arg])
+}
+
+/// The bench binary again as a peer, inside network namespace `ns` when given.
+fn spawn_peer_in(ns: Option<&str>, role: &str, args: &[&str]) -> (Peer, String) {
+    let exe = std::env::current_exe().unwrap();
+    let mut cmd = match ns {
+        Some(ns) => {
+            let mut c = Command::new("ip");
+            c.args(["netns", "exec", ns]).arg(&exe);
+            c
+        }
+        None => Command::new(&exe),
+    };
+    let mut child = cmd
         .env("PREFVIEW_LINK_ROLE", role)
-        .arg(arg)
+        .args(args)
         .stdout(Stdio::piped())
         .spawn()
         .expect("spawn bench peer");
@@ -223,6 +244,96 @@ fn bench_tcp() -> Vec<Stats> {
         .collect()
 }
 
+const ROS_FRAMES: usize = 300;
+
+/// 640×480 captures over ROS 2, one every `period` (zero: back to back).
+fn ros2_rows(label: &str, client: &mut ControlClient<Ros2Client>, period: Duration) -> Stats {
+    let size = SIZES[0];
+    for _ in 0..20 {
+        let _ = client.move_and_capture(0);
+    }
+    let mut rtt = Vec::with_capacity(ROS_FRAMES);
+    let mut lost = 0;
+    let wall = Instant::now();
+    for k in 0..ROS_FRAMES {
+        let due = wall + period * k as u32;
+        if let Some(d) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+        let t = Instant::now();
+        match client.move_and_capture(0) {
+            Ok(c)
+                if c.image.data[..8] == c.meta.sequence.to_le_bytes()
+                    && c.image.data.len() == (size.0 * size.1 * 3) as usize =>
+            {
+                rtt.push(t.elapsed().as_secs_f64() * 1e6)
+            }
+            _ => lost += 1,
+        }
+    }
+    let mut s = stats(label, size, rtt, wall.elapsed(), lost);
+    s.fps = ROS_FRAMES as f64 / wall.elapsed().as_secs_f64();
+    s
+}
+
+fn ros2_client(config: &Ros2Config) -> ControlClient<Ros2Client> {
+    ControlClient::new(
+        Ros2Client::connect(config, Duration::from_secs(20)).expect("connect over ROS 2"),
+        Timeouts {
+            move_and_capture: Duration::from_secs(2),
+            ..Timeouts::default()
+        },
+    )
+}
+
+fn bench_ros2() -> Vec<Stats> {
+    let camera = Duration::from_secs_f64(1.0 / 30.0);
+    let domain = (100 + std::process::id() % 100).to_string();
+    let ns = format!("/prefview_bench_{}", std::process::id());
+    let (_peer, ready) = spawn_peer_in(None, "ros2", &[&domain, &ns, "127.0.0.1"]);
+    assert_eq!(ready, "ready");
+    let config = Ros2Config::loopback(domain.parse().unwrap(), ns.as_str());
+    let mut client = ros2_client(&config);
+    let mut out = vec![
+        ros2_rows("ros2-loopback", &mut client, camera),
+        ros2_rows("ros2-loopback-unpaced", &mut client, Duration::ZERO),
+    ];
+    drop(client);
+    drop(_peer);
+    match NetPair::create("b") {
+        Err(e) => eprintln!("ros2-veth skipped: cannot make two network namespaces here ({e})"),
+        Ok(pair) => {
+            let (_peer, ready) =
+                spawn_peer_in(Some(&pair.a), "ros2", &[&domain, &ns, &pair.addr_a]);
+            assert_eq!(ready, "ready");
+            // The client side runs in the other namespace: this binary once more.
+            let (_client, line) = spawn_peer_in(
+                Some(&pair.b),
+                "ros2-veth-client",
+                &[&domain, &ns, &pair.addr_b],
+            );
+            let v: serde_json::Value = serde_json::from_str(&line).expect("client row");
+            out.push(Stats {
+                transport: "ros2-veth".into(),
+                width: SIZES[0].0,
+                height: SIZES[0].1,
+                p50_us: v["p50_us"].as_f64().unwrap(),
+                p99_us: v["p99_us"].as_f64().unwrap(),
+                fps: v["fps"].as_f64().unwrap(),
+                lost: v["lost"].as_u64().unwrap() as usize,
+            });
+        }
+    }
+    out
+}
+
+fn ros2_config_from_args() -> Ros2Config {
+    let a: Vec<String> = std::env::args().skip(1).collect();
+    let mut c = Ros2Config::new(a[0].parse().unwrap(), a[1].as_str());
+    c.only_networks = vec![a[2].parse().unwrap()];
+    c
+}
+
 fn serve_tcp() {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     println!("{}", listener.local_addr().unwrap().port());
@@ -260,12 +371,38 @@ fn main() {
             return;
         }
         Ok("tcp") => return serve_tcp(),
+        Ok("ros2") => {
+            let server = Ros2Server::bind(&ros2_config_from_args(), "bench_peer").expect("bind");
+            println!("ready");
+            std::io::stdout().flush().unwrap();
+            let _ = serve(
+                server,
+                &mut FrameService { sequence: 0 },
+                &ServeOptions::default(),
+            );
+            return;
+        }
+        Ok("ros2-veth-client") => {
+            let mut client = ros2_client(&ros2_config_from_args());
+            let s = ros2_rows(
+                "ros2-veth",
+                &mut client,
+                Duration::from_secs_f64(1.0 / 30.0),
+            );
+            println!(
+                "{}",
+                serde_json::json!({"p50_us": s.p50_us, "p99_us": s.p99_us, "fps": s.fps, "lost": s.lost})
+            );
+            std::io::stdout().flush().unwrap();
+            return;
+        }
         _ => {}
     }
     // `cargo bench` passes --bench; nothing else to parse.
     let shm = bench_shm();
     let tcp = bench_tcp();
-    for s in shm.iter().chain(&tcp) {
+    let ros = bench_ros2();
+    for s in shm.iter().chain(&tcp).chain(&ros) {
         print(s);
     }
     for (a, b) in shm.iter().zip(&tcp) {

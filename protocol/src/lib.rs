@@ -29,6 +29,7 @@ pub mod client;
 pub mod error;
 pub mod image;
 pub mod messages;
+pub mod netns;
 pub mod ros;
 pub mod server;
 pub mod testing;

@@ -4,7 +4,6 @@
 //! killed when its [`Proc`] is dropped, so a failing test never leaves one behind.
 
 pub mod cdp;
-pub mod netns;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

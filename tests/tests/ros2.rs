@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use tests::netns::NetPair;
+use protocol::netns::NetPair;
 use tests::{
     bin, small_control_config, small_learner_config, tempdir, test_ros_domain, unique_namespace,
     unique_prefix, Proc,
@@ -115,7 +115,7 @@ fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
     let ros_dir = dir.join("ros2");
     std::fs::create_dir_all(&ros_dir).unwrap();
     let control_cfg = small_control_config(&ros_dir, 0.0);
-    let (learner, mut control, session) = start_two_hosts(&pair, &ros_dir, &control_cfg, 3);
+    let (learner, control, session) = start_two_hosts(&pair, &ros_dir, &control_cfg, 3);
     let (status, out) = learner.finish(Duration::from_secs(400));
     assert!(status.success(), "{out}");
     assert!(out.contains("| RLHF (ours) |"), "{out}");

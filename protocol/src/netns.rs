@@ -1,5 +1,6 @@
-//! Two "hosts" on one machine: two network namespaces joined by a veth pair,
-//! created by a test and removed when it drops. Nothing is routed outside them.
+//! Test and bench support: two "hosts" on one machine, two network namespaces
+//! joined by a veth pair, created by a test and removed when it drops. Nothing
+//! is routed outside them. Needs root and iproute2's `ip`.
 
 use std::process::Command;
 
@@ -32,10 +33,9 @@ impl NetPair {
     /// Creates the pair, or says why it cannot be made here (not root, no `ip`).
     pub fn create(tag: &str) -> Result<NetPair, String> {
         let n = (std::process::id() % 200) as u8 + 20;
-        let k = crate::unique_prefix("n")
-            .rsplit('-')
-            .next()
-            .unwrap()
+        static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let k = N
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed)
             .to_string();
         let a = format!("pv{tag}{n}{k}a");
         let b = format!("pv{tag}{n}{k}b");
