@@ -14,8 +14,10 @@ pub struct Config {
     pub link: LinkSection,
     /// The one-host link (iceoryx2).
     pub shm: ShmSection,
-    /// The two-host link (ROS 2): domain, namespace, interfaces, pacing.
+    /// The ROS 2 graph: the learner link's and, for `arm.backend = "ur"`, the driver's.
     pub ros2: protocol::app::Ros2Section,
+    /// ur_robot_driver and realsense2_camera names (`arm.backend = "ur"`).
+    pub ur: crate::arm::ur::UrSection,
     /// Which arm and how it moves.
     pub arm: ArmSection,
     /// The colour camera.
@@ -91,13 +93,16 @@ impl Default for ShmSection {
 pub enum Backend {
     /// The simulated arm and camera.
     Sim,
+    /// The UR3e through ur_robot_driver and the RealSense through
+    /// realsense2_camera, over ROS 2 (`[ur]`, `[ros2]`).
+    Ur,
 }
 
 /// `[arm]`
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ArmSection {
-    /// `sim`.
+    /// `sim` or `ur`.
     pub backend: Backend,
     /// URDF of the arm; the shipped UR3e when empty.
     pub urdf: Option<PathBuf>,
@@ -272,6 +277,19 @@ impl Config {
         let e = self.viewpoints.evaluation_distance_m;
         if !(e[0] > 0.05 && e[0] <= e[1]) {
             bail!("viewpoints.evaluation_distance_m must be [min, max] with 0.05 < min ≤ max (got {e:?})");
+        }
+        if self.arm.backend == Backend::Ur {
+            self.ros2.resolve()?;
+            self.ur.mapping()?;
+            for (key, v) in [
+                ("ur.connect_timeout_s", self.ur.connect_timeout_s),
+                ("ur.image_timeout_s", self.ur.image_timeout_s),
+                ("ur.joint_states_max_age_s", self.ur.joint_states_max_age_s),
+            ] {
+                if !(v > 0.0 && v.is_finite()) {
+                    bail!("{key} must be a positive number of seconds (got {v})");
+                }
+            }
         }
         if self.link.transport == protocol::app::TransportKind::Ros2 {
             self.ros2.resolve()?;

@@ -12,6 +12,7 @@ pub mod arm;
 pub mod camera;
 pub mod collision;
 pub mod config;
+pub mod driver_msgs;
 pub mod kinematics;
 pub mod limits;
 pub mod motion;

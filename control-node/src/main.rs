@@ -205,6 +205,7 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
 fn backend_service(cfg: &Config) -> anyhow::Result<Box<dyn protocol::ControlService>> {
     Ok(match cfg.arm.backend {
         Backend::Sim => Box::new(rig::sim_service(cfg)?),
+        Backend::Ur => Box::new(rig::ur_service(cfg)?),
     })
 }
 

@@ -90,3 +90,47 @@ pub fn sim_service(cfg: &Config) -> anyhow::Result<ArmService> {
         cfg.arm.settle_s,
     ))
 }
+
+/// Everything for `control-node serve --arm ur`: the same viewpoint set and
+/// limits, the real arm and camera over ROS 2.
+pub fn ur_service(cfg: &Config) -> anyhow::Result<ArmService> {
+    let scene = scene(cfg)?;
+    let robot = robot(cfg, &scene).context("cannot set up the arm")?;
+    let ros = cfg.ros2.resolve()?;
+    let names = robot.limits.names.clone();
+    let arm = crate::arm::ur::UrArm::connect(&ros, &cfg.ur, &names)?;
+    let k = intrinsics(cfg);
+    let camera = crate::arm::ur::UrCamera::connect(
+        &ros,
+        &cfg.ur,
+        k,
+        Arc::new(scene.clone()),
+        cfg.camera.render,
+    )?;
+    let viewpoints = ViewpointSet::build(&robot, &scene, &cfg.viewpoints);
+    tracing::info!(
+        scene = %scene.name,
+        candidates = viewpoints.candidates.len(),
+        evaluation = viewpoints.evaluation.len(),
+        "viewpoint set ready (UR backend)"
+    );
+    if viewpoints.candidates.len() < 2 {
+        anyhow::bail!(
+            "only {} of {} candidate viewpoints are reachable ({:?}); widen viewpoints.distance_m / elevation_deg / azimuth_deg",
+            viewpoints.candidates.len(),
+            cfg.viewpoints.count,
+            viewpoints.rejected
+        );
+    }
+    Ok(ArmService::new(
+        robot,
+        Box::new(arm),
+        Box::new(camera),
+        k,
+        scene.name.clone(),
+        "ur".into(),
+        viewpoints,
+        cfg.camera.roi_mask,
+        cfg.arm.settle_s,
+    ))
+}

@@ -46,6 +46,9 @@ pub fn init_logging(verbose: u8) {
         1 => "debug",
         _ => "trace",
     };
+    // RustDDS narrates discovery at info and warns on every datagram the
+    // kernel defers: keep its errors only, unless RUST_LOG asks for more.
+    let default = format!("{default},rustdds=error,ros2_client=error");
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     tracing_subscriber::fmt()

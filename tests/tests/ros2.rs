@@ -197,3 +197,81 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A control config for the UR backend against `sim-arm` on loopback.
+fn ur_control_config(dir: &Path, namespace_domain: u16, connect_timeout_s: f64) -> PathBuf {
+    let p = small_control_config(dir, 0.2);
+    let mut text = std::fs::read_to_string(&p).unwrap();
+    text = text.replace("[arm]\n", "[arm]\nbackend = \"ur\"\n");
+    text.push_str(&format!(
+        "\n[ros2]\ndomain_id = {namespace_domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = {connect_timeout_s}\n"
+    ));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn ur_backend_runs_a_session_against_sim_arm_over_the_driver_interfaces() {
+    let dir = tempdir("ur-sim-arm");
+    // A domain of its own: sim-arm uses the driver's global names (/joint_states, ...).
+    let domain = 200 + (std::process::id() % 30) as u16;
+    let cfg = ur_control_config(&dir, domain, 20.0);
+    let mut sim = Command::new(bin("sim-arm"));
+    sim.arg("--config").arg(&cfg);
+    let mut sim = Proc::spawn(sim);
+    sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
+    let prefix = unique_prefix("ur");
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--prefix", &prefix, "--config"])
+        .arg(&cfg);
+    let mut control = Proc::spawn(control);
+    control.wait_for_line("UR driver found", Duration::from_secs(30));
+    control.wait_for_line("control-node serving", Duration::from_secs(30));
+    let session = dir.join("s");
+    let mut learner = Command::new(bin("learner-node"));
+    learner
+        .args(["session", "--prefix", &prefix, "--session-dir"])
+        .arg(&session)
+        .arg("--config")
+        .arg(small_learner_config(&dir, 3));
+    let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
+    assert!(status.success(), "{out}");
+    assert!(out.contains("| RLHF (ours) |"), "{out}");
+    let description: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(session.join("description.json")).unwrap())
+            .unwrap();
+    assert_eq!(description["backend"], "ur", "{description}");
+    // The images came through the camera topic, one per viewpoint: they differ.
+    let caps = captures(&session);
+    assert!(caps.len() >= 12, "{} captures", caps.len());
+    assert!(
+        caps.windows(2).all(|w| w[0].1 != w[1].1),
+        "two captures are identical"
+    );
+    control.signal(libc::SIGINT);
+    let (status, out) = control.finish(Duration::from_secs(10));
+    assert!(status.success(), "{out}");
+    sim.signal(libc::SIGINT);
+    let (_, out) = sim.finish(Duration::from_secs(10));
+    assert!(out.contains("sim-arm stopped"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn ur_backend_without_a_driver_names_the_missing_topic() {
+    let dir = tempdir("ur-missing");
+    let domain = 200 + ((std::process::id() + 13) % 30) as u16;
+    let cfg = ur_control_config(&dir, domain, 2.0);
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--prefix", &unique_prefix("urmiss"), "--config"])
+        .arg(&cfg);
+    let (status, out) = Proc::spawn(control).finish(Duration::from_secs(30));
+    assert_eq!(status.code(), Some(2), "{out}");
+    assert!(
+        out.contains("no sensor_msgs/msg/JointState on /joint_states within 2 s")
+            && out.contains("ur_robot_driver"),
+        "{out}"
+    );
+}

@@ -5,6 +5,7 @@
 //! wrapped in [`LimitedArm`](crate::limits::LimitedArm).
 
 pub mod sim;
+pub mod ur;
 
 use nalgebra::Isometry3;
 use protocol::{ControlError, FrameSink, ImageLayout};

@@ -320,14 +320,16 @@ fn request_from_ros(r: &ControlRequest) -> Result<Request, ControlError> {
     })
 }
 
-fn reliable(depth: usize) -> QosProfile {
+/// Reliable (waits up to 2 s when the send window is full), volatile, keep-last `depth`.
+pub fn reliable(depth: usize) -> QosProfile {
     QosProfile::publisher_default()
         .reliability_reliable(WhenFull::Wait(Duration::from_secs(2)))
         .durability(Durability::Volatile)
         .history(History::KeepLast { depth })
 }
 
-fn best_effort() -> QosProfile {
+/// Best effort, volatile, keep-last 1: sensor streams and the heartbeat.
+pub fn best_effort() -> QosProfile {
     QosProfile::subscription_default()
         .reliability_best_effort()
         .durability(Durability::Volatile)
@@ -352,7 +354,12 @@ fn random_u64() -> u64 {
     h.finish()
 }
 
-/// A participant on the configured domain and networks, and a node on it.
+/// A participant on the configured domain and networks, and a node named
+/// `name` in the configured namespace on it (no rosout, no parameter services).
+pub fn join(config: &Ros2Config, name: &str) -> Result<(Context, Node), ControlError> {
+    node(config, name)
+}
+
 fn node(config: &Ros2Config, name: &str) -> Result<(Context, Node), ControlError> {
     config.check()?;
     let mut builder = rustdds::DomainParticipantBuilder::new(config.domain_id)
