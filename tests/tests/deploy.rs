@@ -85,3 +85,145 @@ fn shipped_one_host_configs_load_and_agree_on_the_prefix() {
         "{learner}"
     );
 }
+
+#[test]
+fn shipped_two_host_configs_load_speak_ros2_and_agree_on_the_namespace() {
+    let dir = repo().join("deploy/config/two-host");
+    let show = |binary: &str, file: &str| {
+        let mut c = Command::new(bin(binary));
+        c.args(["config", "show", "--config"]).arg(dir.join(file));
+        c.env("ROS_DOMAIN_ID", "42");
+        let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
+        assert!(status.success(), "{binary} rejects {file}:\n{out}");
+        out
+    };
+    for (binary, file) in [
+        ("control-node", "control.toml"),
+        ("learner-node", "learner.toml"),
+    ] {
+        let out = show(binary, file);
+        assert!(out.contains("transport = \"ros2\""), "{file}: {out}");
+        assert!(out.contains("namespace = \"/prefview\""), "{file}: {out}");
+    }
+    assert!(show("control-node", "control.toml").contains("backend = \"ur\""));
+}
+
+#[test]
+fn systemd_units_restart_on_failure_and_start_the_shipped_configs() {
+    let dir = repo().join("deploy/systemd");
+    for (unit, binary, config) in [
+        (
+            "prefview-control.service",
+            "control-node serve",
+            "/etc/prefview/control.toml",
+        ),
+        (
+            "prefview-learner.service",
+            "learner-node session",
+            "/etc/prefview/learner.toml",
+        ),
+    ] {
+        let text = std::fs::read_to_string(dir.join(unit)).unwrap();
+        assert!(text.contains("\nRestart=on-failure\n"), "{unit}");
+        assert!(text.contains("Environment=ROS_DOMAIN_ID="), "{unit}");
+        let exec = text
+            .lines()
+            .find(|l| l.starts_with("ExecStart="))
+            .unwrap_or_else(|| panic!("{unit} has no ExecStart"));
+        assert!(
+            exec.contains(binary) && exec.contains(config),
+            "{unit}: {exec}"
+        );
+    }
+    let sysctl = std::fs::read_to_string(dir.join("60-prefview-dds.conf")).unwrap();
+    for key in [
+        "net.core.rmem_max",
+        "net.ipv4.ipfrag_time",
+        "net.ipv4.ipfrag_high_thresh",
+    ] {
+        assert!(sysctl.contains(key), "{key} missing");
+    }
+}
+
+/// Field names of a .msg/.srv section, in order (comments and blank lines skipped).
+fn fields(section: &str) -> Vec<String> {
+    section
+        .lines()
+        .map(|l| l.split('#').next().unwrap().trim())
+        .filter(|l| !l.is_empty())
+        .map(|l| l.split_whitespace().nth(1).unwrap().to_string())
+        .collect()
+}
+
+/// Top-level keys of a struct in declaration order, as serde_json writes them.
+fn keys<T: serde::Serialize>(v: &T) -> Vec<String> {
+    let text = serde_json::to_string(v).unwrap();
+    let mut out = vec![];
+    let mut depth = 0;
+    let mut chars = text.char_indices().peekable();
+    while let Some((i, c)) = chars.next() {
+        match c {
+            '{' | '[' => depth += 1,
+            '}' | ']' => depth -= 1,
+            '"' => {
+                let end = text[i + 1..].find('"').unwrap() + i + 1;
+                if depth == 1 && text[end + 1..].starts_with(':') {
+                    out.push(text[i + 1..end].to_string());
+                }
+                for _ in i + 1..=end {
+                    chars.next();
+                }
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+#[test]
+fn ros2_interface_package_matches_the_wire_structs_field_for_field() {
+    use protocol::ros2::{ControlRequest, ControlResponse, Heartbeat};
+    let pkg = repo().join("deploy/ros2/prefview_interfaces");
+    let srv = std::fs::read_to_string(pkg.join("srv/Control.srv")).unwrap();
+    let (req, resp) = srv.split_once("\n---\n").expect("request --- response");
+    let request = ControlRequest {
+        client_id: 1,
+        request_id: 2,
+        request: "ping".into(),
+        viewpoint_id: 0,
+    };
+    assert_eq!(fields(req), keys(&request));
+    let image = protocol::ros::RosImage {
+        header: Default::default(),
+        height: 0,
+        width: 0,
+        encoding: String::new(),
+        is_bigendian: 0,
+        step: 0,
+        data: vec![],
+    };
+    let response = ControlResponse {
+        client_id: 1,
+        request_id: 2,
+        ok: true,
+        text: String::new(),
+        reply: vec![],
+        image: image.clone(),
+        roi_mask: image,
+    };
+    assert_eq!(fields(resp), keys(&response));
+    let beat = Heartbeat {
+        stamp: Default::default(),
+        node: String::new(),
+        instance_id: 0,
+        period_ms: 0,
+        last_client_id: 0,
+        last_request_id: 0,
+        requests_received: 0,
+    };
+    let msg = std::fs::read_to_string(pkg.join("msg/Heartbeat.msg")).unwrap();
+    assert_eq!(fields(&msg), keys(&beat));
+    let xml = std::fs::read_to_string(pkg.join("package.xml")).unwrap();
+    assert!(xml.contains("<name>prefview_interfaces</name>"));
+    assert_eq!(protocol::ros2::INTERFACE_PACKAGE, "prefview_interfaces");
+}

@@ -1,0 +1,14 @@
+# The control node's pulse on <namespace>/heartbeat (best effort, every
+# ros2.heartbeat_ms). A learner that hears none for ros2.peer_timeout_ms
+# reports the control node gone.
+builtin_interfaces/Time stamp
+# Fully qualified node name.
+string node
+# Random per start: a change means the control node restarted.
+uint64 instance_id
+uint32 period_ms
+# Client and request ids of the request received last (a learner resends a
+# request this does not acknowledge).
+uint64 last_client_id
+uint64 last_request_id
+uint64 requests_received
