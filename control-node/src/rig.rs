@@ -67,14 +67,7 @@ pub fn sim_service(cfg: &Config) -> anyhow::Result<ArmService> {
         evaluation = viewpoints.evaluation.len(),
         "viewpoint set ready"
     );
-    if viewpoints.candidates.len() < 2 {
-        anyhow::bail!(
-            "only {} of {} candidate viewpoints are reachable ({:?}); widen viewpoints.distance_m / elevation_deg / azimuth_deg",
-            viewpoints.candidates.len(),
-            cfg.viewpoints.count,
-            viewpoints.rejected
-        );
-    }
+    enough_viewpoints(cfg, &viewpoints)?;
     let k = intrinsics(cfg);
     let arm = SimArm::new(robot.home.clone(), cfg.arm.sim_time_scale, cfg.arm.settle_s);
     let camera = SimCamera::new(Arc::new(scene.clone()), k, cfg.camera.render);
@@ -114,14 +107,7 @@ pub fn ur_service(cfg: &Config) -> anyhow::Result<ArmService> {
         evaluation = viewpoints.evaluation.len(),
         "viewpoint set ready (UR backend)"
     );
-    if viewpoints.candidates.len() < 2 {
-        anyhow::bail!(
-            "only {} of {} candidate viewpoints are reachable ({:?}); widen viewpoints.distance_m / elevation_deg / azimuth_deg",
-            viewpoints.candidates.len(),
-            cfg.viewpoints.count,
-            viewpoints.rejected
-        );
-    }
+    enough_viewpoints(cfg, &viewpoints)?;
     Ok(ArmService::new(
         robot,
         Box::new(arm),
@@ -133,4 +119,16 @@ pub fn ur_service(cfg: &Config) -> anyhow::Result<ArmService> {
         cfg.camera.roi_mask,
         cfg.arm.settle_s,
     ))
+}
+
+fn enough_viewpoints(cfg: &Config, viewpoints: &ViewpointSet) -> anyhow::Result<()> {
+    if viewpoints.candidates.len() < 2 {
+        anyhow::bail!(
+            "only {} of {} candidate viewpoints are reachable ({:?}); widen viewpoints.distance_m / elevation_deg / azimuth_deg",
+            viewpoints.candidates.len(),
+            cfg.viewpoints.count,
+            viewpoints.rejected
+        );
+    }
+    Ok(())
 }

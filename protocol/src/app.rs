@@ -138,7 +138,8 @@ impl Ros2Section {
                 self.heartbeat_ms
             );
         }
-        if self.heartbeat_ms == 0 || !(self.max_mb_per_s > 0.0) || !(self.burst_mb > 0.0) {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if self.heartbeat_ms == 0 || !positive(self.max_mb_per_s) || !positive(self.burst_mb) {
             anyhow::bail!(
                 "ros2.heartbeat_ms, ros2.max_mb_per_s and ros2.burst_mb must be positive"
             );

@@ -70,10 +70,11 @@ impl ClientTransport for MemoryClient {
     }
 }
 
+/// Frame buffers in plain vectors (transports that copy the bytes anyway).
 #[derive(Default)]
-struct VecFrame {
-    image: Option<(ImageLayout, Vec<u8>)>,
-    mask: Option<(ImageLayout, Vec<u8>)>,
+pub(crate) struct VecFrame {
+    pub(crate) image: Option<(ImageLayout, Vec<u8>)>,
+    pub(crate) mask: Option<(ImageLayout, Vec<u8>)>,
 }
 
 impl FrameSink for VecFrame {

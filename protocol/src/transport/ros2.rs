@@ -52,7 +52,7 @@ use crate::ros::{
     CameraInfo, Header, JointState, PoseStamped, RosImage, RosPose, TfMessage, Time, CAMERA_FRAME,
     CAMERA_INFO_TOPIC, IMAGE_TOPIC, JOINT_STATES_TOPIC, ROI_MASK_TOPIC, TF_TOPIC, WORLD_FRAME,
 };
-use crate::server::{FrameBuffers, FrameSink};
+use crate::transport::memory::VecFrame;
 use crate::transport::{decode, encode, ReplyFn};
 use crate::{
     ClientTransport, ControlError, Description, Image, ImageLayout, Incoming, MoveAndCapture,
@@ -1033,27 +1033,6 @@ impl Drop for Ros2Server {
         if let Some(b) = self.beat.take() {
             let _ = b.join();
         }
-    }
-}
-
-#[derive(Default)]
-struct VecFrame {
-    image: Option<(ImageLayout, Vec<u8>)>,
-    mask: Option<(ImageLayout, Vec<u8>)>,
-}
-
-impl FrameSink for VecFrame {
-    fn buffers(
-        &mut self,
-        image: ImageLayout,
-        mask: Option<ImageLayout>,
-    ) -> Result<FrameBuffers<'_>, ControlError> {
-        self.image = Some((image, vec![0; image.len()]));
-        self.mask = mask.map(|m| (m, vec![0; m.len()]));
-        Ok(FrameBuffers {
-            image: &mut self.image.as_mut().unwrap().1,
-            mask: self.mask.as_mut().map(|m| m.1.as_mut_slice()),
-        })
     }
 }
 
