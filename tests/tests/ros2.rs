@@ -275,3 +275,86 @@ fn ur_backend_without_a_driver_names_the_missing_topic() {
         "{out}"
     );
 }
+
+/// A peer on our heartbeat topic: `type_name` as the DDS type, `Short` as the payload.
+fn fake_heartbeat_peer(
+    config: &protocol::ros2::Ros2Config,
+    type_pkg: &str,
+    type_name: &str,
+) -> (ros2_client::Node, ros2_client::Publisher<Short>) {
+    let (_ctx, mut node) = protocol::ros2::join(config, "impostor").unwrap();
+    let topic = node
+        .create_topic(
+            &ros2_client::Name::new(&config.namespace, "heartbeat").unwrap(),
+            ros2_client::MessageTypeName::new(type_pkg, type_name),
+            &protocol::ros2::best_effort(),
+        )
+        .unwrap();
+    let p = node
+        .create_publisher::<Short>(&topic, Some(protocol::ros2::best_effort()))
+        .unwrap();
+    (node, p)
+}
+
+#[derive(serde::Serialize)]
+struct Short {
+    x: u8,
+}
+
+#[test]
+fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
+    use protocol::ros2::{Ros2Client, Ros2Config};
+    // A peer offering another type on our heartbeat topic (RustDDS matches by
+    // name only, so its samples arrive): the error names its type and the topic.
+    let config = Ros2Config::loopback(test_ros_domain(), unique_namespace("wrongtype"));
+    let (_node, publisher) = fake_heartbeat_peer(&config, "std_msgs", "String");
+    let t = std::time::Instant::now();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    let pump = std::thread::spawn(move || {
+        while !s2.load(std::sync::atomic::Ordering::Relaxed) {
+            let _ = publisher.publish(Short { x: 1 });
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    });
+    let err = Ros2Client::connect(&config, Duration::from_secs(2))
+        .err()
+        .expect("no control node here")
+        .to_string();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    pump.join().unwrap();
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "took {:?}",
+        t.elapsed()
+    );
+    assert!(
+        err.contains("a peer offers type 'std_msgs::msg::dds_::String_'")
+            && err.contains("prefview_interfaces::msg::dds_::Heartbeat_")
+            && err.contains(&format!("{}/heartbeat", config.namespace)),
+        "{err}"
+    );
+
+    // Our type name, but a payload that is not a Heartbeat: Malformed, naming the topic.
+    let config = Ros2Config::loopback(test_ros_domain(), unique_namespace("undecodable"));
+    let (_node, publisher) = fake_heartbeat_peer(&config, "prefview_interfaces", "Heartbeat");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    let pump = std::thread::spawn(move || {
+        while !s2.load(std::sync::atomic::Ordering::Relaxed) {
+            let _ = publisher.publish(Short { x: 1 });
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    });
+    let err = Ros2Client::connect(&config, Duration::from_secs(5))
+        .err()
+        .expect("an impostor is not a control node")
+        .to_string();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    pump.join().unwrap();
+    assert!(
+        err.contains("does not decode as prefview_interfaces/msg/Heartbeat")
+            && err.contains(&format!("{}/heartbeat", config.namespace)),
+        "{err}"
+    );
+}

@@ -575,10 +575,9 @@ impl Ros2Client {
         loop {
             match self.heartbeat.take() {
                 Ok(Some((beat, _info))) => {
-                    let newer = self
-                        .last
-                        .as_ref()
-                        .is_none_or(|s| beat.instance_id != s.beat.instance_id || beat.stamp >= s.beat.stamp);
+                    let newer = self.last.as_ref().is_none_or(|s| {
+                        beat.instance_id != s.beat.instance_id || beat.stamp >= s.beat.stamp
+                    });
                     if newer {
                         self.last = Some(Seen {
                             at: Instant::now(),
@@ -588,10 +587,18 @@ impl Ros2Client {
                 }
                 Ok(None) => return Ok(()),
                 Err(e) => {
+                    // RustDDS matches readers and writers by topic name only, so a
+                    // peer of another type gets here: say which one, where we can.
+                    let conflicts = type_conflicts(&self.context, &expected_types(&self.config));
+                    let why = if conflicts.is_empty() {
+                        "a peer with another interface version?".to_string()
+                    } else {
+                        conflicts.join("; ")
+                    };
                     return Err(ControlError::malformed(format!(
-                        "a message on {} does not decode as {INTERFACE_PACKAGE}/msg/Heartbeat: {e:?} (a peer with another interface version?)",
+                        "a message on {} does not decode as {INTERFACE_PACKAGE}/msg/Heartbeat ({why}): {e:?}",
                         self.config.topic("heartbeat")
-                    )))
+                    )));
                 }
             }
         }
