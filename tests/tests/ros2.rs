@@ -358,3 +358,249 @@ fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
         "{err}"
     );
 }
+
+#[test]
+fn ur_backend_reports_a_protective_stop_as_an_arm_fault_and_recovers() {
+    use protocol::shm::{ShmClient, ShmConfig};
+    use protocol::{ControlClient, ControlError, Timeouts};
+    let dir = tempdir("ur-abort");
+    let domain = 200 + ((std::process::id() + 7) % 30) as u16;
+    let cfg = ur_control_config(&dir, domain, 20.0);
+    let mut sim = Command::new(bin("sim-arm"));
+    sim.arg("--config")
+        .arg(&cfg)
+        .args(["--abort-goal", "2", "--error-code", "-4"]);
+    let mut sim = Proc::spawn(sim);
+    sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
+    let prefix = unique_prefix("urabort");
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--prefix", &prefix, "--config"])
+        .arg(&cfg);
+    let mut control = Proc::spawn(control);
+    control.wait_for_line("control-node serving", Duration::from_secs(30));
+    let transport =
+        ShmClient::connect(&ShmConfig::new(&prefix), Duration::from_secs(10)).expect("connect");
+    let mut client = ControlClient::new(transport, Timeouts::default());
+    let d = client.describe().unwrap();
+    assert_eq!(d.backend, "ur");
+    let first = client
+        .move_and_capture(d.candidates[0].id)
+        .expect("goal 1 runs");
+    match client.move_and_capture(d.candidates[1].id) {
+        Err(ControlError::ArmFault { reason }) => assert!(
+            reason.contains("Aborted")
+                && reason.contains("error code -4")
+                && reason.contains("PATH_TOLERANCE_VIOLATED")
+                && reason.contains("injected fault"),
+            "{reason}"
+        ),
+        other => panic!("expected ArmFault for the aborted goal, got {other:?}"),
+    }
+    // The arm stopped halfway: the next goal plans from there and runs.
+    let third = client
+        .move_and_capture(d.candidates[2].id)
+        .expect("goal 3 runs");
+    assert_ne!(first.meta.joint_positions, third.meta.joint_positions);
+    assert_eq!(third.meta.viewpoint_id, d.candidates[2].id);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+const SEP: &str =
+    "================================================================================\n";
+
+fn with_deps(main: &str, deps: &[(&str, &str)]) -> String {
+    let mut s = main.to_string();
+    for (name, text) in deps {
+        s.push_str(&format!("{SEP}MSG: {name}\n{text}"));
+    }
+    s
+}
+
+fn entry<T: serde::Serialize>(name: &str, definition: String, value: &T) -> serde_json::Value {
+    let hex: String = protocol::ros::to_cdr(value)[..]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    serde_json::json!({"name": name, "definition": definition, "cdr_hex": hex,
+        "value": serde_json::to_value(value).unwrap()})
+}
+
+/// Our wire messages, decoded and re-encoded by another CDR implementation
+/// (mcap-ros2-support, PyPI) that knows only the interface definitions' text:
+/// the shipped prefview_interfaces files, and control_msgs' FollowJointTrajectory.
+#[test]
+fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
+    use control_node::driver_msgs::*;
+    use protocol::ros::{Header, RosImage, RosMessage, Time};
+    use protocol::ros2::{ControlRequest, ControlResponse, Heartbeat};
+    let py = tests::bin_dir().parent().unwrap().join("pyenv/bin/python");
+    assert!(
+        py.exists(),
+        "{} is missing: run scripts/setup",
+        py.display()
+    );
+    let pkg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/ros2/prefview_interfaces");
+    let time = ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n");
+    let heartbeat_msg = std::fs::read_to_string(pkg.join("msg/Heartbeat.msg")).unwrap();
+    let srv = std::fs::read_to_string(pkg.join("srv/Control.srv")).unwrap();
+    let (req, resp) = srv.split_once("\n---\n").unwrap();
+    let image_def = format!("{SEP}MSG: sensor_msgs/Image\n{}", RosImage::definition());
+
+    let image = RosImage {
+        header: Header {
+            stamp: Time::from_ns(1_700_000_000_123_456_789),
+            frame_id: "camera_color_optical_frame".into(),
+        },
+        height: 2,
+        width: 3,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: 9,
+        data: (0..18).collect(),
+    };
+    let mut mask = image.clone();
+    mask.encoding = "mono8".into();
+    mask.step = 3;
+    mask.data = vec![0, 255, 0, 255, 0, 255];
+    let point = |t: f64, q: f64| JointTrajectoryPoint {
+        positions: vec![q, -1.5, 1.2, -0.1, 1.57, q / 2.0],
+        velocities: vec![0.0; 6],
+        accelerations: vec![],
+        effort: vec![],
+        time_from_start: RosDuration::from_secs_f64(t),
+    };
+    let names: Vec<String> = [
+        "shoulder_pan_joint",
+        "shoulder_lift_joint",
+        "elbow_joint",
+        "wrist_1_joint",
+        "wrist_2_joint",
+        "wrist_3_joint",
+    ]
+    .map(String::from)
+    .to_vec();
+    let goal = FollowJointTrajectoryGoal {
+        trajectory: RosJointTrajectory {
+            header: Header::default(),
+            joint_names: names.clone(),
+            points: vec![point(0.0, 0.1), point(0.75, 0.4), point(1.5, 0.7)],
+        },
+        goal_tolerance: vec![JointTolerance {
+            name: "elbow_joint".into(),
+            position: 0.01,
+            velocity: 0.0,
+            acceleration: 0.0,
+        }],
+        goal_time_tolerance: RosDuration::from_secs_f64(0.5),
+        ..Default::default()
+    };
+    let feedback = FollowJointTrajectoryFeedback {
+        joint_names: names,
+        actual: point(0.75, 0.4),
+        ..Default::default()
+    };
+    let duration = ("builtin_interfaces/Duration", "int32 sec\nuint32 nanosec\n");
+    let header = (
+        "std_msgs/Header",
+        "builtin_interfaces/Time stamp\nstring frame_id\n",
+    );
+    let vector3 = ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n");
+    let quaternion = (
+        "geometry_msgs/Quaternion",
+        "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
+    );
+    let transform = (
+        "geometry_msgs/Transform",
+        "Vector3 translation\nQuaternion rotation\n",
+    );
+    let twist = ("geometry_msgs/Twist", "Vector3 linear\nVector3 angular\n");
+    let jtp = ("trajectory_msgs/JointTrajectoryPoint", "float64[] positions\nfloat64[] velocities\nfloat64[] accelerations\nfloat64[] effort\nbuiltin_interfaces/Duration time_from_start\n");
+    let mdjtp = ("trajectory_msgs/MultiDOFJointTrajectoryPoint", "geometry_msgs/Transform[] transforms\ngeometry_msgs/Twist[] velocities\ngeometry_msgs/Twist[] accelerations\nbuiltin_interfaces/Duration time_from_start\n");
+    let goal_def = with_deps(
+        "trajectory_msgs/JointTrajectory trajectory\ntrajectory_msgs/MultiDOFJointTrajectory multi_dof_trajectory\nJointTolerance[] path_tolerance\nJointComponentTolerance[] component_path_tolerance\nJointTolerance[] goal_tolerance\nJointComponentTolerance[] component_goal_tolerance\nbuiltin_interfaces/Duration goal_time_tolerance\n",
+        &[
+            ("trajectory_msgs/JointTrajectory", "std_msgs/Header header\nstring[] joint_names\nJointTrajectoryPoint[] points\n"),
+            header,
+            time,
+            jtp,
+            duration,
+            ("trajectory_msgs/MultiDOFJointTrajectory", "std_msgs/Header header\nstring[] joint_names\nMultiDOFJointTrajectoryPoint[] points\n"),
+            mdjtp,
+            transform,
+            vector3,
+            quaternion,
+            twist,
+            ("control_msgs/JointTolerance", "string name\nfloat64 position\nfloat64 velocity\nfloat64 acceleration\n"),
+            ("control_msgs/JointComponentTolerance", "uint16 X_AXIS=1\nuint16 Y_AXIS=2\nuint16 Z_AXIS=3\nuint16 TRANSLATION=4\nuint16 ROTATION=5\nstring joint_name\nuint16 component\nfloat64 position\nfloat64 velocity\nfloat64 acceleration\n"),
+        ],
+    );
+    let feedback_def = with_deps(
+        "std_msgs/Header header\nstring[] joint_names\ntrajectory_msgs/JointTrajectoryPoint desired\ntrajectory_msgs/JointTrajectoryPoint actual\ntrajectory_msgs/JointTrajectoryPoint error\nstring[] multi_dof_joint_names\ntrajectory_msgs/MultiDOFJointTrajectoryPoint multi_dof_desired\ntrajectory_msgs/MultiDOFJointTrajectoryPoint multi_dof_actual\ntrajectory_msgs/MultiDOFJointTrajectoryPoint multi_dof_error\n",
+        &[header, time, jtp, duration, mdjtp, transform, vector3, quaternion, twist],
+    );
+    let manifest = serde_json::json!([
+        entry(
+            "prefview_interfaces/msg/Heartbeat",
+            with_deps(&heartbeat_msg, &[time]),
+            &Heartbeat {
+                stamp: Time::from_ns(1_700_000_000_000_000_001),
+                node: "/prefview/control_node".into(),
+                instance_id: u64::MAX - 3,
+                period_ms: 100,
+                last_client_id: 0x1234_5678_9abc_def0,
+                last_request_id: 42,
+                requests_received: 43,
+            }
+        ),
+        entry(
+            "prefview_interfaces/srv/Control_Request",
+            req.to_string(),
+            &ControlRequest {
+                client_id: 7,
+                request_id: 8,
+                request: "move_and_capture".into(),
+                viewpoint_id: 12,
+            }
+        ),
+        entry(
+            "prefview_interfaces/srv/Control_Response",
+            format!("{resp}{image_def}"),
+            &ControlResponse {
+                client_id: 7,
+                request_id: 8,
+                ok: true,
+                text: "captured viewpoint 12".into(),
+                reply: vec![1, 2, 3, 250],
+                image,
+                roi_mask: mask,
+            }
+        ),
+        entry("control_msgs/action/FollowJointTrajectory_Goal", goal_def, &goal),
+        entry(
+            "control_msgs/action/FollowJointTrajectory_Result",
+            "int32 SUCCESSFUL=0\nint32 INVALID_GOAL=-1\nint32 INVALID_JOINTS=-2\nint32 OLD_HEADER_TIMESTAMP=-3\nint32 PATH_TOLERANCE_VIOLATED=-4\nint32 GOAL_TOLERANCE_VIOLATED=-5\nint32 error_code\nstring error_string\n".into(),
+            &FollowJointTrajectoryResult {
+                error_code: -4,
+                error_string: "protective stop".into(),
+            }
+        ),
+        entry("control_msgs/action/FollowJointTrajectory_Feedback", feedback_def, &feedback),
+    ]);
+    let dir = tempdir("cdr");
+    let path = dir.join("manifest.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&manifest).unwrap()).unwrap();
+    let out = Command::new(&py)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_cdr.py"))
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("\"messages\": 6"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -45,6 +45,13 @@ struct Cli {
     /// Camera frame rate, Hz.
     #[arg(long, default_value_t = 30.0)]
     rate: f64,
+    /// Fault injection: goal number N (1-based) stops halfway and aborts, as a
+    /// protective stop does.
+    #[arg(long)]
+    abort_goal: Option<u64>,
+    /// The error code the aborted goal reports (control_msgs; -4 PATH_TOLERANCE_VIOLATED).
+    #[arg(long, default_value_t = error_code::PATH_TOLERANCE_VIOLATED, allow_hyphen_values = true)]
+    error_code: i32,
     #[arg(short, long, action = clap::ArgAction::Count)]
     verbose: u8,
 }
@@ -233,6 +240,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         ur.controller_action, ur.joint_states_topic, ur.image_topic, ros.domain_id
     );
     let time_scale = cfg.arm.sim_time_scale;
+    let (abort_goal, abort_code) = (cli.abort_goal, cli.error_code);
+    let mut goals = 0u64;
     futures::executor::block_on(async {
         while !stop.load(Ordering::Relaxed) {
             let next = std::pin::pin!(server.receive_new_goal());
@@ -263,8 +272,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let Ok(executing) = server.start_executing_goal(accepted).await else {
                 continue;
             };
+            goals += 1;
+            let aborts = abort_goal == Some(goals);
             let started = Instant::now();
-            let total = plan.last().map(|p| p.0).unwrap_or(0.0);
+            let full = plan.last().map(|p| p.0).unwrap_or(0.0);
+            // An aborted goal stops halfway along its path.
+            let total = if aborts { full / 2.0 } else { full };
             loop {
                 let t = if time_scale > 0.0 {
                     started.elapsed().as_secs_f64() / time_scale
@@ -293,15 +306,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 futures_timer::Delay::new(Duration::from_millis(10)).await;
             }
-            let result = FollowJointTrajectoryResult {
-                error_code: error_code::SUCCESSFUL,
-                error_string: String::new(),
+            let (status, result) = if aborts {
+                tracing::warn!(
+                    goal = goals,
+                    code = abort_code,
+                    "fault injected: goal aborted halfway"
+                );
+                (
+                    GoalEndStatus::Aborted,
+                    FollowJointTrajectoryResult {
+                        error_code: abort_code,
+                        error_string: "sim-arm: injected fault (--abort-goal)".into(),
+                    },
+                )
+            } else {
+                (
+                    GoalEndStatus::Succeeded,
+                    FollowJointTrajectoryResult {
+                        error_code: error_code::SUCCESSFUL,
+                        error_string: String::new(),
+                    },
+                )
             };
-            let send = std::pin::pin!(server.send_result_response(
-                executing,
-                GoalEndStatus::Succeeded,
-                result
-            ));
+            let send = std::pin::pin!(server.send_result_response(executing, status, result));
             if let Either::Right(_) =
                 select(send, futures_timer::Delay::new(Duration::from_secs(10))).await
             {
