@@ -604,3 +604,25 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
     assert!(stdout.contains("\"messages\": 6"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn second_control_node_in_the_same_namespace_is_refused() {
+    let ns = unique_namespace("busy");
+    let domain = test_ros_domain().to_string();
+    let mut first = Command::new(bin("conformance-peer"));
+    first.args(["ros2", &domain, &ns]);
+    let mut first = Proc::spawn(first);
+    first.wait_for_line("ready on", Duration::from_secs(20));
+    let mut second = Command::new(bin("conformance-peer"));
+    second.args(["ros2", &domain, &ns]);
+    let (status, out) = Proc::spawn(second).finish(Duration::from_secs(20));
+    assert_eq!(status.code(), Some(2), "{out}");
+    assert!(
+        out.contains("bind failed: busy") && out.contains("already serves") && out.contains(&ns),
+        "{out}"
+    );
+    // Another namespace on the same domain is fine.
+    let mut other = Command::new(bin("conformance-peer"));
+    other.args(["ros2", &domain, &format!("{ns}_other")]);
+    Proc::spawn(other).wait_for_line("ready on", Duration::from_secs(20));
+}

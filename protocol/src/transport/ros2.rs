@@ -823,11 +823,12 @@ impl Ros2Server {
                 &best_effort(),
             )
             .map_err(ros_err("cannot create the heartbeat topic".into()))?;
-        // Another control node here? Listen for one period and a half first.
+        // Another control node here? Listen for one peer timeout first: discovery
+        // of a running participant takes a few hundred milliseconds.
         let listen = node
             .create_subscription::<Heartbeat>(&hb_topic, Some(best_effort()))
             .map_err(ros_err("cannot subscribe to the heartbeat".into()))?;
-        let until = Instant::now() + config.heartbeat_period * 3;
+        let until = Instant::now() + config.peer_timeout;
         while Instant::now() < until {
             if let Ok(Some((beat, _))) = listen.take() {
                 return Err(ControlError::Busy {
