@@ -91,7 +91,7 @@ pub fn ur_service(cfg: &Config) -> anyhow::Result<ArmService> {
     let robot = robot(cfg, &scene).context("cannot set up the arm")?;
     let ros = cfg.ros2.resolve()?;
     let names = robot.limits.names.clone();
-    let arm = crate::arm::ur::UrArm::connect(&ros, &cfg.ur, &names)?;
+    let arm = crate::arm::ur::UrArm::connect(&ros, &cfg.ur, &names, cfg.arm.settle_s)?;
     let k = intrinsics(cfg);
     let camera = crate::arm::ur::UrCamera::connect(
         &ros,

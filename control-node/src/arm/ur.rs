@@ -186,13 +186,20 @@ pub struct UrArm {
         FollowJointTrajectoryFeedback,
     >,
     joints: Joints,
+    settle_s: f64,
     stop_spinner: Arc<AtomicBool>,
     node: Node,
 }
 
 impl UrArm {
     /// Joins the graph and waits for the driver's joint states and its trajectory action.
-    pub fn connect(ros: &Ros2Config, cfg: &UrSection, names: &[String]) -> anyhow::Result<Self> {
+    /// `settle_s` is waited after the arm is at rest at the goal (vibrations).
+    pub fn connect(
+        ros: &Ros2Config,
+        cfg: &UrSection,
+        names: &[String],
+        settle_s: f64,
+    ) -> anyhow::Result<Self> {
         let (_context, mut node) = join(ros, "prefview_ur_arm")?;
         let mapping = cfg.mapping()?;
         let action = node
@@ -236,6 +243,7 @@ impl UrArm {
                 names: names.to_vec(),
                 latest: None,
             },
+            settle_s,
             stop_spinner,
             node,
         };
@@ -418,6 +426,7 @@ impl Arm for UrArm {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
+        std::thread::sleep(Duration::from_secs_f64(self.settle_s));
         Ok(())
     }
 
