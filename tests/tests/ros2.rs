@@ -303,14 +303,15 @@ struct Short {
     x: u8,
 }
 
-#[test]
-fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
-    use protocol::ros2::{Ros2Client, Ros2Config};
-    // A peer offering another type on our heartbeat topic (RustDDS matches by
-    // name only, so its samples arrive): the error names its type and the topic.
-    let config = Ros2Config::loopback(test_ros_domain(), unique_namespace("wrongtype"));
-    let (_node, publisher) = fake_heartbeat_peer(&config, "std_msgs", "String");
-    let t = std::time::Instant::now();
+/// Connects to `config` while an impostor publishes `Short` on its heartbeat
+/// topic with DDS type `type_pkg/type_name`; the connect error.
+fn connect_beside_impostor(
+    config: &protocol::ros2::Ros2Config,
+    type_pkg: &str,
+    type_name: &str,
+    wait: Duration,
+) -> String {
+    let (_node, publisher) = fake_heartbeat_peer(config, type_pkg, type_name);
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let s2 = stop.clone();
     let pump = std::thread::spawn(move || {
@@ -319,12 +320,23 @@ fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
             std::thread::sleep(Duration::from_millis(50));
         }
     });
-    let err = Ros2Client::connect(&config, Duration::from_secs(2))
+    let err = protocol::ros2::Ros2Client::connect(config, wait)
         .err()
-        .expect("no control node here")
+        .expect("an impostor is not a control node")
         .to_string();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     pump.join().unwrap();
+    err
+}
+
+#[test]
+fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
+    use protocol::ros2::Ros2Config;
+    // A peer offering another type on our heartbeat topic (RustDDS matches by
+    // name only, so its samples arrive): the error names its type and the topic.
+    let config = Ros2Config::loopback(test_ros_domain(), unique_namespace("wrongtype"));
+    let t = std::time::Instant::now();
+    let err = connect_beside_impostor(&config, "std_msgs", "String", Duration::from_secs(2));
     assert!(
         t.elapsed() < Duration::from_secs(5),
         "took {:?}",
@@ -339,21 +351,12 @@ fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
 
     // Our type name, but a payload that is not a Heartbeat: Malformed, naming the topic.
     let config = Ros2Config::loopback(test_ros_domain(), unique_namespace("undecodable"));
-    let (_node, publisher) = fake_heartbeat_peer(&config, "prefview_interfaces", "Heartbeat");
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s2 = stop.clone();
-    let pump = std::thread::spawn(move || {
-        while !s2.load(std::sync::atomic::Ordering::Relaxed) {
-            let _ = publisher.publish(Short { x: 1 });
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    });
-    let err = Ros2Client::connect(&config, Duration::from_secs(5))
-        .err()
-        .expect("an impostor is not a control node")
-        .to_string();
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    pump.join().unwrap();
+    let err = connect_beside_impostor(
+        &config,
+        "prefview_interfaces",
+        "Heartbeat",
+        Duration::from_secs(5),
+    );
     assert!(
         err.contains("does not decode as prefview_interfaces/msg/Heartbeat")
             && err.contains(&format!("{}/heartbeat", config.namespace)),
