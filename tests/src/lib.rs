@@ -214,3 +214,14 @@ pub fn small_control_config(dir: &std::path::Path, time_scale: f64) -> std::path
     std::fs::write(&p, format!("[arm]\nsim_time_scale = {time_scale}\n\n[camera]\nwidth = 64\nheight = 48\n\n[viewpoints]\ncount = 20\nevaluation_count = 2\n")).unwrap();
     p
 }
+
+/// The Python of `target/pyenv` (PyPI mcap + mcap-ros2-support), made by `scripts/setup`.
+pub fn python() -> PathBuf {
+    let py = bin_dir().parent().unwrap().join("pyenv/bin/python");
+    assert!(
+        py.exists(),
+        "{} is missing: run scripts/setup (it makes the Python environment with the PyPI mcap readers)",
+        py.display()
+    );
+    py
+}

@@ -6,9 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use tests::{
-    bin, bin_dir, demo_command, small_control_config, small_learner_config, tempdir, Proc,
-};
+use tests::{bin, demo_command, python, small_control_config, small_learner_config, tempdir, Proc};
 
 /// Runs a small session to its end; returns its directory.
 fn recorded_session(dir: &Path) -> PathBuf {
@@ -43,16 +41,6 @@ fn count(report: &serde_json::Value, topic: &str) -> u64 {
         .find(|c| c["topic"] == topic)
         .map(|c| c["messages"].as_u64().unwrap())
         .unwrap_or(0)
-}
-
-fn python() -> PathBuf {
-    let py = bin_dir().parent().unwrap().join("pyenv/bin/python");
-    assert!(
-        py.exists(),
-        "{} is missing: run scripts/setup (it makes the Python environment with the PyPI mcap readers)",
-        py.display()
-    );
-    py
 }
 
 #[test]

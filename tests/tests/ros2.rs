@@ -439,12 +439,6 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
     use control_node::driver_msgs::*;
     use protocol::ros::{Header, RosImage, RosMessage, Time};
     use protocol::ros2::{ControlRequest, ControlResponse, Heartbeat};
-    let py = tests::bin_dir().parent().unwrap().join("pyenv/bin/python");
-    assert!(
-        py.exists(),
-        "{} is missing: run scripts/setup",
-        py.display()
-    );
     let pkg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/ros2/prefview_interfaces");
     let time = ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n");
     let heartbeat_msg = std::fs::read_to_string(pkg.join("msg/Heartbeat.msg")).unwrap();
@@ -595,7 +589,7 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
     let dir = tempdir("cdr");
     let path = dir.join("manifest.json");
     std::fs::write(&path, serde_json::to_string_pretty(&manifest).unwrap()).unwrap();
-    let out = Command::new(&py)
+    let out = Command::new(tests::python())
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_cdr.py"))
         .arg(&path)
         .output()
