@@ -1,7 +1,7 @@
 //! The control node's [`ControlService`]: viewpoints, planned and checked
 //! moves, and captures, over an [`Arm`] backend behind the limits layer and a [`Camera`].
 
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::time::Instant;
 
 use protocol::{
     ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlError, ControlService,
@@ -149,10 +149,7 @@ impl ControlService for ArmService {
         let (path_length_m, move_duration_s) = self.move_to(&goal)?;
         let joints = self.arm.joint_positions()?;
         let achieved = self.robot.camera_pose(&joints);
-        let stamp_ns = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0);
+        let stamp_ns = protocol::ros::now_ns();
         self.camera.capture(&achieved, self.roi_mask, frame)?;
         let sequence = self.sequence;
         self.sequence += 1;

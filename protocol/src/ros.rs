@@ -33,7 +33,20 @@ pub struct Time {
     pub nanosec: u32,
 }
 
+/// Nanoseconds since the Unix epoch (the system clock ROS 2 stamps with).
+pub fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
 impl Time {
+    /// The system clock now.
+    pub fn now() -> Self {
+        Self::from_ns(now_ns())
+    }
+
     /// From nanoseconds since the Unix epoch.
     pub fn from_ns(ns: u64) -> Self {
         Self {

@@ -57,6 +57,23 @@ impl Fixture for MemoryFixture {
     }
 }
 
+/// `conformance-peer ARGS...`, once it says it is ready.
+fn start_peer_process(args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin("conformance-peer"));
+    cmd.args(args);
+    let mut p = Proc::spawn(cmd);
+    p.wait_for_line("ready on", Duration::from_secs(20));
+    p
+}
+
+/// Kills the peer process abruptly when called (from another thread).
+fn sigkill(peer: Option<&Proc>) -> Box<dyn FnOnce() + Send> {
+    let pid = peer.expect("peer").child.id() as i32;
+    Box::new(move || unsafe {
+        libc::kill(pid, libc::SIGKILL);
+    })
+}
+
 struct ShmFixture {
     prefix: String,
     peer: Option<Proc>,
@@ -65,17 +82,10 @@ struct ShmFixture {
 impl Fixture for ShmFixture {
     type Client = ShmClient;
     fn start_peer(&mut self) {
-        let mut cmd = Command::new(bin("conformance-peer"));
-        cmd.arg(&self.prefix);
-        let mut p = Proc::spawn(cmd);
-        p.wait_for_line("ready on", Duration::from_secs(20));
-        self.peer = Some(p);
+        self.peer = Some(start_peer_process(&[&self.prefix]));
     }
     fn killer(&mut self) -> Box<dyn FnOnce() + Send> {
-        let pid = self.peer.as_ref().expect("peer").child.id() as i32;
-        Box::new(move || unsafe {
-            libc::kill(pid, libc::SIGKILL);
-        })
+        sigkill(self.peer.as_ref())
     }
     fn connect(&mut self) -> ShmClient {
         ShmClient::connect(&ShmConfig::new(&self.prefix), Duration::from_secs(10)).expect("connect")
@@ -102,19 +112,15 @@ impl Ros2Fixture {
 impl Fixture for Ros2Fixture {
     type Client = Ros2Client;
     fn start_peer(&mut self) {
-        let mut cmd = Command::new(bin("conformance-peer"));
-        cmd.arg("ros2")
-            .arg(self.config.domain_id.to_string())
-            .arg(&self.config.namespace);
-        let mut p = Proc::spawn(cmd);
-        p.wait_for_line("ready on", Duration::from_secs(20));
-        self.peer = Some(p);
+        let domain = self.config.domain_id.to_string();
+        self.peer = Some(start_peer_process(&[
+            "ros2",
+            &domain,
+            &self.config.namespace,
+        ]));
     }
     fn killer(&mut self) -> Box<dyn FnOnce() + Send> {
-        let pid = self.peer.as_ref().expect("peer").child.id() as i32;
-        Box::new(move || unsafe {
-            libc::kill(pid, libc::SIGKILL);
-        })
+        sigkill(self.peer.as_ref())
     }
     fn connect(&mut self) -> Ros2Client {
         Ros2Client::connect(&self.config, Duration::from_secs(20)).expect("connect")

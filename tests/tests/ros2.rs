@@ -199,12 +199,12 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
 }
 
 /// A control config for the UR backend against `sim-arm` on loopback.
-fn ur_control_config(dir: &Path, namespace_domain: u16, connect_timeout_s: f64) -> PathBuf {
+fn ur_control_config(dir: &Path, domain: u16, connect_timeout_s: f64) -> PathBuf {
     let p = small_control_config(dir, 0.2);
     let mut text = std::fs::read_to_string(&p).unwrap();
     text = text.replace("[arm]\n", "[arm]\nbackend = \"ur\"\n");
     text.push_str(&format!(
-        "\n[ros2]\ndomain_id = {namespace_domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = {connect_timeout_s}\n\
+        "\n[ros2]\ndomain_id = {domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = {connect_timeout_s}\n\
          # Generous on a loaded 2-core CI machine (the defaults suit a real cell).\n\
          joint_states_max_age_s = 5.0\nimage_timeout_s = 10.0\n"
     ));

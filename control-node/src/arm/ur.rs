@@ -18,18 +18,18 @@
 //! `sim-arm` speaks exactly these interfaces, so this backend is tested end to
 //! end without hardware. It is always wrapped in the limits layer.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
-use futures::future::{select, Either};
 use nalgebra::Isometry3;
 use protocol::ros::{Header, JointState, RosImage, Time, IMAGE_TOPIC, JOINT_STATES_TOPIC};
-use protocol::ros2::{best_effort, join, reliable, Ros2Config};
+use protocol::ros2::{
+    absolute_name, best_effort, block_on_timeout, join, reliable, subscription, Ros2Config,
+};
 use protocol::{CameraIntrinsics, ControlError, Encoding, FrameSink, ImageLayout};
 use ros2_client::action::{ActionClient, ActionClientQosPolicies};
 use ros2_client::action_msgs::GoalStatusEnum;
-use ros2_client::{ActionTypeName, MessageTypeName, Name, Node, ServiceMapping, Subscription};
+use ros2_client::{ActionTypeName, Node, ServiceMapping, Subscription};
 use serde::{Deserialize, Serialize};
 
 use super::{Arm, Camera};
@@ -93,34 +93,6 @@ impl UrSection {
             ),
         }
     }
-}
-
-/// A ROS name from an absolute path like `/a/b/c`.
-pub fn absolute_name(path: &str) -> Result<Name, ControlError> {
-    let (ns, base) = path
-        .rsplit_once('/')
-        .filter(|_| path.starts_with('/'))
-        .ok_or_else(|| ControlError::transport(format!("'{path}' is not an absolute ROS name")))?;
-    Name::new(if ns.is_empty() { "/" } else { ns }, base)
-        .map_err(|e| ControlError::transport(format!("'{path}' is not a ROS name: {e:?}")))
-}
-
-/// Runs a future with a deadline on this thread.
-pub fn block_on_timeout<F: std::future::Future>(f: F, timeout: Duration) -> Option<F::Output> {
-    futures::executor::block_on(async {
-        let f = std::pin::pin!(f);
-        match select(f, futures_timer::Delay::new(timeout)).await {
-            Either::Left((v, _)) => Some(v),
-            Either::Right(_) => None,
-        }
-    })
-}
-
-fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
 }
 
 fn action_qos() -> ActionClientQosPolicies {
@@ -187,7 +159,6 @@ pub struct UrArm {
     >,
     joints: Joints,
     settle_s: f64,
-    stop_spinner: Arc<AtomicBool>,
     node: Node,
 }
 
@@ -210,25 +181,16 @@ impl UrArm {
                 action_qos(),
             )
             .map_err(|e| anyhow::anyhow!("cannot create the action client of {}: {e:?}", cfg.controller_action))?;
-        let topic = node
-            .create_topic(
-                &absolute_name(&cfg.joint_states_topic)?,
-                MessageTypeName::new("sensor_msgs", "JointState"),
-                &best_effort(),
-            )
-            .map_err(|e| {
-                anyhow::anyhow!("cannot create topic {}: {e:?}", cfg.joint_states_topic)
-            })?;
-        let sub = node
-            .create_subscription::<JointState>(&topic, Some(best_effort()))
-            .map_err(|e| {
-                anyhow::anyhow!("cannot subscribe to {}: {e:?}", cfg.joint_states_topic)
-            })?;
+        let sub = subscription::<JointState>(
+            &mut node,
+            &cfg.joint_states_topic,
+            ("sensor_msgs", "JointState"),
+            best_effort(),
+        )?;
         // The spinner delivers the discovery events `wait_for_service` needs.
         let spinner = node
             .spinner()
             .map_err(|e| anyhow::anyhow!("cannot start the ROS 2 spinner: {e:?}"))?;
-        let stop_spinner = Arc::new(AtomicBool::new(false));
         std::thread::Builder::new()
             .name("ur-spinner".into())
             .spawn(move || {
@@ -244,7 +206,6 @@ impl UrArm {
                 latest: None,
             },
             settle_s,
-            stop_spinner,
             node,
         };
         let wait = Duration::from_secs_f64(cfg.connect_timeout_s);
@@ -338,7 +299,6 @@ impl UrArm {
 
 impl Drop for UrArm {
     fn drop(&mut self) {
-        self.stop_spinner.store(true, Ordering::Relaxed);
         self.node.stop_spinner();
     }
 }
@@ -465,16 +425,12 @@ impl UrCamera {
         options: RenderOptions,
     ) -> anyhow::Result<Self> {
         let (_context, mut node) = join(ros, "prefview_ur_camera")?;
-        let topic = node
-            .create_topic(
-                &absolute_name(&cfg.image_topic)?,
-                MessageTypeName::new("sensor_msgs", "Image"),
-                &best_effort(),
-            )
-            .map_err(|e| anyhow::anyhow!("cannot create topic {}: {e:?}", cfg.image_topic))?;
-        let sub = node
-            .create_subscription::<RosImage>(&topic, Some(best_effort()))
-            .map_err(|e| anyhow::anyhow!("cannot subscribe to {}: {e:?}", cfg.image_topic))?;
+        let sub = subscription::<RosImage>(
+            &mut node,
+            &cfg.image_topic,
+            ("sensor_msgs", "Image"),
+            best_effort(),
+        )?;
         let camera = Self {
             sub,
             topic: cfg.image_topic.clone(),
@@ -555,7 +511,7 @@ impl Camera for UrCamera {
         frame: &mut dyn FrameSink,
     ) -> Result<(), ControlError> {
         // The arm has settled now: the frame must be exposed after this instant.
-        let after = Time::from_ns(now_ns());
+        let after = Time::now();
         let started = Instant::now();
         let image = loop {
             match self.sub.take() {

@@ -15,23 +15,23 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Parser;
-use control_node::arm::ur::absolute_name;
 use control_node::camera::render;
 use control_node::config::Config;
 use control_node::driver_msgs::*;
 use control_node::rig;
 use futures::future::{select, Either};
 use protocol::app::TomlConfig;
+use protocol::ros::now_ns;
 use protocol::ros::{
     CameraInfo, Header, JointState, RosImage, Time, CAMERA_FRAME, CAMERA_INFO_TOPIC,
 };
-use protocol::ros2::{best_effort, join, reliable};
+use protocol::ros2::{absolute_name, best_effort, join, publisher, reliable};
 use ros2_client::action::{ActionServerQosPolicies, AsyncActionServer, GoalEndStatus};
-use ros2_client::{ActionTypeName, MessageTypeName, Node, Publisher};
+use ros2_client::{ActionTypeName, Publisher};
 
 #[derive(Parser)]
 #[command(
@@ -62,30 +62,6 @@ struct State {
     v: Vec<f64>,
     /// When `q` last changed.
     at_ns: u64,
-}
-
-fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
-}
-
-fn publisher<M: serde::Serialize>(
-    node: &mut Node,
-    topic: &str,
-    ty: (&str, &str),
-    qos: ros2_client::QosProfile,
-) -> anyhow::Result<Publisher<M>> {
-    let t = node
-        .create_topic(
-            &absolute_name(topic)?,
-            MessageTypeName::new(ty.0, ty.1),
-            &qos,
-        )
-        .map_err(|e| anyhow::anyhow!("cannot create topic {topic}: {e:?}"))?;
-    node.create_publisher(&t, Some(qos))
-        .map_err(|e| anyhow::anyhow!("cannot publish {topic}: {e:?}"))
 }
 
 fn main() {
@@ -155,7 +131,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 };
                 let msg = JointState {
                     header: Header {
-                        stamp: Time::from_ns(now_ns()),
+                        stamp: Time::now(),
                         frame_id: String::new(),
                     },
                     name: order.keys().cloned().collect(),

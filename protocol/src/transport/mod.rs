@@ -63,6 +63,14 @@ pub trait ServerTransport {
         -> Result<(), ControlError>;
 }
 
+/// A random id (per process start): client ids, instance ids.
+pub(crate) fn random_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    h.finish()
+}
+
 /// Encodes the non-image part of a message.
 pub(crate) fn encode<T: Serialize>(value: &T) -> Result<Vec<u8>, ControlError> {
     postcard::to_stdvec(value)

@@ -26,8 +26,9 @@
 //!   `/camera/camera/color/{image_raw,camera_info,roi_mask}`.
 //!
 //! The interface definitions ship as a colcon package in
-//! `deploy/ros2/prefview_interfaces`, so `ros2 service list`, `ros2 topic echo
-//! /prefview/heartbeat` and `ros2 interface show` work on the lab's machines.
+//! `deploy/ros2/prefview_interfaces`, for `ros2 service list`, `ros2 topic echo
+//! /prefview/heartbeat` and `ros2 interface show` on the lab's machines (not
+//! exercised here: no ROS installation).
 //!
 //! Large replies are paced by a token bucket ([`Ros2Config::max_bytes_per_s`]):
 //! unpaced bursts of megabyte samples overrun the receiver's socket buffer
@@ -36,7 +37,7 @@
 use std::collections::VecDeque;
 use std::net::IpAddr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use futures::future::{select, Either};
@@ -55,7 +56,7 @@ use crate::ros::{
 use crate::transport::memory::VecFrame;
 use crate::transport::{decode, encode, ReplyFn};
 use crate::{
-    ClientTransport, ControlError, Description, Image, ImageLayout, Incoming, MoveAndCapture,
+    CameraIntrinsics, ClientTransport, ControlError, Image, ImageLayout, Incoming, MoveAndCapture,
     Reply, Request, Response, ServerTransport,
 };
 
@@ -340,27 +341,9 @@ fn ros_err<E: std::fmt::Debug>(what: String) -> impl FnOnce(E) -> ControlError {
     move |e| ControlError::transport(format!("{what}: {e:?}"))
 }
 
-fn now_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
-}
-
-fn random_u64() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-    h.write_u128(now_ns() as u128 ^ ((std::process::id() as u128) << 64));
-    h.finish()
-}
-
 /// A participant on the configured domain and networks, and a node named
 /// `name` in the configured namespace on it (no rosout, no parameter services).
 pub fn join(config: &Ros2Config, name: &str) -> Result<(Context, Node), ControlError> {
-    node(config, name)
-}
-
-fn node(config: &Ros2Config, name: &str) -> Result<(Context, Node), ControlError> {
     config.check()?;
     let mut builder = rustdds::DomainParticipantBuilder::new(config.domain_id)
         .socket_receive_buffer_size(config.socket_buffer_bytes)
@@ -398,6 +381,75 @@ fn name(config: &Ros2Config, base: &str) -> Result<Name, ControlError> {
             config.namespace
         ))
     })
+}
+
+/// A ROS name from an absolute path like `/a/b/c`.
+pub fn absolute_name(path: &str) -> Result<Name, ControlError> {
+    let (ns, base) = path
+        .rsplit_once('/')
+        .filter(|_| path.starts_with('/'))
+        .ok_or_else(|| ControlError::transport(format!("'{path}' is not an absolute ROS name")))?;
+    Name::new(if ns.is_empty() { "/" } else { ns }, base)
+        .map_err(|e| ControlError::transport(format!("'{path}' is not a ROS name: {e:?}")))
+}
+
+/// A publisher of `ty` (package, type) on the absolute `topic`.
+pub fn publisher<M: Serialize>(
+    node: &mut Node,
+    topic: &str,
+    ty: (&str, &str),
+    qos: QosProfile,
+) -> Result<Publisher<M>, ControlError> {
+    let t = node
+        .create_topic(
+            &absolute_name(topic)?,
+            MessageTypeName::new(ty.0, ty.1),
+            &qos,
+        )
+        .map_err(ros_err(format!("cannot create topic {topic}")))?;
+    node.create_publisher(&t, Some(qos))
+        .map_err(ros_err(format!("cannot publish {topic}")))
+}
+
+/// A subscription to `ty` (package, type) on the absolute `topic`.
+pub fn subscription<M: 'static>(
+    node: &mut Node,
+    topic: &str,
+    ty: (&str, &str),
+    qos: QosProfile,
+) -> Result<Subscription<M>, ControlError> {
+    let t = node
+        .create_topic(
+            &absolute_name(topic)?,
+            MessageTypeName::new(ty.0, ty.1),
+            &qos,
+        )
+        .map_err(ros_err(format!("cannot create topic {topic}")))?;
+    node.create_subscription(&t, Some(qos))
+        .map_err(ros_err(format!("cannot subscribe to {topic}")))
+}
+
+/// Runs a future on this thread; `None` when `timeout` passes first.
+pub fn block_on_timeout<F: std::future::Future>(f: F, timeout: Duration) -> Option<F::Output> {
+    futures::executor::block_on(async {
+        let f = std::pin::pin!(f);
+        match select(f, futures_timer::Delay::new(timeout)).await {
+            Either::Left((v, _)) => Some(v),
+            Either::Right(_) => None,
+        }
+    })
+}
+
+/// The control service's request and reply topics (see the module docs).
+fn service_topics(
+    context: &Context,
+    config: &Ros2Config,
+) -> Result<(rustdds::Topic, rustdds::Topic), ControlError> {
+    let types = expected_types(config);
+    Ok((
+        dds_topic(context, &types[0].0, &types[0].1, &reliable(8))?,
+        dds_topic(context, &types[1].0, &types[1].1, &reliable(8))?,
+    ))
 }
 
 /// A topic by its DDS name and DDS type name (services' `rq`/`rr` topics,
@@ -494,10 +546,11 @@ impl Ros2Client {
     /// [`ControlError::Timeout`] when none is heard (the message lists any
     /// peer that offers our names with another interface type).
     pub fn connect(config: &Ros2Config, wait: Duration) -> Result<Self, ControlError> {
-        let (context, mut node) = node(config, &format!("learner_{:08x}", random_u64() as u32))?;
-        let types = expected_types(config);
-        let rq = dds_topic(&context, &types[0].0, &types[0].1, &reliable(8))?;
-        let rr = dds_topic(&context, &types[1].0, &types[1].1, &reliable(8))?;
+        let (context, mut node) = join(
+            config,
+            &format!("learner_{:08x}", crate::transport::random_id() as u32),
+        )?;
+        let (rq, rr) = service_topics(&context, config)?;
         let requests = node
             .create_publisher::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
             .map_err(ros_err(format!(
@@ -512,16 +565,12 @@ impl Ros2Client {
             )))?;
         let mut guid_half = [0u8; 8];
         guid_half.copy_from_slice(&requests.guid().to_bytes()[8..16]);
-        let topic = node
-            .create_topic(
-                &name(config, "heartbeat")?,
-                MessageTypeName::new(INTERFACE_PACKAGE, "Heartbeat"),
-                &best_effort(),
-            )
-            .map_err(ros_err("cannot create the heartbeat topic".into()))?;
-        let heartbeat = node
-            .create_subscription::<Heartbeat>(&topic, Some(best_effort()))
-            .map_err(ros_err("cannot subscribe to the heartbeat".into()))?;
+        let heartbeat = subscription(
+            &mut node,
+            &config.topic("heartbeat"),
+            (INTERFACE_PACKAGE, "Heartbeat"),
+            best_effort(),
+        )?;
         let mut me = Self {
             config: config.clone(),
             requests,
@@ -531,7 +580,7 @@ impl Ros2Client {
             heartbeat,
             _node: node,
             context,
-            client_id: random_u64(),
+            client_id: crate::transport::random_id(),
             next_id: 1,
             last: None,
         };
@@ -564,11 +613,6 @@ impl Ros2Client {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-    }
-
-    /// The last heartbeat heard, if any.
-    pub fn last_heartbeat(&self) -> Option<&Heartbeat> {
-        self.last.as_ref().map(|s| &s.beat)
     }
 
     fn drain_heartbeats(&mut self) -> Result<(), ControlError> {
@@ -801,12 +845,13 @@ pub struct Ros2Server {
     receipts: Arc<Receipts>,
     stop: Arc<AtomicBool>,
     beat: Option<std::thread::JoinHandle<()>>,
-    pending: Mutex<std::collections::HashMap<u64, (ServiceHeader, ControlRequest)>>,
+    pending: std::collections::HashMap<u64, (ServiceHeader, ControlRequest)>,
     recent: VecDeque<(u64, u64)>,
     next_incoming: u64,
     pacer: Pacer,
-    description: Option<Description>,
-    node: Node,
+    /// Joint names and intrinsics from the last `describe` reply, for the sensor topics.
+    described: Option<(Vec<String>, CameraIntrinsics)>,
+    _node: Node,
 }
 
 impl Ros2Server {
@@ -815,7 +860,7 @@ impl Ros2Server {
     /// Two control nodes in one namespace cannot be told apart by a learner:
     /// refused with [`ControlError::Busy`] when another one's heartbeat is heard.
     pub fn bind(config: &Ros2Config, node_name: &str) -> Result<Self, ControlError> {
-        let (context, mut node) = node(config, node_name)?;
+        let (context, mut node) = join(config, node_name)?;
         let hb_topic = node
             .create_topic(
                 &name(config, "heartbeat")?,
@@ -851,9 +896,7 @@ impl Ros2Server {
                 conflicts.join("; ")
             )));
         }
-        let types = expected_types(config);
-        let rq = dds_topic(&context, &types[0].0, &types[0].1, &reliable(8))?;
-        let rr = dds_topic(&context, &types[1].0, &types[1].1, &reliable(8))?;
+        let (rq, rr) = service_topics(&context, config)?;
         let what = || format!("cannot create the service {}", config.topic("control"));
         let requests = node
             .create_subscription::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
@@ -861,52 +904,35 @@ impl Ros2Server {
         let replies = node
             .create_publisher::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
             .map_err(ros_err(what()))?;
-        let publisher = |node: &mut Node, topic: &str, pkg: &str, ty: &str, qos: QosProfile| {
-            let (ns, base) = topic.rsplit_once('/').expect("absolute topic");
-            let ns = if ns.is_empty() { "/" } else { ns };
-            let n = Name::new(ns, base)
-                .map_err(|e| ControlError::transport(format!("bad topic name {topic}: {e:?}")))?;
-            let t = node
-                .create_topic(&n, MessageTypeName::new(pkg, ty), &qos)
-                .map_err(ros_err(format!("cannot create topic {topic}")))?;
-            Ok::<_, ControlError>((t, qos))
-        };
-        let (pose_topic, qos) = publisher(
+        let camera_pose = publisher(
             &mut node,
             &config.topic("camera_pose"),
-            "geometry_msgs",
-            "PoseStamped",
+            ("geometry_msgs", "PoseStamped"),
             reliable(8),
         )?;
-        let camera_pose = node
-            .create_publisher::<PoseStamped>(&pose_topic, Some(qos))
-            .map_err(ros_err("cannot publish the camera pose".into()))?;
         let sensors = if config.publish_sensor_topics {
-            let mut make = |topic: &str, pkg: &str, ty: &str, depth: usize| {
-                publisher(&mut node, topic, pkg, ty, reliable(depth))
-            };
-            let tf = make(TF_TOPIC, "tf2_msgs", "TFMessage", 100)?;
-            let joints = make(JOINT_STATES_TOPIC, "sensor_msgs", "JointState", 10)?;
-            let image = make(IMAGE_TOPIC, "sensor_msgs", "Image", 2)?;
-            let mask = make(ROI_MASK_TOPIC, "sensor_msgs", "Image", 2)?;
-            let info = make(CAMERA_INFO_TOPIC, "sensor_msgs", "CameraInfo", 10)?;
-            let e = |what: &str| ros_err(format!("cannot publish {what}"));
+            let image = ("sensor_msgs", "Image");
             Some(SensorTopics {
-                tf: node
-                    .create_publisher(&tf.0, Some(tf.1))
-                    .map_err(e(TF_TOPIC))?,
-                joints: node
-                    .create_publisher(&joints.0, Some(joints.1))
-                    .map_err(e(JOINT_STATES_TOPIC))?,
-                image: node
-                    .create_publisher(&image.0, Some(image.1))
-                    .map_err(e(IMAGE_TOPIC))?,
-                mask: node
-                    .create_publisher(&mask.0, Some(mask.1))
-                    .map_err(e(ROI_MASK_TOPIC))?,
-                info: node
-                    .create_publisher(&info.0, Some(info.1))
-                    .map_err(e(CAMERA_INFO_TOPIC))?,
+                tf: publisher(
+                    &mut node,
+                    TF_TOPIC,
+                    ("tf2_msgs", "TFMessage"),
+                    reliable(100),
+                )?,
+                joints: publisher(
+                    &mut node,
+                    JOINT_STATES_TOPIC,
+                    ("sensor_msgs", "JointState"),
+                    reliable(10),
+                )?,
+                image: publisher(&mut node, IMAGE_TOPIC, image, reliable(2))?,
+                mask: publisher(&mut node, ROI_MASK_TOPIC, image, reliable(2))?,
+                info: publisher(
+                    &mut node,
+                    CAMERA_INFO_TOPIC,
+                    ("sensor_msgs", "CameraInfo"),
+                    reliable(10),
+                )?,
             })
         } else {
             None
@@ -920,13 +946,13 @@ impl Ros2Server {
             let (receipts, stop) = (receipts.clone(), stop.clone());
             let period = config.heartbeat_period;
             let node_name = node.fully_qualified_name();
-            let instance_id = random_u64();
+            let instance_id = crate::transport::random_id();
             std::thread::Builder::new()
                 .name("ros2-heartbeat".into())
                 .spawn(move || {
                     while !stop.load(Ordering::Relaxed) {
                         let beat = Heartbeat {
-                            stamp: Time::from_ns(now_ns()),
+                            stamp: Time::now(),
                             node: node_name.clone(),
                             instance_id,
                             period_ms: period.as_millis() as u32,
@@ -957,30 +983,21 @@ impl Ros2Server {
             receipts,
             stop,
             beat: Some(beat),
-            pending: Mutex::new(Default::default()),
+            pending: Default::default(),
             recent: VecDeque::new(),
             next_incoming: 1,
-            description: None,
-            node,
+            described: None,
+            _node: node,
         })
     }
 
-    /// Fully qualified name of the node.
-    pub fn node_name(&self) -> String {
-        self.node.fully_qualified_name()
-    }
-
-    fn publish_capture(
-        &self,
-        meta: &crate::CaptureMeta,
-        image: &Option<Image>,
-        mask: &Option<Image>,
-    ) {
-        let stamp = Time::from_ns(if meta.stamp_ns > 0 {
-            meta.stamp_ns
+    /// The capture on the ecosystem topics (after its reply has gone).
+    fn publish_capture(&self, meta: &crate::CaptureMeta, image: RosImage, mask: RosImage) {
+        let stamp = if meta.stamp_ns > 0 {
+            Time::from_ns(meta.stamp_ns)
         } else {
-            now_ns()
-        });
+            Time::now()
+        };
         let header = |frame: &str| Header {
             stamp,
             frame_id: frame.into(),
@@ -1000,10 +1017,10 @@ impl Ros2Server {
         };
         let tf = TfMessage::single(stamp, WORLD_FRAME, CAMERA_FRAME, &meta.world_from_camera);
         warn(TF_TOPIC, s.tf.publish(tf).map_err(|e| format!("{e:?}")));
-        if let Some(d) = &self.description {
+        if let Some((names, intrinsics)) = &self.described {
             let joints = JointState {
                 header: header(""),
-                name: d.joints.iter().map(|j| j.name.clone()).collect(),
+                name: names.clone(),
                 position: meta.joint_positions.clone(),
                 velocity: vec![],
                 effort: vec![],
@@ -1012,25 +1029,23 @@ impl Ros2Server {
                 JOINT_STATES_TOPIC,
                 s.joints.publish(joints).map_err(|e| format!("{e:?}")),
             );
-            let info = CameraInfo::pinhole(&d.intrinsics, header(CAMERA_FRAME));
+            let info = CameraInfo::pinhole(intrinsics, header(CAMERA_FRAME));
             warn(
                 CAMERA_INFO_TOPIC,
                 s.info.publish(info).map_err(|e| format!("{e:?}")),
             );
         }
-        if let Some(i) = image {
-            let m = RosImage::from_image(i, header(CAMERA_FRAME));
-            warn(
-                IMAGE_TOPIC,
-                s.image.publish(m).map_err(|e| format!("{e:?}")),
-            );
-        }
-        if let Some(i) = mask {
-            let m = RosImage::from_image(i, header(CAMERA_FRAME));
-            warn(
-                ROI_MASK_TOPIC,
-                s.mask.publish(m).map_err(|e| format!("{e:?}")),
-            );
+        for (topic, publisher, m) in [
+            (IMAGE_TOPIC, &s.image, image),
+            (ROI_MASK_TOPIC, &s.mask, mask),
+        ] {
+            if m.height > 0 {
+                let m = RosImage {
+                    header: header(CAMERA_FRAME),
+                    ..m
+                };
+                warn(topic, publisher.publish(m).map_err(|e| format!("{e:?}")));
+            }
         }
     }
 }
@@ -1065,13 +1080,7 @@ impl ServerTransport for Ros2Server {
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let got = futures::executor::block_on(async {
-                let receive = std::pin::pin!(self.requests.async_take());
-                match select(receive, futures_timer::Delay::new(left)).await {
-                    Either::Left((r, _)) => Some(r),
-                    Either::Right(_) => None,
-                }
-            });
+            let got = block_on_timeout(self.requests.async_take(), left);
             let (header, message) = match got {
                 None => return Ok(None),
                 Some(Ok((sample, _info))) => (sample.header, sample.body),
@@ -1098,10 +1107,7 @@ impl ServerTransport for Ros2Server {
             let id = self.next_incoming;
             self.next_incoming += 1;
             let request = request_from_ros(&message);
-            self.pending
-                .lock()
-                .unwrap()
-                .insert(id, (header, message.clone()));
+            self.pending.insert(id, (header, message.clone()));
             return Ok(Some(Incoming {
                 id,
                 client: message.client_id,
@@ -1115,7 +1121,7 @@ impl ServerTransport for Ros2Server {
         incoming: &Incoming,
         reply: &mut ReplyFn<'_>,
     ) -> Result<(), ControlError> {
-        let Some((header, message)) = self.pending.lock().unwrap().remove(&incoming.id) else {
+        let Some((header, message)) = self.pending.remove(&incoming.id) else {
             return Err(ControlError::transport(format!(
                 "no pending ROS 2 request {}",
                 incoming.id
@@ -1126,7 +1132,8 @@ impl ServerTransport for Ros2Server {
         let (ok, text, bytes, image, mask) = match &reply {
             Ok(r) => {
                 if let Reply::Description(d) = r {
-                    self.description = Some((**d).clone());
+                    let names = d.joints.iter().map(|j| j.name.clone()).collect();
+                    self.described = Some((names, d.intrinsics));
                 }
                 let text = match r {
                     Reply::Description(d) => format!(
@@ -1147,16 +1154,6 @@ impl ServerTransport for Ros2Server {
             }
             Err(e) => (false, e.to_string(), encode(e)?, None, None),
         };
-        if let Ok(Reply::Captured(meta)) = &reply {
-            let to = |p: &Option<(ImageLayout, Vec<u8>)>| {
-                p.as_ref().and_then(|(l, d)| Image::new(*l, d.clone()).ok())
-            };
-            if self.sensors.is_some() {
-                self.publish_capture(meta, &to(&image), &to(&mask));
-            } else {
-                self.publish_capture(meta, &None, &None);
-            }
-        }
         let size = image.as_ref().map_or(0, |i| i.1.len()) + mask.as_ref().map_or(0, |m| m.1.len());
         let wait = self.pacer.delay_for(size, Instant::now());
         if !wait.is_zero() {
@@ -1171,20 +1168,32 @@ impl ServerTransport for Ros2Server {
             image: ros_image(image),
             roi_mask: ros_image(mask),
         };
-        let topic = self.config.topic("control");
-        tracing::debug!(bytes = size, request = %message.request, "sending reply");
-        futures::executor::block_on(self.replies.async_publish(ServiceSample {
-            header,
-            body: response,
-        }))
-        .map_err(|e| {
+        // The ecosystem topics get the capture after its reply has gone (a copy
+        // of the pixels only where they are published: the simulated arm).
+        let echo = match (&reply, &self.sensors) {
+            (Ok(Reply::Captured(meta)), Some(_)) => Some((
+                meta.clone(),
+                response.image.clone(),
+                response.roi_mask.clone(),
+            )),
+            (Ok(Reply::Captured(meta)), None) => Some((meta.clone(), empty_image(), empty_image())),
+            _ => None,
+        };
+        let sent = block_on_timeout(
+            self.replies.async_publish(ServiceSample {
+                header,
+                body: response,
+            }),
+            Duration::from_secs(10),
+        );
+        if !matches!(sent, Some(Ok(()))) {
             // The learner may have gone: not this request's error, but say so.
-            ControlError::transport(format!("cannot send the reply on {topic}: {e:?}"))
-        })
-        .or_else(|e| {
-            tracing::warn!(error = %e, "reply not delivered");
-            Ok(())
-        })
+            tracing::warn!(topic = %self.config.topic("control"), result = ?sent.map(|r| r.map_err(|e| format!("{e:?}"))), "reply not delivered");
+        }
+        if let Some((meta, image, mask)) = echo {
+            self.publish_capture(&meta, image, mask);
+        }
+        Ok(())
     }
 }
 

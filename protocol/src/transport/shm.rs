@@ -625,7 +625,7 @@ impl ShmClient {
         }
         let client_id = (std::process::id() as u64) << 32
             ^ started.elapsed().subsec_nanos() as u64
-            ^ rand_seed();
+            ^ crate::transport::random_id();
         Ok(Self {
             waitset: waitset()?,
             services,
@@ -697,13 +697,6 @@ impl ShmClient {
             .transpose()?;
         Ok(Response { reply, image, mask })
     }
-}
-
-fn rand_seed() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-    h.write_u64(0);
-    h.finish()
 }
 
 impl ClientTransport for ShmClient {
