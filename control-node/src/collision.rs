@@ -69,6 +69,14 @@ impl Workspace {
         }
         None
     }
+
+    /// How far the tool and camera points can move before leaving the box,
+    /// metres (negative outside).
+    pub fn margin(&self, p: &Point3<f64>) -> f64 {
+        (0..3)
+            .map(|i| (p[i] - self.min[i]).min(self.max[i] - p[i]))
+            .fold(f64::INFINITY, f64::min)
+    }
 }
 
 /// The capsules of the UR3e plus camera for the link frames of
@@ -229,6 +237,37 @@ impl CollisionModel {
             }
         }
         None
+    }
+
+    /// A lower bound on how far any point of `capsules` can move before one
+    /// of [`first_collision`](Self::first_collision)'s tests fails, metres
+    /// (0 or less when one does). Two capsules moving towards each other each
+    /// move at most this, so pairs count half their gap.
+    pub fn margin(&self, capsules: &[Capsule; 7]) -> f64 {
+        let mut m = f64::INFINITY;
+        for c in capsules.iter().skip(1) {
+            m = m.min(c.a.z.min(c.b.z) - c.radius - self.table_z - self.clearance);
+            // The tiles are tested at 9 points along the axis: a point between
+            // two of them is at most half their spacing from one.
+            let half_spacing = (c.b - c.a).norm() / 16.0;
+            for (pose, half) in &self.boxes {
+                let inv = pose.inverse();
+                for s in 0..=8 {
+                    let p = inv * (c.a + (c.b - c.a) * (s as f64 / 8.0));
+                    let q = Point3::new(
+                        p.x.clamp(-half.x, half.x),
+                        p.y.clamp(-half.y, half.y),
+                        p.z.clamp(-half.z, half.z),
+                    );
+                    m = m.min((p - q).norm() - half_spacing - c.radius - self.clearance);
+                }
+            }
+        }
+        for (i, j) in SELF_PAIRS {
+            let (a, b) = (&capsules[i], &capsules[j]);
+            m = m.min(0.5 * (segment_segment_distance(a.a, a.b, b.a, b.b) - a.radius - b.radius));
+        }
+        m
     }
 }
 

@@ -110,6 +110,10 @@ pub struct ArmSection {
     pub home_deg: [f64; 6],
     /// Joint acceleration limit used by the planner, rad/s² (the UR manual gives none per joint).
     pub max_acceleration_rad_s2: f64,
+    /// Joint jerk limit used by the planner, rad/s³: the acceleration ramps
+    /// over `max_acceleration / max_jerk` seconds instead of jumping, so the
+    /// controller's spline interpolation reproduces the plan exactly.
+    pub max_jerk_rad_s3: f64,
     /// Wait after each move for vibrations to die down, seconds.
     pub settle_s: f64,
     /// Simulated time: 0 executes moves instantly, 1 in real time.
@@ -125,6 +129,7 @@ impl Default for ArmSection {
             urdf: None,
             home_deg: [0.0, -100.0, 100.0, -90.0, -90.0, 0.0],
             max_acceleration_rad_s2: 3.0,
+            max_jerk_rad_s3: 30.0,
             settle_s: 0.3,
             sim_time_scale: 0.0,
             clearance_m: 0.005,
@@ -251,6 +256,12 @@ impl Config {
             bail!(
                 "arm.sim_time_scale must be within [0, 10] (got {})",
                 self.arm.sim_time_scale
+            );
+        }
+        if !(self.arm.max_jerk_rad_s3 > 0.0 && self.arm.max_jerk_rad_s3.is_finite()) {
+            bail!(
+                "arm.max_jerk_rad_s3 = {} must be positive and finite (30 ramps 3 rad/s² in 0.1 s)",
+                self.arm.max_jerk_rad_s3
             );
         }
         if !(self.arm.max_acceleration_rad_s2 > 0.0

@@ -13,6 +13,7 @@ pub mod camera;
 pub mod collision;
 pub mod config;
 pub mod driver_msgs;
+pub mod interpolation;
 pub mod kinematics;
 pub mod limits;
 pub mod motion;

@@ -89,6 +89,22 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Dry run: plan one move and write the exact FollowJointTrajectory goal
+    /// the UR backend would send (joint names and every point), without moving anything.
+    Plan {
+        #[command(flatten)]
+        cell: CellArgs,
+        /// Where the move starts: a viewpoint id (candidate, or 10000+ for
+        /// evaluation viewpoints) or `home`.
+        #[arg(long)]
+        from: String,
+        /// Where it goes: a viewpoint id or `home`.
+        #[arg(long)]
+        to: String,
+        /// Where the goal goes, as JSON (control_msgs/action/FollowJointTrajectory goal fields).
+        #[arg(long)]
+        goal_json: PathBuf,
+    },
     /// Inspect the configuration.
     Config {
         #[command(subcommand)]
@@ -152,6 +168,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             viewpoint,
             out,
         } => capture(&cell.load()?, viewpoint, &out),
+        Command::Plan {
+            cell,
+            from,
+            to,
+            goal_json,
+        } => plan(&cell.load()?, &from, &to, &goal_json),
     }
 }
 
@@ -207,6 +229,59 @@ fn backend_service(cfg: &Config) -> anyhow::Result<Box<dyn protocol::ControlServ
         Backend::Sim => Box::new(rig::sim_service(cfg)?),
         Backend::Ur => Box::new(rig::ur_service(cfg)?),
     })
+}
+
+/// `control-node plan`: the same planning and checks as a real move, then the goal as JSON.
+fn plan(cfg: &Config, from: &str, to: &str, out: &Path) -> anyhow::Result<()> {
+    use control_node::interpolation::{sample_every, Waypoint};
+    use control_node::planner::CONTROLLER_DT;
+    let scene = rig::scene(cfg)?;
+    let robot = rig::robot(cfg, &scene)?;
+    let set = ViewpointSet::build(&robot, &scene, &cfg.viewpoints);
+    let joints = |what: &str, arg: &str| -> anyhow::Result<Vec<f64>> {
+        if arg == "home" {
+            return Ok(robot.home.clone());
+        }
+        let id: u32 = arg.parse().map_err(|_| {
+            anyhow::anyhow!("--{what} '{arg}': give a viewpoint id (`control-node viewpoints` lists them) or `home`")
+        })?;
+        let found = match id.checked_sub(EVALUATION_ID_BASE) {
+            Some(i) => set.evaluation.get(i as usize),
+            None => set.candidates.get(id as usize),
+        };
+        found.map(|r| r.joints.clone()).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--{what} {id}: no such viewpoint (candidates are 0..{}, evaluation viewpoints {}..{})",
+                set.candidates.len(),
+                EVALUATION_ID_BASE,
+                EVALUATION_ID_BASE as usize + set.evaluation.len()
+            )
+        })
+    };
+    let (q0, q1) = (joints("from", from)?, joints("to", to)?);
+    let plan = robot.plan(&q0, &q1).context("the move is refused")?;
+    let t = &plan.trajectory;
+    // The limits layer's checks, from the start at rest.
+    control_node::limits::check_trajectory(t, &robot.limits).context("the limits layer refuses the move")?;
+    robot.check_path(&Waypoint::at_rest(&q0), t).context("the limits layer refuses the move")?;
+    let goal = control_node::arm::ur::UrArm::goal(&robot.limits.names, t, cfg.ur.goal_time_tolerance_s);
+    std::fs::write(out, serde_json::to_string_pretty(&goal)? + "\n")
+        .with_context(|| format!("cannot write {}", out.display()))?;
+    let (mut v, mut a) = (0.0f64, 0.0f64);
+    for (_, c) in sample_every(&Waypoint::at_rest(&q0), &t.goal_points(), CONTROLLER_DT) {
+        v = c.velocities.iter().fold(v, |m, x| m.max(x.abs()));
+        a = c.accelerations.iter().fold(a, |m, x| m.max(x.abs()));
+    }
+    println!(
+        "{from} -> {to}: {} points over {:.2} s{}, tool path {:.3} m; as the controller interpolates it every 2 ms, peak joint speed {v:.3} rad/s and acceleration {a:.3} rad/s² (limit {:.3}); goal written to {}",
+        goal.trajectory.points.len(),
+        t.duration(),
+        if plan.via_home { " via home" } else { "" },
+        plan.path_length_m,
+        cfg.arm.max_acceleration_rad_s2,
+        out.display()
+    );
+    Ok(())
 }
 
 fn build_set(cfg: &Config) -> anyhow::Result<(control_node::scene::Scene, ViewpointSet)> {

@@ -11,6 +11,7 @@ use crate::camera::SimCamera;
 use crate::collision::CollisionModel;
 use crate::config::Config;
 use crate::kinematics::Chain;
+use crate::limits::StartRules;
 use crate::motion::Robot;
 use crate::scene::{Scene, SceneFile};
 use crate::service::ArmService;
@@ -49,6 +50,7 @@ pub fn robot(cfg: &Config, scene: &Scene) -> anyhow::Result<Robot> {
         chain,
         cfg.hand_eye.tool0_from_camera(),
         cfg.arm.max_acceleration_rad_s2,
+        cfg.arm.max_jerk_rad_s3,
         CollisionModel::from_scene(scene, cfg.arm.clearance_m),
         cfg.workspace,
         home,
@@ -81,6 +83,7 @@ pub fn sim_service(cfg: &Config) -> anyhow::Result<ArmService> {
         viewpoints,
         cfg.camera.roi_mask,
         cfg.arm.settle_s,
+        start_rules(cfg),
     ))
 }
 
@@ -118,7 +121,18 @@ pub fn ur_service(cfg: &Config) -> anyhow::Result<ArmService> {
         viewpoints,
         cfg.camera.roi_mask,
         cfg.arm.settle_s,
+        start_rules(cfg),
     ))
+}
+
+/// When a measured state may start a trajectory: the UR section's staleness
+/// and rest thresholds (the simulated arm is always fresh and at rest).
+pub fn start_rules(cfg: &Config) -> StartRules {
+    StartRules {
+        max_state_age_s: cfg.ur.joint_states_max_age_s,
+        rest_velocity_rad_s: cfg.ur.settle_velocity_rad_s,
+        start_tolerance_rad: 0.01,
+    }
 }
 
 fn enough_viewpoints(cfg: &Config, viewpoints: &ViewpointSet) -> anyhow::Result<()> {

@@ -9,7 +9,7 @@ use protocol::{
 };
 
 use crate::arm::{Arm, Camera};
-use crate::limits::LimitedArm;
+use crate::limits::{LimitedArm, StartRules};
 use crate::motion::Robot;
 use crate::viewpoints::{to_pose, ViewpointSet};
 
@@ -43,8 +43,9 @@ impl ArmService {
         viewpoints: ViewpointSet,
         roi_mask: bool,
         settle_s: f64,
+        rules: StartRules,
     ) -> Self {
-        let arm = LimitedArm::new(arm, robot.limits.clone());
+        let arm = LimitedArm::for_robot(arm, robot.clone(), rules);
         Self {
             robot,
             arm,

@@ -2,11 +2,12 @@
 //! Safety of the control node: nothing out of limits ever reaches a backend,
 //! bad targets are refused before any motion, path lengths follow the geometry.
 
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 
-use control_node::arm::Arm;
+use control_node::arm::{Arm, MeasuredJoints};
 use control_node::config::Config;
-use control_node::limits::{check_trajectory, LimitedArm};
+use control_node::limits::{LimitedArm, StartRules};
+use control_node::interpolation::Waypoint;
 use control_node::planner::{plan_joint_move, JointTrajectory};
 use control_node::rig;
 use control_node::viewpoints::{look_at, ViewpointSet};
@@ -22,8 +23,8 @@ struct Recorder {
 }
 
 impl Arm for Recorder {
-    fn joint_positions(&mut self) -> Result<Vec<f64>, ControlError> {
-        Ok(self.joints.lock().unwrap().clone())
+    fn joint_state(&mut self) -> Result<MeasuredJoints, ControlError> {
+        Ok(MeasuredJoints::at_rest(self.joints.lock().unwrap().clone()))
     }
     fn execute(&mut self, t: &JointTrajectory) -> Result<(), ControlError> {
         self.received.lock().unwrap().push(t.clone());
@@ -35,41 +36,158 @@ impl Arm for Recorder {
     }
 }
 
+struct Cell {
+    robot: control_node::motion::Robot,
+    set: ViewpointSet,
+}
+
 fn cell() -> (control_node::motion::Robot, control_node::scene::Scene) {
     let cfg = Config::default();
     let scene = rig::scene(&cfg).unwrap();
     (rig::robot(&cfg, &scene).unwrap(), scene)
 }
 
-/// A trajectory from `from` to `target`: planned, or deliberately broken in one of several ways.
-fn candidate_trajectory(
-    from: &[f64],
-    target: &[f64],
-    corruption: u8,
-    factor: f64,
-    limits: &control_node::planner::JointLimits,
-) -> JointTrajectory {
-    let mut t = plan_joint_move(from, target, limits);
+/// The default cell with its viewpoint set, built once for all cases.
+fn shared_cell() -> &'static Cell {
+    static CELL: OnceLock<Cell> = OnceLock::new();
+    CELL.get_or_init(|| {
+        let cfg = Config::default();
+        let (robot, scene) = cell();
+        let set = ViewpointSet::build(&robot, &scene, &cfg.viewpoints);
+        Cell { robot, set }
+    })
+}
+
+/// An independent model of what joint_trajectory_controller executes, for
+/// judging what reached the backend: Hermite basis functions (not the
+/// library's coefficient form), a cubic from the held state to the first
+/// point, quintics after; positions only, every millisecond.
+fn executed_positions(t: &JointTrajectory, dt: f64) -> Vec<Vec<f64>> {
+    let n = t.positions[0].len();
+    let end = t.times[t.times.len() - 1];
+    let mut out = vec![];
+    let steps = (end / dt).ceil() as usize;
+    for k in 0..=steps {
+        let time = (k as f64 * dt).min(end);
+        let j = t.times.partition_point(|x| *x <= time).clamp(1, t.times.len() - 1);
+        let (t0, t1) = (t.times[j - 1], t.times[j]);
+        let h = t1 - t0;
+        let s = ((time - t0) / h).clamp(0.0, 1.0);
+        let q: Vec<f64> = (0..n)
+            .map(|i| {
+                let (p0, p1) = (t.positions[j - 1][i], t.positions[j][i]);
+                let (v0, v1) = (t.velocities[j - 1][i], t.velocities[j][i]);
+                if j == 1 {
+                    // The held state has no acceleration: cubic Hermite.
+                    let (s2, s3) = (s * s, s * s * s);
+                    (2.0 * s3 - 3.0 * s2 + 1.0) * p0
+                        + (s3 - 2.0 * s2 + s) * h * v0
+                        + (-2.0 * s3 + 3.0 * s2) * p1
+                        + (s3 - s2) * h * v1
+                } else {
+                    let (a0, a1) = (t.accelerations[j - 1][i], t.accelerations[j][i]);
+                    let (s2, s3, s4, s5) = (s * s, s * s * s, s.powi(4), s.powi(5));
+                    (1.0 - 10.0 * s3 + 15.0 * s4 - 6.0 * s5) * p0
+                        + (s - 6.0 * s3 + 8.0 * s4 - 3.0 * s5) * h * v0
+                        + 0.5 * (s2 - 3.0 * s3 + 3.0 * s4 - s5) * h * h * a0
+                        + 0.5 * (s3 - 2.0 * s4 + s5) * h * h * a1
+                        + (-4.0 * s3 + 7.0 * s4 - 3.0 * s5) * h * v1
+                        + (10.0 * s3 - 15.0 * s4 + 6.0 * s5) * p1
+                }
+            })
+            .collect();
+        out.push(q);
+    }
+    out
+}
+
+/// Why what the controller would execute of `t` breaks a limit (velocity and
+/// acceleration from finite differences of the executed positions), if it does.
+fn oracle_violation(t: &JointTrajectory, limits: &control_node::planner::JointLimits) -> Option<String> {
+    let dt = 0.001;
+    let q = executed_positions(t, dt);
+    for (k, p) in q.iter().enumerate() {
+        for i in 0..6 {
+            if !(p[i] >= limits.lower[i] && p[i] <= limits.upper[i]) {
+                return Some(format!("joint {i} at {:.4} rad at {:.3} s", p[i], k as f64 * dt));
+            }
+            if k >= 1 {
+                let v = (p[i] - q[k - 1][i]) / dt;
+                if !(v.abs() <= limits.max_velocity[i] * 1.01 + 0.01) {
+                    return Some(format!("joint {i} at {v:.3} rad/s at {:.3} s", k as f64 * dt));
+                }
+            }
+            if k >= 1 && k + 1 < q.len() {
+                let a = (q[k + 1][i] - 2.0 * p[i] + q[k - 1][i]) / (dt * dt);
+                if !(a.abs() <= limits.max_acceleration[i] * 1.01 + 0.05) {
+                    return Some(format!("joint {i} at {a:.3} rad/s² at {:.3} s", k as f64 * dt));
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Ways to break a planned trajectory, each of which the limits layer must refuse.
+const CORRUPTIONS: usize = 9;
+
+fn corrupt(t: &mut JointTrajectory, corruption: usize, factor: f64) {
     let n = t.positions.len();
-    let k = ((n as f64 - 1.0) * factor.abs().fract()) as usize;
-    match corruption % 6 {
+    // An interior point where there is one.
+    let k = if n > 2 { 1 + ((n as f64 - 2.0) * factor.abs().fract()) as usize } else { n - 1 };
+    let j = k % 6;
+    match corruption {
         0 => {}
         1 => {
             // Squeeze time: too fast.
+            let f = 0.2 + 0.3 * factor.abs().fract();
             for x in &mut t.times {
-                *x *= 0.2 + 0.5 * factor.abs().fract();
+                *x *= f;
+            }
+            for v in t.velocities.iter_mut().flatten() {
+                *v /= f;
+            }
+            for a in t.accelerations.iter_mut().flatten() {
+                *a /= f * f;
             }
         }
-        2 => t.positions[k][k % 6] = f64::NAN,
-        3 => t.positions[k][k % 6] += 3.0 * factor, // a jump
-        4 => {
-            if n > 1 {
-                t.times[n - 1] = t.times[n - 2]; // time not increasing
-            }
+        2 => t.positions[k][j] = f64::NAN,
+        3 => t.positions[k][j] += 0.5 + 2.5 * factor.abs(), // a jump
+        4 => t.times[n - 1] = t.times[n - 2], // time not increasing
+        5 => {
+            t.positions[k].pop();
         }
-        _ => t.positions[k].pop().map(|_| ()).unwrap_or(()), // wrong length
+        6 => t.velocities[k][j] = 3.0 * (t.velocities[k][j].abs() + 1.0), // overshoot
+        7 => t.accelerations[k][j] = 4.0 * (t.accelerations[k][j].abs() + 3.0),
+        _ => t.velocities[n - 1][j] = 0.5 + factor.abs(), // does not end at rest
     }
-    t
+}
+
+/// A planned move of the default cell: between two viewpoints (kind 0),
+/// between two viewpoints via home, as the planner composes a move whose
+/// direct path collides (kind 1: two moves, the second appended at rest at
+/// home), or from home to arbitrary joints (kinds 2, 3).
+fn planned(target: &[f64], pair: (usize, usize), kind: u8) -> Option<(Vec<f64>, JointTrajectory, bool)> {
+    let c = shared_cell();
+    let a = c.set.candidates.len();
+    let (from, to) = (c.set.candidates[pair.0 % a].joints.clone(), c.set.candidates[pair.1 % a].joints.clone());
+    match kind {
+        0 => {
+            let plan = c.robot.plan(&from, &to).ok()?;
+            Some((from, plan.trajectory, plan.via_home))
+        }
+        1 => {
+            let mut t = plan_joint_move(&from, &c.robot.home, &c.robot.limits);
+            t.append(&plan_joint_move(&c.robot.home, &to, &c.robot.limits));
+            c.robot.check_path(&Waypoint::at_rest(&from), &t).ok()?;
+            Some((from, t, true))
+        }
+        _ => {
+            let from = c.robot.home.clone();
+            let plan = c.robot.plan(&from, target).ok()?;
+            Some((from, plan.trajectory, plan.via_home))
+        }
+    }
 }
 
 proptest! {
@@ -77,36 +195,107 @@ proptest! {
 
     #[test]
     fn nothing_out_of_limits_ever_reaches_the_backend(
-        target in proptest::collection::vec(-9.0f64..9.0, 6),
-        corruption in 0u8..12,
+        target in proptest::collection::vec(-3.0f64..3.0, 6),
+        pair in (0usize..1000, 0usize..1000),
+        kind in 0u8..4,
+        corruption in 0usize..(2 * CORRUPTIONS),
         factor in -1.0f64..1.0,
     ) {
-        let (robot, _) = cell();
+        let c = shared_cell();
+        // Half the cases are intact plans, the rest carry one corruption each.
+        let corruption = if corruption < CORRUPTIONS { 0 } else { corruption - CORRUPTIONS };
+        let Some((from, mut t, _via_home)) = planned(&target, pair, kind) else {
+            return Ok(()); // the planner refused the target (collision, limits): nothing to send
+        };
+        if t.times.len() < 3 {
+            return Ok(());
+        }
+        corrupt(&mut t, corruption, factor);
         let rec = Recorder::default();
-        *rec.joints.lock().unwrap() = robot.home.clone();
-        let mut arm = LimitedArm::new(Box::new(rec.clone()), robot.limits.clone());
-        let from = robot.home.clone();
-        let t = candidate_trajectory(&from, &target, corruption, factor, &robot.limits);
+        *rec.joints.lock().unwrap() = from.clone();
+        let mut arm = LimitedArm::for_robot(Box::new(rec.clone()), c.robot.clone(), StartRules::default());
         let result = arm.execute(&t);
         let received = rec.received.lock().unwrap();
-        for r in received.iter() {
-            // Whatever got through is within every limit.
-            prop_assert!(check_trajectory(r, &robot.limits).is_ok());
-            for q in &r.positions {
-                for i in 0..6 {
-                    prop_assert!(q[i] >= robot.limits.lower[i] && q[i] <= robot.limits.upper[i]);
-                }
-            }
-        }
-        if result.is_err() {
+        if corruption == 0 {
+            prop_assert!(result.is_ok(), "a valid planned move was refused: {result:?}");
+        } else {
+            prop_assert!(result.is_err(), "corruption {corruption} reached the backend");
             prop_assert!(received.is_empty(), "a refused trajectory reached the backend");
             let refused_for_limits = matches!(result, Err(ControlError::OutOfLimits { .. }));
             prop_assert!(refused_for_limits, "refused for another reason: {:?}", result);
         }
-        let in_limits = target.iter().enumerate().all(|(i, q)| *q >= robot.limits.lower[i] && *q <= robot.limits.upper[i]);
-        if corruption % 6 == 0 && in_limits {
-            prop_assert!(result.is_ok(), "a valid planned move was refused: {result:?}");
+        for r in received.iter() {
+            // Judged independently: what the controller would execute of it.
+            prop_assert_eq!(oracle_violation(r, &c.robot.limits), None);
+            for q in executed_positions(r, 0.002) {
+                prop_assert!(c.robot.check_configuration(&q).is_ok(), "collision or workspace at {q:?}");
+            }
         }
+    }
+}
+
+#[test]
+fn via_home_moves_are_among_the_checked_cases() {
+    // The property above must see moves via home, or it says nothing about them:
+    // most pairs compose into one, with a stop at home in the middle.
+    let a = shared_cell().set.candidates.len();
+    let via: Vec<_> = (0..a)
+        .filter_map(|i| planned(&[], (i, (i + 7) % a), 1))
+        .collect();
+    assert!(via.len() * 2 > a, "only {} of {a} moves via home plan", via.len());
+    assert!(via.iter().all(|p| p.2 && p.1.times.len() > 8));
+}
+
+#[test]
+fn every_corruption_is_refused_naming_the_reason() {
+    let c = shared_cell();
+    let (from, t, _) = planned(&[], (0, 5), 0).unwrap();
+    assert_eq!(oracle_violation(&t, &c.robot.limits), None);
+    for corruption in 1..CORRUPTIONS {
+        let mut bad = t.clone();
+        corrupt(&mut bad, corruption, 0.5);
+        let rec = Recorder::default();
+        *rec.joints.lock().unwrap() = from.clone();
+        let mut arm = LimitedArm::for_robot(Box::new(rec.clone()), c.robot.clone(), StartRules::default());
+        match arm.execute(&bad) {
+            Err(ControlError::OutOfLimits { joint, reason }) => {
+                assert!(!joint.is_empty() && !reason.is_empty())
+            }
+            other => panic!("corruption {corruption} gave {other:?}"),
+        }
+        assert!(rec.received.lock().unwrap().is_empty());
+    }
+}
+
+#[test]
+fn a_moving_or_stale_arm_is_refused_before_anything_is_sent() {
+    struct Moving(MeasuredJoints);
+    impl Arm for Moving {
+        fn joint_state(&mut self) -> Result<MeasuredJoints, ControlError> {
+            Ok(self.0.clone())
+        }
+        fn execute(&mut self, _: &JointTrajectory) -> Result<(), ControlError> {
+            panic!("a trajectory reached the backend")
+        }
+        fn stop(&mut self) -> Result<(), ControlError> {
+            Ok(())
+        }
+    }
+    let c = shared_cell();
+    let (from, t, _) = planned(&[], (0, 5), 0).unwrap();
+    let mut moving = MeasuredJoints::at_rest(from.clone());
+    moving.velocities[2] = 0.3;
+    let mut arm = LimitedArm::for_robot(Box::new(Moving(moving)), c.robot.clone(), StartRules::default());
+    match arm.execute(&t) {
+        Err(ControlError::Busy { reason }) => assert!(reason.contains("still moving"), "{reason}"),
+        other => panic!("expected Busy, got {other:?}"),
+    }
+    let mut stale = MeasuredJoints::at_rest(from);
+    stale.age_s = 4.0;
+    let mut arm = LimitedArm::for_robot(Box::new(Moving(stale)), c.robot.clone(), StartRules::default());
+    match arm.execute(&t) {
+        Err(ControlError::ArmFault { reason }) => assert!(reason.contains("4.00 s old"), "{reason}"),
+        other => panic!("expected ArmFault, got {other:?}"),
     }
 }
 
@@ -314,4 +503,28 @@ fn captures_from_several_viewpoints_show_damage_in_the_mask() {
         set.evaluation.len(),
         "evaluation views without ROI"
     );
+}
+
+#[test]
+fn a_move_too_fast_but_within_the_acceleration_limit_is_refused() {
+    // Planned for a shoulder_pan faster than the URDF allows: only the
+    // velocity check can catch it (acceleration and jerk stay within limits).
+    let c = shared_cell();
+    let mut fast = c.robot.limits.clone();
+    fast.max_velocity[0] *= 1.05;
+    let from = c.robot.home.clone();
+    let mut to = from.clone();
+    to[0] += 5.0;
+    let t = plan_joint_move(&from, &to, &fast);
+    let rec = Recorder::default();
+    *rec.joints.lock().unwrap() = from;
+    let mut arm = LimitedArm::new(Box::new(rec.clone()), c.robot.limits.clone());
+    match arm.execute(&t) {
+        Err(ControlError::OutOfLimits { joint, reason }) => {
+            assert_eq!(joint, c.robot.limits.names[0]);
+            assert!(reason.contains("rad/s,"), "{reason}");
+        }
+        other => panic!("expected OutOfLimits on velocity, got {other:?}"),
+    }
+    assert!(rec.received.lock().unwrap().is_empty());
 }

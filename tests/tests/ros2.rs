@@ -219,7 +219,8 @@ fn ur_backend_runs_a_session_against_sim_arm_over_the_driver_interfaces() {
     let domain = 200 + (std::process::id() % 30) as u16;
     let cfg = ur_control_config(&dir, domain, 20.0);
     let mut sim = Command::new(bin("sim-arm"));
-    sim.arg("--config").arg(&cfg);
+    // A gripper's joint states share the topic: skipped, never fatal.
+    sim.arg("--config").arg(&cfg).arg("--gripper-joint-states");
     let mut sim = Proc::spawn(sim);
     sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
     let prefix = unique_prefix("ur");
@@ -254,10 +255,157 @@ fn ur_backend_runs_a_session_against_sim_arm_over_the_driver_interfaces() {
     control.signal(libc::SIGINT);
     let (status, out) = control.finish(Duration::from_secs(10));
     assert!(status.success(), "{out}");
+    assert!(
+        out.contains("skipping joint states that lack the UR joints"),
+        "the gripper's joint states went unnoticed: {out}"
+    );
     sim.signal(libc::SIGINT);
     let (_, out) = sim.finish(Duration::from_secs(10));
     assert!(out.contains("sim-arm stopped"), "{out}");
+    // What the driver executed, as sim-arm measured it from its 2 ms samples.
+    let goals = executed_goals(&out);
+    assert!(goals.len() >= 12, "{} goals: {out}", goals.len());
+    let pi = std::f64::consts::PI;
+    let max_velocity = [pi, pi, pi, 2.0 * pi, 2.0 * pi, 2.0 * pi];
+    for g in &goals {
+        assert_eq!(g["ended"], "succeeded", "{g}");
+        for i in 0..6 {
+            let a = g["peak_acceleration_rad_s2"][i].as_f64().unwrap();
+            let v = g["peak_velocity_rad_s"][i].as_f64().unwrap();
+            assert!(a <= 3.0 * 1.01, "joint {i} executed {a} rad/s² (limit 3): {g}");
+            assert!(v <= max_velocity[i] * 1.01, "joint {i} executed {v} rad/s: {g}");
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The `sim-arm executed {json}` lines: what each goal did.
+fn executed_goals(out: &str) -> Vec<serde_json::Value> {
+    out.lines()
+        .filter_map(|l| l.split_once("sim-arm executed ").map(|(_, j)| j))
+        .map(|j| serde_json::from_str(j).unwrap())
+        .collect()
+}
+
+/// sim-arm with `faults`, a control node on the UR backend, and a client.
+struct UrCell {
+    sim: Proc,
+    control: Proc,
+    client: protocol::ControlClient<protocol::shm::ShmClient>,
+    description: protocol::Description,
+    dir: PathBuf,
+}
+
+impl UrCell {
+    fn start(name: &str, salt: u32, faults: &[&str], extra_ur: &str) -> Self {
+        use protocol::shm::{ShmClient, ShmConfig};
+        use protocol::{ControlClient, Timeouts};
+        let dir = tempdir(name);
+        let domain = 200 + ((std::process::id() + salt) % 30) as u16;
+        let cfg = ur_control_config(&dir, domain, 20.0);
+        if !extra_ur.is_empty() {
+            let text = std::fs::read_to_string(&cfg).unwrap();
+            std::fs::write(&cfg, format!("{text}{extra_ur}\n")).unwrap();
+        }
+        let mut sim = Command::new(bin("sim-arm"));
+        sim.arg("--config").arg(&cfg).args(faults);
+        let mut sim = Proc::spawn(sim);
+        sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
+        let prefix = unique_prefix(name);
+        let mut control = Command::new(bin("control-node"));
+        control
+            .args(["serve", "--prefix", &prefix, "--config"])
+            .arg(&cfg);
+        let mut control = Proc::spawn(control);
+        control.wait_for_line("control-node serving", Duration::from_secs(30));
+        let transport =
+            ShmClient::connect(&ShmConfig::new(&prefix), Duration::from_secs(10)).expect("connect");
+        let mut client = ControlClient::new(transport, Timeouts::default());
+        let description = client.describe().unwrap();
+        assert_eq!(description.backend, "ur");
+        Self {
+            sim,
+            control,
+            client,
+            description,
+            dir,
+        }
+    }
+
+    fn candidate(&self, k: usize) -> u32 {
+        self.description.candidates[k].id
+    }
+
+    /// Stops both processes: (control node's output, sim-arm's output).
+    fn finish(self) -> (String, String) {
+        drop(self.client);
+        self.control.signal(libc::SIGINT);
+        let (_, control) = self.control.finish(Duration::from_secs(10));
+        self.sim.signal(libc::SIGINT);
+        let (_, sim) = self.sim.finish(Duration::from_secs(10));
+        let _ = std::fs::remove_dir_all(&self.dir);
+        (control, sim)
+    }
+}
+
+#[test]
+fn a_stalled_goal_is_cancelled_and_the_arm_is_at_rest_before_the_error_returns() {
+    let mut cell = UrCell::start("ur-stall", 3, &["--stall-goal", "2"], "");
+    cell.client.move_and_capture(cell.candidate(0)).expect("goal 1 runs");
+    match cell.client.move_and_capture(cell.candidate(1)) {
+        Err(protocol::ControlError::Timeout { what, .. }) => assert!(
+            what.contains("no progress") && what.contains("the goal was cancelled and the arm is at rest"),
+            "{what}"
+        ),
+        other => panic!("expected a Timeout for the stalled goal, got {other:?}"),
+    }
+    // The driver saw the cancel, and the next move plans from where the arm stopped.
+    let third = cell.client.move_and_capture(cell.candidate(2)).expect("goal 3 runs");
+    assert_eq!(third.meta.viewpoint_id, cell.candidate(2));
+    let (_, sim) = cell.finish();
+    assert!(sim.contains("sim-arm goal 2 canceled"), "{sim}");
+    let goals = executed_goals(&sim);
+    assert_eq!(goals.len(), 3, "{sim}");
+    assert_eq!(goals[1]["ended"], "canceled");
+}
+
+#[test]
+fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
+    // The default staleness limit (1 s), not the loosened one of the other tests.
+    let mut cell = UrCell::start(
+        "ur-stale",
+        5,
+        &["--silence-joints-after", "1"],
+        "joint_states_max_age_s = 1.0",
+    );
+    cell.client.move_and_capture(cell.candidate(0)).expect("goal 1 runs");
+    // The driver falls silent a second later, while the arm is idle; its last state stays queued.
+    std::thread::sleep(Duration::from_secs(3));
+    match cell.client.move_and_capture(cell.candidate(1)) {
+        Err(protocol::ControlError::ArmFault { reason }) => {
+            assert!(reason.contains("s old") && reason.contains("driver"), "{reason}")
+        }
+        other => panic!("expected an ArmFault for stale joint states, got {other:?}"),
+    }
+    let (_, sim) = cell.finish();
+    assert_eq!(executed_goals(&sim).len(), 1, "a goal was sent from a stale state: {sim}");
+}
+
+#[test]
+fn a_malformed_camera_image_is_an_error_not_a_crash() {
+    let mut cell = UrCell::start("ur-badimg", 9, &["--bad-image-after", "2"], "");
+    cell.client.move_and_capture(cell.candidate(0)).expect("goal 1 runs");
+    match cell.client.move_and_capture(cell.candidate(1)) {
+        Err(protocol::ControlError::Malformed { reason }) => {
+            assert!(reason.contains("step") && reason.contains("rgb8"), "{reason}")
+        }
+        other => panic!("expected Malformed for the overflowing image, got {other:?}"),
+    }
+    // Still serving.
+    let alive = cell.client.liveness().expect("the control node survived");
+    assert!(alive.requests_served >= 3);
+    let (control, _) = cell.finish();
+    assert!(!control.contains("panicked"), "{control}");
 }
 
 #[test]
@@ -272,7 +420,7 @@ fn ur_backend_without_a_driver_names_the_missing_topic() {
     let (status, out) = Proc::spawn(control).finish(Duration::from_secs(30));
     assert_eq!(status.code(), Some(2), "{out}");
     assert!(
-        out.contains("no sensor_msgs/msg/JointState on /joint_states within 2 s")
+        out.contains("no sensor_msgs/msg/JointState of the UR joints on /joint_states within 2 s")
             && out.contains("ur_robot_driver"),
         "{out}"
     );

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use protocol::ControlError;
 
-use super::Arm;
+use super::{Arm, MeasuredJoints};
 use crate::planner::JointTrajectory;
 
 /// A kinematic UR3e.
@@ -30,8 +30,8 @@ impl SimArm {
 }
 
 impl Arm for SimArm {
-    fn joint_positions(&mut self) -> Result<Vec<f64>, ControlError> {
-        Ok(self.joints.clone())
+    fn joint_state(&mut self) -> Result<MeasuredJoints, ControlError> {
+        Ok(MeasuredJoints::at_rest(self.joints.clone()))
     }
 
     fn execute(&mut self, trajectory: &JointTrajectory) -> Result<(), ControlError> {

@@ -27,12 +27,15 @@ use protocol::ros2::{
     absolute_name, best_effort, block_on_timeout, join, reliable, subscription, Ros2Config,
 };
 use protocol::{CameraIntrinsics, ControlError, Encoding, FrameSink, ImageLayout};
+use protocol::ros::now_ns;
 use ros2_client::action::{ActionClient, ActionClientQosPolicies};
-use ros2_client::action_msgs::GoalStatusEnum;
+use ros2_client::action_msgs::{GoalId, GoalStatusEnum};
+use ros2_client::builtin_interfaces::Time as RosTime;
+use ros2_client::qos::History;
 use ros2_client::{ActionTypeName, Node, ServiceMapping, Subscription};
 use serde::{Deserialize, Serialize};
 
-use super::{Arm, Camera};
+use super::{Arm, Camera, MeasuredJoints};
 use crate::camera::{render, RenderOptions};
 use crate::driver_msgs::*;
 use crate::planner::JointTrajectory;
@@ -110,33 +113,43 @@ struct Joints {
     sub: Subscription<JointState>,
     topic: String,
     names: Vec<String>,
-    latest: Option<(Instant, Vec<f64>, Vec<f64>)>,
+    /// (header stamp, ns since the epoch; positions; velocities).
+    latest: Option<(u64, Vec<f64>, Vec<f64>)>,
+    /// Messages on the topic without every UR joint (a gripper's, say): skipped.
+    foreign: u64,
 }
 
 impl Joints {
+    /// Positions and velocities of the UR joints in `m`, controller order, or
+    /// `None` when it lacks one of them or its arrays are short.
+    fn ur_joints(&self, m: &JointState) -> Option<(Vec<f64>, Vec<f64>)> {
+        let mut q = Vec::with_capacity(self.names.len());
+        let mut v = Vec::with_capacity(self.names.len());
+        for n in &self.names {
+            let i = m.name.iter().position(|x| x == n)?;
+            q.push(*m.position.get(i)?);
+            // No velocity: unknown, which never counts as at rest.
+            v.push(m.velocity.get(i).copied().unwrap_or(f64::NAN));
+        }
+        Some((q, v))
+    }
+
     fn drain(&mut self) -> Result<(), ControlError> {
         loop {
             match self.sub.take() {
-                Ok(Some((m, _))) => {
-                    let mut q = Vec::with_capacity(self.names.len());
-                    let mut v = Vec::with_capacity(self.names.len());
-                    for n in &self.names {
-                        let Some(i) = m.name.iter().position(|x| x == n) else {
-                            return Err(ControlError::malformed(format!(
-                                "{} has no joint '{n}' (it names {:?}): is this the UR3e's driver?",
-                                self.topic, m.name
-                            )));
-                        };
-                        q.push(*m.position.get(i).ok_or_else(|| {
-                            ControlError::malformed(format!(
-                                "{}: no position for '{n}'",
-                                self.topic
-                            ))
-                        })?);
-                        v.push(m.velocity.get(i).copied().unwrap_or(0.0));
+                Ok(Some((m, _))) => match self.ur_joints(&m) {
+                    Some((q, v)) => self.latest = Some((m.header.stamp.as_ns(), q, v)),
+                    None => {
+                        self.foreign += 1;
+                        if self.foreign == 1 {
+                            tracing::warn!(
+                                topic = %self.topic,
+                                names = ?m.name,
+                                "skipping joint states that lack the UR joints (another device on the same topic?); they are counted, never used"
+                            );
+                        }
                     }
-                    self.latest = Some((Instant::now(), q, v));
-                }
+                },
                 Ok(None) => return Ok(()),
                 Err(e) => {
                     return Err(ControlError::malformed(format!(
@@ -181,11 +194,13 @@ impl UrArm {
                 action_qos(),
             )
             .map_err(|e| anyhow::anyhow!("cannot create the action client of {}: {e:?}", cfg.controller_action))?;
+        // A deep queue: other devices' joint states on the same topic must not
+        // push the UR's out before they are read.
         let sub = subscription::<JointState>(
             &mut node,
             &cfg.joint_states_topic,
             ("sensor_msgs", "JointState"),
-            best_effort(),
+            best_effort().history(History::KeepLast { depth: 64 }),
         )?;
         // The spinner delivers the discovery events `wait_for_service` needs.
         let spinner = node
@@ -204,6 +219,7 @@ impl UrArm {
                 topic: cfg.joint_states_topic.clone(),
                 names: names.to_vec(),
                 latest: None,
+                foreign: 0,
             },
             settle_s,
             node,
@@ -213,8 +229,13 @@ impl UrArm {
         while arm.joints.latest.is_none() {
             arm.joints.drain()?;
             if started.elapsed() > wait {
+                let foreign = if arm.joints.foreign > 0 {
+                    format!(" ({} messages came without the UR joints {:?})", arm.joints.foreign, names)
+                } else {
+                    String::new()
+                };
                 anyhow::bail!(
-                    "no sensor_msgs/msg/JointState on {} within {:.0} s (ur.connect_timeout_s): is ur_robot_driver running on ROS 2 domain {} (ROS_DOMAIN_ID), e.g. `ros2 launch ur_robot_driver ur_control.launch.py ur_type:=ur3e robot_ip:=...`?",
+                    "no sensor_msgs/msg/JointState of the UR joints on {} within {:.0} s (ur.connect_timeout_s){foreign}: is ur_robot_driver running on ROS 2 domain {} (ROS_DOMAIN_ID), e.g. `ros2 launch ur_robot_driver ur_control.launch.py ur_type:=ur3e robot_ip:=...`?",
                     cfg.joint_states_topic, cfg.connect_timeout_s, ros.domain_id
                 );
             }
@@ -234,64 +255,113 @@ impl UrArm {
         Ok(arm)
     }
 
-    fn latest(&mut self) -> Result<(Vec<f64>, Vec<f64>), ControlError> {
+    /// The latest joint state, its age taken from its header stamp.
+    fn measured(&mut self) -> Result<MeasuredJoints, ControlError> {
         self.joints.drain()?;
-        match &self.joints.latest {
-            Some((at, q, v)) if at.elapsed().as_secs_f64() <= self.cfg.joint_states_max_age_s => {
-                Ok((q.clone(), v.clone()))
-            }
-            Some((at, ..)) => Err(ControlError::ArmFault {
+        let Some((stamp, q, v)) = &self.joints.latest else {
+            return Err(ControlError::ArmFault {
+                reason: format!("no joint states of the UR joints on {}", self.joints.topic),
+            });
+        };
+        let now = now_ns();
+        if *stamp > now + 500_000_000 {
+            return Err(ControlError::ArmFault {
                 reason: format!(
-                    "joint states on {} are {:.1} s old: has the driver stopped?",
+                    "joint states on {} are stamped {:.2} s in the future: are the driver host's and this host's clocks synchronised (chrony)?",
                     self.joints.topic,
-                    at.elapsed().as_secs_f64()
+                    (*stamp - now) as f64 * 1e-9
                 ),
-            }),
-            None => Err(ControlError::ArmFault {
-                reason: format!("no joint states on {}", self.joints.topic),
-            }),
+            });
+        }
+        Ok(MeasuredJoints {
+            positions: q.clone(),
+            velocities: v.clone(),
+            age_s: now.saturating_sub(*stamp) as f64 * 1e-9,
+        })
+    }
+
+    /// The measured state, refused when older than `ur.joint_states_max_age_s`.
+    fn fresh(&mut self) -> Result<MeasuredJoints, ControlError> {
+        let m = self.measured()?;
+        if m.age_s > self.cfg.joint_states_max_age_s {
+            return Err(ControlError::ArmFault {
+                reason: format!(
+                    "the latest joint state on {} is {:.1} s old (ur.joint_states_max_age_s = {:.1}): has the driver stopped?",
+                    self.joints.topic, m.age_s, self.cfg.joint_states_max_age_s
+                ),
+            });
+        }
+        Ok(m)
+    }
+
+    /// Waits until every joint is slower than `ur.settle_velocity_rad_s`.
+    fn wait_for_rest(&mut self, timeout: Duration) -> Result<(), String> {
+        let started = Instant::now();
+        loop {
+            match self.fresh() {
+                Ok(m) => {
+                    let fastest = m.velocities.iter().map(|v| v.abs()).fold(0.0, f64::max);
+                    if m.velocities.iter().all(|v| v.abs() <= self.cfg.settle_velocity_rad_s) {
+                        return Ok(());
+                    }
+                    if started.elapsed() > timeout {
+                        return Err(format!(
+                            "a joint still moves at {fastest:.4} rad/s {:.1} s after the stop",
+                            timeout.as_secs_f64()
+                        ));
+                    }
+                }
+                Err(e) if started.elapsed() > timeout => return Err(e.to_string()),
+                Err(_) => {}
+            }
+            std::thread::sleep(Duration::from_millis(10));
         }
     }
 
-    fn goal(&self, t: &JointTrajectory) -> FollowJointTrajectoryGoal {
-        // At most ~100 points: a goal stays one small sample on the wire.
-        let stride = t.times.len().div_ceil(100).max(1);
-        let mut idx: Vec<usize> = (0..t.times.len()).step_by(stride).collect();
-        if idx.last() != Some(&(t.times.len() - 1)) {
-            idx.push(t.times.len() - 1);
+    /// Cancels `goal` (every goal when it is not known whether one was
+    /// accepted), waits for the driver to confirm and for the arm to be at
+    /// rest, and says how that went, for the error it is appended to.
+    fn halt(&mut self, goal: Option<GoalId>) -> String {
+        let id = goal.unwrap_or(GoalId::ZERO);
+        let cancel = block_on_timeout(
+            self.action.async_cancel_goal(id, RosTime::ZERO),
+            Duration::from_secs(2),
+        );
+        let confirmed = matches!(cancel, Some(Ok(_)));
+        // The controller stops at once; allow it to brake from full speed.
+        match self.wait_for_rest(Duration::from_secs(3)) {
+            Ok(()) if confirmed => "the goal was cancelled and the arm is at rest".into(),
+            Ok(()) => "the driver did not confirm the cancel, but the arm is at rest".into(),
+            Err(why) => format!(
+                "THE ARM MAY STILL BE MOVING ({}; {why}): check it, and stop it from the teach pendant",
+                if confirmed { "cancel confirmed" } else { "cancel not confirmed" }
+            ),
         }
-        let points = idx
-            .iter()
-            .enumerate()
-            .map(|(k, &i)| {
-                let n = t.positions[i].len();
-                // Central differences; zero at both ends (the planner starts and stops at rest).
-                let velocities = if k == 0 || k + 1 == idx.len() {
-                    vec![0.0; n]
-                } else {
-                    let (a, b) = (idx[k - 1], idx[k + 1]);
-                    let dt = t.times[b] - t.times[a];
-                    (0..n)
-                        .map(|j| (t.positions[b][j] - t.positions[a][j]) / dt)
-                        .collect()
-                };
-                JointTrajectoryPoint {
-                    positions: t.positions[i].clone(),
-                    velocities,
-                    accelerations: vec![],
-                    effort: vec![],
-                    time_from_start: RosDuration::from_secs_f64(t.times[i]),
-                }
+    }
+
+    /// The goal the driver receives: every point after the start, with the
+    /// positions, velocities and accelerations the limits layer checked
+    /// (the controller interpolates quintics between them), the first at t > 0.
+    pub fn goal(names: &[String], t: &JointTrajectory, goal_time_tolerance_s: f64) -> FollowJointTrajectoryGoal {
+        let points = t
+            .goal_points()
+            .into_iter()
+            .map(|w| JointTrajectoryPoint {
+                positions: w.positions,
+                velocities: w.velocities,
+                accelerations: w.accelerations,
+                effort: vec![],
+                time_from_start: RosDuration::from_secs_f64(w.time_s),
             })
             .collect();
         FollowJointTrajectoryGoal {
             trajectory: RosJointTrajectory {
                 // Stamp 0: start now (the driver's clock, not ours).
                 header: Header::default(),
-                joint_names: self.joints.names.clone(),
+                joint_names: names.to_vec(),
                 points,
             },
-            goal_time_tolerance: RosDuration::from_secs_f64(self.cfg.goal_time_tolerance_s),
+            goal_time_tolerance: RosDuration::from_secs_f64(goal_time_tolerance_s),
             ..Default::default()
         }
     }
@@ -304,85 +374,120 @@ impl Drop for UrArm {
 }
 
 impl Arm for UrArm {
-    fn joint_positions(&mut self) -> Result<Vec<f64>, ControlError> {
-        self.latest().map(|(q, _)| q)
+    fn joint_state(&mut self) -> Result<MeasuredJoints, ControlError> {
+        self.measured()
     }
 
     fn execute(&mut self, trajectory: &JointTrajectory) -> Result<(), ControlError> {
         let Some(end) = trajectory.end().map(|e| e.to_vec()) else {
             return Ok(());
         };
-        let action = self.cfg.controller_action.clone();
-        let goal = self.goal(trajectory);
-        let sent = block_on_timeout(self.action.async_send_goal(goal), Duration::from_secs(5))
-            .ok_or_else(|| ControlError::ArmFault {
-                reason: format!("no answer to the trajectory goal on {action} within 5 s: is the controller still active?"),
-            })?
-            .map_err(|e| ControlError::ArmFault {
-                reason: format!("cannot send the trajectory goal on {action}: {e:?}"),
-            })?;
-        let (goal_id, response) = sent;
-        if !response.accepted {
-            return Err(ControlError::ArmFault {
-                reason: format!("{action} rejected the trajectory (is the robot program running and the controller active? a protective stop?)"),
-            });
+        if trajectory.times.len() < 2 {
+            return Ok(()); // already there
         }
-        let budget =
-            Duration::from_secs_f64(trajectory.duration() + self.cfg.goal_time_tolerance_s + 10.0);
-        let result = match block_on_timeout(self.action.async_request_result(goal_id), budget) {
-            Some(Ok(r)) => r,
-            Some(Err(e)) => {
-                return Err(ControlError::ArmFault {
-                    reason: format!("cannot read the trajectory result on {action}: {e:?}"),
-                })
+        let action = self.cfg.controller_action.clone();
+        let goal = Self::goal(&self.joints.names, trajectory, self.cfg.goal_time_tolerance_s);
+        let fault = |reason: String| ControlError::ArmFault { reason };
+        // Without an answer it is not known whether the goal runs: cancel every goal.
+        let (goal_id, response) =
+            match block_on_timeout(self.action.async_send_goal(goal), Duration::from_secs(5)) {
+                Some(Ok(sent)) => sent,
+                Some(Err(e)) => {
+                    let how = self.halt(None);
+                    return Err(fault(format!("cannot send the trajectory goal on {action}: {e:?}; {how}")));
+                }
+                None => {
+                    let how = self.halt(None);
+                    return Err(fault(format!(
+                        "no answer to the trajectory goal on {action} within 5 s (is the controller still active?); {how}"
+                    )));
+                }
+            };
+        if !response.accepted {
+            return Err(fault(format!("{action} rejected the trajectory (is the robot program running and the controller active? a protective stop?)")));
+        }
+        let request = match self.action.request_result(goal_id) {
+            Ok(r) => r,
+            Err(e) => {
+                let how = self.halt(Some(goal_id));
+                return Err(fault(format!("cannot ask {action} for the trajectory's result: {e:?}; {how}")));
             }
-            None => {
-                let _ = self.stop();
+        };
+        // Wait for the result as long as the goal makes progress: the speed
+        // slider (scaled controller) may stretch it well past its duration.
+        let planned = trajectory.duration();
+        let patience = Duration::from_secs_f64(self.cfg.goal_time_tolerance_s + 2.0);
+        let started = Instant::now();
+        let (mut progress, mut progressed_at) = (0.0f64, Instant::now());
+        let result = loop {
+            match self.action.receive_result(request) {
+                Ok(Some(r)) => break r,
+                Ok(None) => {}
+                Err(e) => {
+                    let how = self.halt(Some(goal_id));
+                    return Err(fault(format!("cannot read the trajectory result on {action}: {e:?}; {how}")));
+                }
+            }
+            while let Ok(Some(f)) = self.action.receive_feedback(goal_id) {
+                let t = f.desired.time_from_start.as_secs_f64();
+                if t > progress + 1e-6 {
+                    (progress, progressed_at) = (t, Instant::now());
+                }
+            }
+            let overdue = started.elapsed().as_secs_f64() > planned + patience.as_secs_f64();
+            if overdue && progressed_at.elapsed() > patience {
+                let how = self.halt(Some(goal_id));
                 return Err(ControlError::Timeout {
-                    what: format!("the trajectory on {action} (goal cancelled)"),
-                    after_ms: budget.as_millis() as u64,
+                    what: format!(
+                        "the trajectory on {action}, which has made no progress for {:.1} s ({progress:.2} of {planned:.2} s done); {how}",
+                        progressed_at.elapsed().as_secs_f64()
+                    ),
+                    after_ms: started.elapsed().as_millis() as u64,
                 });
             }
+            std::thread::sleep(Duration::from_millis(5));
         };
         let (status, r) = result;
         if status != GoalStatusEnum::Succeeded || r.error_code != error_code::SUCCESSFUL {
-            return Err(ControlError::ArmFault {
-                reason: format!(
-                    "{action} ended {status:?} with error code {} ({}){}",
-                    r.error_code,
-                    describe_error_code(r.error_code),
-                    if r.error_string.is_empty() {
-                        String::new()
-                    } else {
-                        format!(": {}", r.error_string)
-                    }
-                ),
-            });
+            // The controller stopped the arm; make sure it is at rest before saying so.
+            let rest = match self.wait_for_rest(Duration::from_secs(3)) {
+                Ok(()) => "the arm is at rest".to_string(),
+                Err(why) => format!("THE ARM MAY STILL BE MOVING ({why})"),
+            };
+            return Err(fault(format!(
+                "{action} ended {status:?} with error code {} ({}){}; {rest}",
+                r.error_code,
+                describe_error_code(r.error_code),
+                if r.error_string.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {}", r.error_string)
+                }
+            )));
         }
         // Settle: at the goal and at rest, as the joint states tell.
         let started = Instant::now();
         loop {
-            let (q, v) = self.latest()?;
-            let at_goal = q
+            let m = self.fresh()?;
+            let at_goal = m
+                .positions
                 .iter()
                 .zip(&end)
                 .all(|(a, b)| (a - b).abs() <= self.cfg.settle_position_rad);
-            let at_rest = v.iter().all(|x| x.abs() <= self.cfg.settle_velocity_rad_s);
+            let at_rest = m.velocities.iter().all(|x| x.abs() <= self.cfg.settle_velocity_rad_s);
             if at_goal && at_rest {
                 break;
             }
             if started.elapsed() > Duration::from_secs(5) {
-                let worst = q
+                let worst = m
+                    .positions
                     .iter()
                     .zip(&end)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f64::max);
-                return Err(ControlError::ArmFault {
-                    reason: format!(
-                        "the arm did not settle at the goal within 5 s after {action} succeeded (off by {:.4} rad)",
-                        worst
-                    ),
-                });
+                return Err(fault(format!(
+                    "the arm did not settle at the goal within 5 s after {action} succeeded (off by {worst:.4} rad)"
+                )));
             }
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -391,15 +496,13 @@ impl Arm for UrArm {
     }
 
     fn stop(&mut self) -> Result<(), ControlError> {
-        self.action
-            .cancel_all_goals()
-            .map(|_| ())
-            .map_err(|e| ControlError::ArmFault {
-                reason: format!(
-                    "cannot cancel the goals on {}: {e:?}",
-                    self.cfg.controller_action
-                ),
-            })
+        let how = self.halt(None);
+        if how.contains("MAY STILL BE MOVING") {
+            return Err(ControlError::ArmFault {
+                reason: format!("stop on {}: {how}", self.cfg.controller_action),
+            });
+        }
+        Ok(())
     }
 }
 
@@ -481,7 +584,13 @@ impl UrCamera {
                 self.topic, m.width, m.height, k.width, k.height
             )));
         }
-        if m.step < m.width * 3 || m.data.len() < (m.step * m.height) as usize {
+        // Any peer on the domain can publish here: checked arithmetic, every row inside the data.
+        let row = m.width as u64 * 3;
+        let needed = (m.height as u64)
+            .checked_sub(1)
+            .and_then(|h| h.checked_mul(m.step as u64))
+            .and_then(|n| n.checked_add(row));
+        if (m.step as u64) < row || needed.is_none_or(|n| n > m.data.len() as u64) {
             return Err(ControlError::malformed(format!(
                 "{}: step {} / {} bytes do not hold {}×{} rgb8",
                 self.topic,

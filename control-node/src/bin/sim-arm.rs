@@ -5,11 +5,20 @@
 //! It speaks exactly the driver's interfaces: the
 //! `control_msgs/action/FollowJointTrajectory` action on `ur.controller_action`
 //! (goals with foreign joint names or positions outside the UR3e's limits are
-//! rejected; a trajectory runs in `arm.sim_time_scale` × real time with
-//! feedback), `sensor_msgs/msg/JointState` on `/joint_states` at 100 Hz in the
+//! rejected), `sensor_msgs/msg/JointState` on `/joint_states` at 100 Hz in the
 //! driver's alphabetical joint order, and `sensor_msgs/msg/Image` (rgb8) plus
 //! `CameraInfo` on `/camera/camera/color/*` at `--rate` Hz, each stamped with
 //! the instant of the joint positions it was rendered at.
+//!
+//! A goal is executed as joint_trajectory_controller executes it: sampled at
+//! its 500 Hz through the same spline interpolation
+//! ([`control_node::interpolation`]: cubic from the held state to the first
+//! point, quintic between points with accelerations), in `arm.sim_time_scale`
+//! × real time, with feedback. A cancel stops the arm where it is and ends the
+//! goal `Canceled`. After every goal it prints one line
+//! `sim-arm executed {json}` with the goal number, how it ended, and the peak
+//! velocity and acceleration of each joint computed from the executed
+//! positions by finite differences, so tests can assert on what the driver did.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -23,7 +32,10 @@ use control_node::camera::render;
 use control_node::config::Config;
 use control_node::driver_msgs::*;
 use control_node::rig;
+use control_node::interpolation::{sample, Waypoint};
+use control_node::planner::CONTROLLER_DT;
 use futures::future::{select, Either};
+use futures::FutureExt;
 use protocol::app::TomlConfig;
 use protocol::ros::now_ns;
 use protocol::ros::{
@@ -52,6 +64,22 @@ struct Cli {
     /// The error code the aborted goal reports (control_msgs; -4 PATH_TOLERANCE_VIOLATED).
     #[arg(long, default_value_t = error_code::PATH_TOLERANCE_VIOLATED, allow_hyphen_values = true)]
     error_code: i32,
+    /// Fault injection: goal number N stops making progress halfway and never
+    /// finishes by itself (a hung controller, or the speed slider at 0).
+    #[arg(long)]
+    stall_goal: Option<u64>,
+    /// Fault injection: /joint_states falls silent a second after goal N has
+    /// ended (the driver died while the arm was idle).
+    #[arg(long)]
+    silence_joints_after: Option<u64>,
+    /// Fault injection: once goal N has ended (so from its capture on), images
+    /// declare a row step whose product with the height overflows 32 bits.
+    #[arg(long)]
+    bad_image_after: Option<u64>,
+    /// Fault injection: a gripper's JointState (one foreign joint) is published
+    /// on the joint-states topic too.
+    #[arg(long)]
+    gripper_joint_states: bool,
     #[arg(short, long, action = clap::ArgAction::Count)]
     verbose: u8,
 }
@@ -62,6 +90,9 @@ struct State {
     v: Vec<f64>,
     /// When `q` last changed.
     at_ns: u64,
+    /// Goals ended so far (for the fault injections that start after goal N), and when the last ended.
+    goals_ended: u64,
+    ended_at: Instant,
 }
 
 fn main() {
@@ -93,6 +124,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         q: robot.home.clone(),
         v: vec![0.0; names.len()],
         at_ns: now_ns(),
+        goals_ended: 0,
+        ended_at: Instant::now(),
     }));
 
     let (_context, mut node) = join(&ros, "sim_arm")?;
@@ -118,17 +151,40 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let mut threads = vec![];
     {
         let (state, stop, names) = (state.clone(), stop.clone(), names.clone());
+        let (silence_after, gripper) = (cli.silence_joints_after, cli.gripper_joint_states);
         threads.push(std::thread::spawn(move || {
             let order: BTreeMap<String, usize> = names
                 .iter()
                 .enumerate()
                 .map(|(i, n)| (n.clone(), i))
                 .collect();
+            let mut silenced = false;
             while !stop.load(Ordering::Relaxed) {
-                let (q, v) = {
+                let (q, v, ended, since) = {
                     let s = state.lock().unwrap();
-                    (s.q.clone(), s.v.clone())
+                    (s.q.clone(), s.v.clone(), s.goals_ended, s.ended_at)
                 };
+                if gripper {
+                    let _ = joints.publish(JointState {
+                        header: Header {
+                            stamp: Time::now(),
+                            frame_id: String::new(),
+                        },
+                        name: vec!["robotiq_85_left_knuckle_joint".into()],
+                        position: vec![0.1],
+                        velocity: vec![0.0],
+                        effort: vec![0.0],
+                    });
+                }
+                // A second after the goal ended: its settle and capture still see the driver.
+                if silence_after.is_some_and(|n| ended >= n) && since.elapsed() > Duration::from_secs(1) {
+                    if !silenced {
+                        println!("sim-arm fault injected: joint states silenced after goal {ended}");
+                        silenced = true;
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                    continue;
+                }
                 let msg = JointState {
                     header: Header {
                         stamp: Time::now(),
@@ -147,15 +203,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     {
         let (state, stop, scene) = (state.clone(), stop.clone(), scene.clone());
         let options = cfg.camera.render;
+        let bad_after = cli.bad_image_after;
         let period = Duration::from_secs_f64(1.0 / cli.rate);
         threads.push(std::thread::spawn(move || {
             let mut rendered: Option<(Vec<f64>, Vec<u8>, u64)> = None;
             let mut frames = 0u64;
             while !stop.load(Ordering::Relaxed) {
                 let t = Instant::now();
-                let (q, at) = {
+                let (q, at, ended) = {
                     let s = state.lock().unwrap();
-                    (s.q.clone(), s.at_ns)
+                    (s.q.clone(), s.at_ns, s.goals_ended)
                 };
                 if rendered.as_ref().is_none_or(|r| r.0 != q) {
                     let mut px = vec![0u8; (k.width * k.height * 3) as usize];
@@ -179,14 +236,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     frame_id: CAMERA_FRAME.into(),
                 };
                 let _ = info.publish(CameraInfo::pinhole(&k, header.clone()));
-                let _ = image.publish(RosImage {
-                    header,
-                    height: k.height,
-                    width: k.width,
-                    encoding: "rgb8".into(),
-                    is_bigendian: 0,
-                    step: k.width * 3,
-                    data: px.clone(),
+                let bad = bad_after.is_some_and(|n| ended >= n);
+                let _ = image.publish(if bad {
+                    // step · height wraps to a few bytes in 32 bits.
+                    let step = (u32::MAX / k.height.max(1)) + 1;
+                    RosImage {
+                        header,
+                        height: k.height,
+                        width: k.width,
+                        encoding: "rgb8".into(),
+                        is_bigendian: 0,
+                        step,
+                        data: vec![0; (k.width * 3) as usize],
+                    }
+                } else {
+                    RosImage {
+                        header,
+                        height: k.height,
+                        width: k.width,
+                        encoding: "rgb8".into(),
+                        is_bigendian: 0,
+                        step: k.width * 3,
+                        data: px.clone(),
+                    }
                 });
                 if let Some(d) = period.checked_sub(t.elapsed()) {
                     std::thread::sleep(d);
@@ -216,17 +288,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         ur.controller_action, ur.joint_states_topic, ur.image_topic, ros.domain_id
     );
     let time_scale = cfg.arm.sim_time_scale;
-    let (abort_goal, abort_code) = (cli.abort_goal, cli.error_code);
+    let faults = Faults {
+        abort_goal: cli.abort_goal,
+        abort_code: cli.error_code,
+        stall_goal: cli.stall_goal,
+    };
     let mut goals = 0u64;
     futures::executor::block_on(async {
         while !stop.load(Ordering::Relaxed) {
             let next = std::pin::pin!(server.receive_new_goal());
-            let handle = match select(next, futures_timer::Delay::new(Duration::from_millis(200)))
-                .await
-            {
+            let cancel = std::pin::pin!(server.receive_cancel_request());
+            let idle = futures_timer::Delay::new(Duration::from_millis(200));
+            let handle = match select(next, select(cancel, idle)).await {
                 Either::Left((Ok(h), _)) => h,
                 Either::Left((Err(e), _)) => {
                     tracing::error!(error = ?e, "a goal does not decode as control_msgs/action/FollowJointTrajectory");
+                    continue;
+                }
+                Either::Right((Either::Left((Ok(c), _)), _)) => {
+                    // Nothing runs: nothing to cancel.
+                    let _ = server.respond_to_cancel_requests(&c, std::iter::empty()).await;
+                    println!("sim-arm cancel request while idle: nothing to cancel");
                     continue;
                 }
                 Either::Right(_) => continue,
@@ -234,7 +316,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let Some(goal) = server.get_new_goal(handle.clone()) else {
                 continue;
             };
-            let plan = match check_goal(&goal, &names, &limits) {
+            let points = match check_goal(&goal, &names, &limits) {
                 Ok(p) => p,
                 Err(why) => {
                     tracing::warn!(%why, "goal rejected");
@@ -249,61 +331,49 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 continue;
             };
             goals += 1;
-            let aborts = abort_goal == Some(goals);
-            let started = Instant::now();
-            let full = plan.last().map(|p| p.0).unwrap_or(0.0);
-            // An aborted goal stops halfway along its path.
-            let total = if aborts { full / 2.0 } else { full };
-            loop {
-                let t = if time_scale > 0.0 {
-                    started.elapsed().as_secs_f64() / time_scale
-                } else {
-                    total
-                };
-                let (q, v) = sample(&plan, t.min(total));
-                {
-                    let mut s = state.lock().unwrap();
-                    s.q = q.clone();
-                    s.v = if t >= total { vec![0.0; q.len()] } else { v };
-                    s.at_ns = now_ns();
+            let before = {
+                let s = state.lock().unwrap();
+                // The controller holds positions and velocities; the UR has no acceleration state.
+                Waypoint {
+                    time_s: 0.0,
+                    positions: s.q.clone(),
+                    velocities: s.v.clone(),
+                    accelerations: vec![],
                 }
-                let feedback = FollowJointTrajectoryFeedback {
-                    joint_names: names.clone(),
-                    actual: JointTrajectoryPoint {
-                        positions: q,
-                        time_from_start: RosDuration::from_secs_f64(t.min(total)),
-                        ..Default::default()
-                    },
-                    ..Default::default()
-                };
-                let _ = server.publish_feedback(executing.clone(), feedback).await;
-                if t >= total || stop.load(Ordering::Relaxed) {
-                    break;
-                }
-                futures_timer::Delay::new(Duration::from_millis(10)).await;
-            }
-            let (status, result) = if aborts {
-                tracing::warn!(
-                    goal = goals,
-                    code = abort_code,
-                    "fault injected: goal aborted halfway"
-                );
-                (
-                    GoalEndStatus::Aborted,
-                    FollowJointTrajectoryResult {
-                        error_code: abort_code,
-                        error_string: "sim-arm: injected fault (--abort-goal)".into(),
-                    },
-                )
-            } else {
-                (
+            };
+            let run = execute(&server, &executing, &state, &names, &before, &points, time_scale, &faults, goals, &stop).await;
+            let (status, result) = match run.ended {
+                Ended::Succeeded => (
                     GoalEndStatus::Succeeded,
                     FollowJointTrajectoryResult {
                         error_code: error_code::SUCCESSFUL,
                         error_string: String::new(),
                     },
-                )
+                ),
+                Ended::Aborted => {
+                    tracing::warn!(goal = goals, code = faults.abort_code, "fault injected: goal aborted halfway");
+                    (
+                        GoalEndStatus::Aborted,
+                        FollowJointTrajectoryResult {
+                            error_code: faults.abort_code,
+                            error_string: "sim-arm: injected fault (--abort-goal)".into(),
+                        },
+                    )
+                }
+                Ended::Canceled => (
+                    GoalEndStatus::Canceled,
+                    FollowJointTrajectoryResult {
+                        error_code: error_code::SUCCESSFUL,
+                        error_string: "canceled".into(),
+                    },
+                ),
             };
+            {
+                let mut s = state.lock().unwrap();
+                s.goals_ended = goals;
+                s.ended_at = Instant::now();
+            }
+            println!("sim-arm executed {}", run.report(goals, &names));
             let send = std::pin::pin!(server.send_result_response(executing, status, result));
             if let Either::Right(_) =
                 select(send, futures_timer::Delay::new(Duration::from_secs(10))).await
@@ -319,12 +389,166 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// (time, positions in controller order) of each point, or why the goal is refused.
+/// Fault injections of one run.
+struct Faults {
+    abort_goal: Option<u64>,
+    abort_code: i32,
+    stall_goal: Option<u64>,
+}
+
+/// How a goal ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Ended {
+    Succeeded,
+    Aborted,
+    Canceled,
+}
+
+/// What one goal did, from the executed 2 ms samples.
+struct Run {
+    ended: Ended,
+    /// Per joint: peak |velocity| and |acceleration| by finite differences.
+    peak_velocity: Vec<f64>,
+    peak_acceleration: Vec<f64>,
+    samples: usize,
+}
+
+impl Run {
+    fn report(&self, goal: u64, names: &[String]) -> String {
+        serde_json::json!({
+            "goal": goal,
+            "ended": format!("{:?}", self.ended).to_lowercase(),
+            "joints": names,
+            "peak_velocity_rad_s": self.peak_velocity,
+            "peak_acceleration_rad_s2": self.peak_acceleration,
+            "samples": self.samples,
+        })
+        .to_string()
+    }
+}
+
+/// Executes `points` from `before` at the controller's 2 ms, in `time_scale`
+/// × real time (0: as fast as it computes), publishing state and feedback,
+/// until the end, an injected fault, or a cancel.
+#[allow(clippy::too_many_arguments)]
+async fn execute(
+    server: &AsyncActionServer<FollowJointTrajectoryGoal, FollowJointTrajectoryResult, FollowJointTrajectoryFeedback>,
+    executing: &ros2_client::action::ExecutingGoalHandle<FollowJointTrajectoryGoal>,
+    state: &Mutex<State>,
+    names: &[String],
+    before: &Waypoint,
+    points: &[Waypoint],
+    time_scale: f64,
+    faults: &Faults,
+    goal: u64,
+    stop: &AtomicBool,
+) -> Run {
+    let n = names.len();
+    let full = points.last().map(|p| p.time_s).unwrap_or(0.0);
+    let aborts = faults.abort_goal == Some(goal);
+    let stalls = faults.stall_goal == Some(goal);
+    // An aborted or stalled goal stops halfway along its path.
+    let total = if aborts || stalls { full / 2.0 } else { full };
+    let dt = CONTROLLER_DT;
+    let steps = (total / dt).ceil() as usize;
+    let started = Instant::now();
+    let mut run = Run {
+        ended: if aborts { Ended::Aborted } else { Ended::Succeeded },
+        peak_velocity: vec![0.0; n],
+        peak_acceleration: vec![0.0; n],
+        samples: 0,
+    };
+    // The held position twice before the start: a jump at the first sample shows.
+    let mut last = [before.positions.clone(), before.positions.clone()];
+    let mut k = 0usize;
+    loop {
+        let t = (k as f64 * dt).min(total);
+        let c = sample(before, points, t);
+        for i in 0..n {
+            let v = (c.positions[i] - last[1][i]) / dt;
+            let a = (c.positions[i] - 2.0 * last[1][i] + last[0][i]) / (dt * dt);
+            run.peak_velocity[i] = run.peak_velocity[i].max(v.abs());
+            run.peak_acceleration[i] = run.peak_acceleration[i].max(a.abs());
+        }
+        last = [last[1].clone(), c.positions.clone()];
+        run.samples += 1;
+        let done = k >= steps;
+        {
+            let mut s = state.lock().unwrap();
+            s.q = c.positions.clone();
+            s.v = if done { vec![0.0; n] } else { c.velocities.clone() };
+            s.at_ns = now_ns();
+        }
+        if k % 5 == 0 || done {
+            let feedback = FollowJointTrajectoryFeedback {
+                joint_names: names.to_vec(),
+                desired: JointTrajectoryPoint {
+                    positions: c.positions.clone(),
+                    velocities: c.velocities.clone(),
+                    accelerations: c.accelerations.clone(),
+                    time_from_start: RosDuration::from_secs_f64(t),
+                    ..Default::default()
+                },
+                actual: JointTrajectoryPoint {
+                    positions: c.positions.clone(),
+                    velocities: c.velocities.clone(),
+                    time_from_start: RosDuration::from_secs_f64(t),
+                    ..Default::default()
+                },
+                ..Default::default()
+            };
+            let _ = server.publish_feedback(executing.clone(), feedback).await;
+        }
+        // A cancel stops the arm where it is, as the controller's hold does.
+        if let Some(Ok(cancel)) = server.receive_cancel_request().now_or_never() {
+            let id = executing.goal_id();
+            let ours = cancel.contains_goal(&id);
+            let _ = server
+                .respond_to_cancel_requests(&cancel, cancel.goals().filter(|g| *g == id))
+                .await;
+            if ours {
+                let mut s = state.lock().unwrap();
+                s.v = vec![0.0; n];
+                s.at_ns = now_ns();
+                println!("sim-arm goal {goal} canceled at {t:.3} s");
+                run.ended = Ended::Canceled;
+                return run;
+            }
+        }
+        if stop.load(Ordering::Relaxed) {
+            return run;
+        }
+        if done {
+            if !stalls {
+                return run;
+            }
+            // Stalled: hold still, never finish, until cancelled.
+            {
+                let mut s = state.lock().unwrap();
+                s.v = vec![0.0; n];
+            }
+            futures_timer::Delay::new(Duration::from_millis(10)).await;
+            continue;
+        }
+        k += 1;
+        if time_scale > 0.0 {
+            let due = started + Duration::from_secs_f64(k as f64 * dt * time_scale);
+            // Sleep only when ahead by more than a millisecond: 500 timers a second would cost more than the step.
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                if wait > Duration::from_millis(1) {
+                    futures_timer::Delay::new(wait).await;
+                }
+            }
+        }
+    }
+}
+
+/// The goal's points in controller order, or why the goal is refused.
 fn check_goal(
     goal: &FollowJointTrajectoryGoal,
     names: &[String],
     limits: &control_node::planner::JointLimits,
-) -> Result<Vec<(f64, Vec<f64>)>, String> {
+) -> Result<Vec<Waypoint>, String> {
     let t = &goal.trajectory;
     let mut index = vec![];
     for n in names {
@@ -346,6 +570,13 @@ fn check_goal(
     }
     let mut out = vec![];
     let mut last = -1.0;
+    let reorder = |v: &[f64], what: &str, k: usize| -> Result<Vec<f64>, String> {
+        match v.len() {
+            0 => Ok(vec![]),
+            l if l == names.len() => Ok(index.iter().map(|&i| v[i]).collect()),
+            l => Err(format!("INVALID_GOAL: point {k} has {l} {what}")),
+        }
+    };
     for (k, p) in t.points.iter().enumerate() {
         let time = p.time_from_start.as_secs_f64();
         if time <= last && k > 0 {
@@ -362,35 +593,19 @@ fn check_goal(
         }
         let q: Vec<f64> = index.iter().map(|&i| p.positions[i]).collect();
         for (j, x) in q.iter().enumerate() {
-            if *x < limits.lower[j] || *x > limits.upper[j] {
+            if !(*x >= limits.lower[j] && *x <= limits.upper[j]) {
                 return Err(format!(
                     "INVALID_GOAL: point {k} puts {} at {x:.3} rad, outside [{:.3}, {:.3}]",
                     names[j], limits.lower[j], limits.upper[j]
                 ));
             }
         }
-        out.push((time, q));
+        out.push(Waypoint {
+            time_s: time,
+            positions: q,
+            velocities: reorder(&p.velocities, "velocities", k)?,
+            accelerations: reorder(&p.accelerations, "accelerations", k)?,
+        });
     }
     Ok(out)
-}
-
-/// Linear interpolation of the plan at `t`: positions and velocities.
-fn sample(plan: &[(f64, Vec<f64>)], t: f64) -> (Vec<f64>, Vec<f64>) {
-    let i = plan.partition_point(|p| p.0 <= t);
-    if i == 0 {
-        return (plan[0].1.clone(), vec![0.0; plan[0].1.len()]);
-    }
-    if i >= plan.len() {
-        let last = &plan[plan.len() - 1].1;
-        return (last.clone(), vec![0.0; last.len()]);
-    }
-    let (a, b) = (&plan[i - 1], &plan[i]);
-    let s = (t - a.0) / (b.0 - a.0);
-    let q = a.1.iter().zip(&b.1).map(|(x, y)| x + (y - x) * s).collect();
-    let v =
-        a.1.iter()
-            .zip(&b.1)
-            .map(|(x, y)| (y - x) / (b.0 - a.0))
-            .collect();
-    (q, v)
 }
