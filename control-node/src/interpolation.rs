@@ -105,7 +105,8 @@ fn between(a: &Waypoint, b: &Waypoint, t: f64) -> Commanded {
                     p0,
                     v0,
                     0.5 * a0,
-                    (-20.0 * p0 + 20.0 * p1 - 3.0 * a0 * t2 + a1 * t2 - 12.0 * v0 * t1
+                    (-20.0 * p0 + 20.0 * p1 - 3.0 * a0 * t2 + a1 * t2
+                        - 12.0 * v0 * t1
                         - 8.0 * v1 * t1)
                         / (2.0 * t3),
                     (30.0 * p0 - 30.0 * p1 + 3.0 * a0 * t2 - 2.0 * a1 * t2
@@ -117,8 +118,7 @@ fn between(a: &Waypoint, b: &Waypoint, t: f64) -> Commanded {
                 ]
             }
         };
-        out.positions[i] =
-            c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * (c[4] + x * c[5]))));
+        out.positions[i] = c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * (c[4] + x * c[5]))));
         out.velocities[i] =
             c[1] + x * (2.0 * c[2] + x * (3.0 * c[3] + x * (4.0 * c[4] + x * 5.0 * c[5])));
         out.accelerations[i] = 2.0 * c[2] + x * (6.0 * c[3] + x * (12.0 * c[4] + x * 20.0 * c[5]));

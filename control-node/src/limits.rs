@@ -32,11 +32,7 @@ fn check_shape(t: &JointTrajectory, limits: &JointLimits) -> Result<(), ControlE
     let n = limits.names.len();
     let bad = |reason: String| Err(out_of_limits("trajectory", reason));
     let m = t.times.len();
-    if m == 0
-        || t.positions.len() != m
-        || t.velocities.len() != m
-        || t.accelerations.len() != m
-    {
+    if m == 0 || t.positions.len() != m || t.velocities.len() != m || t.accelerations.len() != m {
         return bad(format!(
             "{} times for {} positions, {} velocities and {} accelerations",
             m,
@@ -55,7 +51,10 @@ fn check_shape(t: &JointTrajectory, limits: &JointLimits) -> Result<(), ControlE
             ("accelerations", &t.accelerations[k]),
         ] {
             if v.len() != n {
-                return bad(format!("point {k} has {} {what}, the arm has {n} joints", v.len()));
+                return bad(format!(
+                    "point {k} has {} {what}, the arm has {n} joints",
+                    v.len()
+                ));
             }
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(out_of_limits(
@@ -239,7 +238,12 @@ impl Arm for LimitedArm {
             }
         }
         // The trajectory must start where the arm is, or the first step is a jump.
-        for (i, (&a, &b)) in now.positions.iter().zip(&trajectory.positions[0]).enumerate() {
+        for (i, (&a, &b)) in now
+            .positions
+            .iter()
+            .zip(&trajectory.positions[0])
+            .enumerate()
+        {
             if !((a - b).abs() <= self.rules.start_tolerance_rad) {
                 return Err(out_of_limits(
                     &self.limits.names[i],

@@ -262,9 +262,13 @@ fn plan(cfg: &Config, from: &str, to: &str, out: &Path) -> anyhow::Result<()> {
     let plan = robot.plan(&q0, &q1).context("the move is refused")?;
     let t = &plan.trajectory;
     // The limits layer's checks, from the start at rest.
-    control_node::limits::check_trajectory(t, &robot.limits).context("the limits layer refuses the move")?;
-    robot.check_path(&Waypoint::at_rest(&q0), t).context("the limits layer refuses the move")?;
-    let goal = control_node::arm::ur::UrArm::goal(&robot.limits.names, t, cfg.ur.goal_time_tolerance_s);
+    control_node::limits::check_trajectory(t, &robot.limits)
+        .context("the limits layer refuses the move")?;
+    robot
+        .check_path(&Waypoint::at_rest(&q0), t)
+        .context("the limits layer refuses the move")?;
+    let goal =
+        control_node::arm::ur::UrArm::goal(&robot.limits.names, t, cfg.ur.goal_time_tolerance_s);
     std::fs::write(out, serde_json::to_string_pretty(&goal)? + "\n")
         .with_context(|| format!("cannot write {}", out.display()))?;
     let (mut v, mut a) = (0.0f64, 0.0f64);

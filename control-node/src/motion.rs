@@ -78,7 +78,11 @@ impl Robot {
             (0..j.len())
                 .map(|i| {
                     let from = if i <= 2 { i } else { i + 1 };
-                    points[from..].windows(2).map(|w| (w[1] - w[0]).norm()).sum::<f64>() + tail
+                    points[from..]
+                        .windows(2)
+                        .map(|w| (w[1] - w[0]).norm())
+                        .sum::<f64>()
+                        + tail
                 })
                 .collect()
         };
@@ -255,7 +259,9 @@ impl Robot {
         let points = t.goal_points();
         let clearance = self.collision.clearance.max(0.001);
         let moved = |a: &[f64], b: &[f64]| -> f64 {
-            (0..a.len()).map(|i| self.lever_m[i] * (a[i] - b[i]).abs()).sum()
+            (0..a.len())
+                .map(|i| self.lever_m[i] * (a[i] - b[i]).abs())
+                .sum()
         };
         // Checks q, returning how far the arm may then move unchecked.
         let check = |time: f64, q: &[f64]| -> Result<f64, ControlError> {

@@ -209,7 +209,8 @@ pub fn plan_joint_move(from: &[f64], to: &[f64], limits: &JointLimits) -> JointT
         traj.positions
             .push((0..n).map(|i| from[i] + delta[i] * s).collect());
         traj.velocities.push(delta.iter().map(|d| d * v).collect());
-        traj.accelerations.push(delta.iter().map(|d| d * a).collect());
+        traj.accelerations
+            .push(delta.iter().map(|d| d * a).collect());
     }
     // Land exactly on the target.
     *traj.positions.last_mut().unwrap() = to.to_vec();
@@ -264,7 +265,10 @@ pub(crate) mod tests {
     fn profile_as_the_controller_interpolates_it_respects_the_limits_and_arrives() {
         let l = ur3e_limits();
         for (from, to) in [
-            ([0.0, -1.0, 1.0, 0.0, 0.5, 0.0], [2.5, -0.2, -1.5, 1.0, -0.5, 3.0]), // cruise
+            (
+                [0.0, -1.0, 1.0, 0.0, 0.5, 0.0],
+                [2.5, -0.2, -1.5, 1.0, -0.5, 3.0],
+            ), // cruise
             ([0.0; 6], [0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), // acceleration limit reached, no cruise
             ([0.0; 6], [0.01, 0.0, 0.0, 0.0, 0.0, 0.0]), // neither
         ] {
@@ -273,8 +277,16 @@ pub(crate) mod tests {
             assert!(t.times.len() <= 8, "{} points", t.times.len());
             let (v, a) = peaks(&t);
             for i in 0..6 {
-                assert!(v[i] <= l.max_velocity[i] * 1.0001, "joint {i}: {} rad/s", v[i]);
-                assert!(a[i] <= l.max_acceleration[i] * 1.0001, "joint {i}: {} rad/s²", a[i]);
+                assert!(
+                    v[i] <= l.max_velocity[i] * 1.0001,
+                    "joint {i}: {} rad/s",
+                    v[i]
+                );
+                assert!(
+                    a[i] <= l.max_acceleration[i] * 1.0001,
+                    "joint {i}: {} rad/s²",
+                    a[i]
+                );
             }
             // The joint that moves most uses its acceleration (the move is not needlessly slow).
             let (k, _) = (0..6)
@@ -308,11 +320,16 @@ pub(crate) mod tests {
         for (time, c) in sample_every(&start, &t.goal_points(), CONTROLLER_DT) {
             let (s, v, _) = profile.at(time);
             for i in 0..6 {
-                worst.0 = worst.0.max((c.positions[i] - (from[i] + delta[i] * s)).abs());
+                worst.0 = worst
+                    .0
+                    .max((c.positions[i] - (from[i] + delta[i] * s)).abs());
                 worst.1 = worst.1.max((c.velocities[i] - delta[i] * v).abs());
             }
         }
-        assert!(worst.0 < 1e-9 && worst.1 < 1e-8, "interpolation off the plan by {worst:?}");
+        assert!(
+            worst.0 < 1e-9 && worst.1 < 1e-8,
+            "interpolation off the plan by {worst:?}"
+        );
     }
 
     #[test]

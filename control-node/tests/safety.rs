@@ -6,8 +6,8 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use control_node::arm::{Arm, MeasuredJoints};
 use control_node::config::Config;
-use control_node::limits::{LimitedArm, StartRules};
 use control_node::interpolation::Waypoint;
+use control_node::limits::{LimitedArm, StartRules};
 use control_node::planner::{plan_joint_move, JointTrajectory};
 use control_node::rig;
 use control_node::viewpoints::{look_at, ViewpointSet};
@@ -69,7 +69,10 @@ fn executed_positions(t: &JointTrajectory, dt: f64) -> Vec<Vec<f64>> {
     let steps = (end / dt).ceil() as usize;
     for k in 0..=steps {
         let time = (k as f64 * dt).min(end);
-        let j = t.times.partition_point(|x| *x <= time).clamp(1, t.times.len() - 1);
+        let j = t
+            .times
+            .partition_point(|x| *x <= time)
+            .clamp(1, t.times.len() - 1);
         let (t0, t1) = (t.times[j - 1], t.times[j]);
         let h = t1 - t0;
         let s = ((time - t0) / h).clamp(0.0, 1.0);
@@ -103,24 +106,37 @@ fn executed_positions(t: &JointTrajectory, dt: f64) -> Vec<Vec<f64>> {
 
 /// Why what the controller would execute of `t` breaks a limit (velocity and
 /// acceleration from finite differences of the executed positions), if it does.
-fn oracle_violation(t: &JointTrajectory, limits: &control_node::planner::JointLimits) -> Option<String> {
+fn oracle_violation(
+    t: &JointTrajectory,
+    limits: &control_node::planner::JointLimits,
+) -> Option<String> {
     let dt = 0.001;
     let q = executed_positions(t, dt);
     for (k, p) in q.iter().enumerate() {
         for i in 0..6 {
             if !(p[i] >= limits.lower[i] && p[i] <= limits.upper[i]) {
-                return Some(format!("joint {i} at {:.4} rad at {:.3} s", p[i], k as f64 * dt));
+                return Some(format!(
+                    "joint {i} at {:.4} rad at {:.3} s",
+                    p[i],
+                    k as f64 * dt
+                ));
             }
             if k >= 1 {
                 let v = (p[i] - q[k - 1][i]) / dt;
                 if !(v.abs() <= limits.max_velocity[i] * 1.01 + 0.01) {
-                    return Some(format!("joint {i} at {v:.3} rad/s at {:.3} s", k as f64 * dt));
+                    return Some(format!(
+                        "joint {i} at {v:.3} rad/s at {:.3} s",
+                        k as f64 * dt
+                    ));
                 }
             }
             if k >= 1 && k + 1 < q.len() {
                 let a = (q[k + 1][i] - 2.0 * p[i] + q[k - 1][i]) / (dt * dt);
                 if !(a.abs() <= limits.max_acceleration[i] * 1.01 + 0.05) {
-                    return Some(format!("joint {i} at {a:.3} rad/s² at {:.3} s", k as f64 * dt));
+                    return Some(format!(
+                        "joint {i} at {a:.3} rad/s² at {:.3} s",
+                        k as f64 * dt
+                    ));
                 }
             }
         }
@@ -134,7 +150,11 @@ const CORRUPTIONS: usize = 9;
 fn corrupt(t: &mut JointTrajectory, corruption: usize, factor: f64) {
     let n = t.positions.len();
     // An interior point where there is one.
-    let k = if n > 2 { 1 + ((n as f64 - 2.0) * factor.abs().fract()) as usize } else { n - 1 };
+    let k = if n > 2 {
+        1 + ((n as f64 - 2.0) * factor.abs().fract()) as usize
+    } else {
+        n - 1
+    };
     let j = k % 6;
     match corruption {
         0 => {}
@@ -153,7 +173,7 @@ fn corrupt(t: &mut JointTrajectory, corruption: usize, factor: f64) {
         }
         2 => t.positions[k][j] = f64::NAN,
         3 => t.positions[k][j] += 0.5 + 2.5 * factor.abs(), // a jump
-        4 => t.times[n - 1] = t.times[n - 2], // time not increasing
+        4 => t.times[n - 1] = t.times[n - 2],               // time not increasing
         5 => {
             t.positions[k].pop();
         }
@@ -167,10 +187,17 @@ fn corrupt(t: &mut JointTrajectory, corruption: usize, factor: f64) {
 /// between two viewpoints via home, as the planner composes a move whose
 /// direct path collides (kind 1: two moves, the second appended at rest at
 /// home), or from home to arbitrary joints (kinds 2, 3).
-fn planned(target: &[f64], pair: (usize, usize), kind: u8) -> Option<(Vec<f64>, JointTrajectory, bool)> {
+fn planned(
+    target: &[f64],
+    pair: (usize, usize),
+    kind: u8,
+) -> Option<(Vec<f64>, JointTrajectory, bool)> {
     let c = shared_cell();
     let a = c.set.candidates.len();
-    let (from, to) = (c.set.candidates[pair.0 % a].joints.clone(), c.set.candidates[pair.1 % a].joints.clone());
+    let (from, to) = (
+        c.set.candidates[pair.0 % a].joints.clone(),
+        c.set.candidates[pair.1 % a].joints.clone(),
+    );
     match kind {
         0 => {
             let plan = c.robot.plan(&from, &to).ok()?;
@@ -203,7 +230,7 @@ proptest! {
     ) {
         let c = shared_cell();
         // Half the cases are intact plans, the rest carry one corruption each.
-        let corruption = if corruption < CORRUPTIONS { 0 } else { corruption - CORRUPTIONS };
+        let corruption = corruption.saturating_sub(CORRUPTIONS);
         let Some((from, mut t, _via_home)) = planned(&target, pair, kind) else {
             return Ok(()); // the planner refused the target (collision, limits): nothing to send
         };
@@ -242,7 +269,11 @@ fn via_home_moves_are_among_the_checked_cases() {
     let via: Vec<_> = (0..a)
         .filter_map(|i| planned(&[], (i, (i + 7) % a), 1))
         .collect();
-    assert!(via.len() * 2 > a, "only {} of {a} moves via home plan", via.len());
+    assert!(
+        via.len() * 2 > a,
+        "only {} of {a} moves via home plan",
+        via.len()
+    );
     assert!(via.iter().all(|p| p.2 && p.1.times.len() > 8));
 }
 
@@ -256,7 +287,11 @@ fn every_corruption_is_refused_naming_the_reason() {
         corrupt(&mut bad, corruption, 0.5);
         let rec = Recorder::default();
         *rec.joints.lock().unwrap() = from.clone();
-        let mut arm = LimitedArm::for_robot(Box::new(rec.clone()), c.robot.clone(), StartRules::default());
+        let mut arm = LimitedArm::for_robot(
+            Box::new(rec.clone()),
+            c.robot.clone(),
+            StartRules::default(),
+        );
         match arm.execute(&bad) {
             Err(ControlError::OutOfLimits { joint, reason }) => {
                 assert!(!joint.is_empty() && !reason.is_empty())
@@ -285,16 +320,26 @@ fn a_moving_or_stale_arm_is_refused_before_anything_is_sent() {
     let (from, t, _) = planned(&[], (0, 5), 0).unwrap();
     let mut moving = MeasuredJoints::at_rest(from.clone());
     moving.velocities[2] = 0.3;
-    let mut arm = LimitedArm::for_robot(Box::new(Moving(moving)), c.robot.clone(), StartRules::default());
+    let mut arm = LimitedArm::for_robot(
+        Box::new(Moving(moving)),
+        c.robot.clone(),
+        StartRules::default(),
+    );
     match arm.execute(&t) {
         Err(ControlError::Busy { reason }) => assert!(reason.contains("still moving"), "{reason}"),
         other => panic!("expected Busy, got {other:?}"),
     }
     let mut stale = MeasuredJoints::at_rest(from);
     stale.age_s = 4.0;
-    let mut arm = LimitedArm::for_robot(Box::new(Moving(stale)), c.robot.clone(), StartRules::default());
+    let mut arm = LimitedArm::for_robot(
+        Box::new(Moving(stale)),
+        c.robot.clone(),
+        StartRules::default(),
+    );
     match arm.execute(&t) {
-        Err(ControlError::ArmFault { reason }) => assert!(reason.contains("4.00 s old"), "{reason}"),
+        Err(ControlError::ArmFault { reason }) => {
+            assert!(reason.contains("4.00 s old"), "{reason}")
+        }
         other => panic!("expected ArmFault, got {other:?}"),
     }
 }

@@ -272,8 +272,14 @@ fn ur_backend_runs_a_session_against_sim_arm_over_the_driver_interfaces() {
         for i in 0..6 {
             let a = g["peak_acceleration_rad_s2"][i].as_f64().unwrap();
             let v = g["peak_velocity_rad_s"][i].as_f64().unwrap();
-            assert!(a <= 3.0 * 1.01, "joint {i} executed {a} rad/s² (limit 3): {g}");
-            assert!(v <= max_velocity[i] * 1.01, "joint {i} executed {v} rad/s: {g}");
+            assert!(
+                a <= 3.0 * 1.01,
+                "joint {i} executed {a} rad/s² (limit 3): {g}"
+            );
+            assert!(
+                v <= max_velocity[i] * 1.01,
+                "joint {i} executed {v} rad/s: {g}"
+            );
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -303,9 +309,14 @@ impl UrCell {
         let dir = tempdir(name);
         let domain = 200 + ((std::process::id() + salt) % 30) as u16;
         let cfg = ur_control_config(&dir, domain, 20.0);
-        if !extra_ur.is_empty() {
+        if let Some((key, _)) = extra_ur.split_once(" = ") {
+            // [ur] is the file's last section: replace the key there.
             let text = std::fs::read_to_string(&cfg).unwrap();
-            std::fs::write(&cfg, format!("{text}{extra_ur}\n")).unwrap();
+            let kept: Vec<&str> = text
+                .lines()
+                .filter(|l| !l.starts_with(&format!("{key} =")))
+                .collect();
+            std::fs::write(&cfg, format!("{}\n{extra_ur}\n", kept.join("\n"))).unwrap();
         }
         let mut sim = Command::new(bin("sim-arm"));
         sim.arg("--config").arg(&cfg).args(faults);
@@ -351,16 +362,22 @@ impl UrCell {
 #[test]
 fn a_stalled_goal_is_cancelled_and_the_arm_is_at_rest_before_the_error_returns() {
     let mut cell = UrCell::start("ur-stall", 3, &["--stall-goal", "2"], "");
-    cell.client.move_and_capture(cell.candidate(0)).expect("goal 1 runs");
+    cell.client
+        .move_and_capture(cell.candidate(0))
+        .expect("goal 1 runs");
     match cell.client.move_and_capture(cell.candidate(1)) {
         Err(protocol::ControlError::Timeout { what, .. }) => assert!(
-            what.contains("no progress") && what.contains("the goal was cancelled and the arm is at rest"),
+            what.contains("no progress")
+                && what.contains("the goal was cancelled and the arm is at rest"),
             "{what}"
         ),
         other => panic!("expected a Timeout for the stalled goal, got {other:?}"),
     }
     // The driver saw the cancel, and the next move plans from where the arm stopped.
-    let third = cell.client.move_and_capture(cell.candidate(2)).expect("goal 3 runs");
+    let third = cell
+        .client
+        .move_and_capture(cell.candidate(2))
+        .expect("goal 3 runs");
     assert_eq!(third.meta.viewpoint_id, cell.candidate(2));
     let (_, sim) = cell.finish();
     assert!(sim.contains("sim-arm goal 2 canceled"), "{sim}");
@@ -378,26 +395,40 @@ fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
         &["--silence-joints-after", "1"],
         "joint_states_max_age_s = 1.0",
     );
-    cell.client.move_and_capture(cell.candidate(0)).expect("goal 1 runs");
+    cell.client
+        .move_and_capture(cell.candidate(0))
+        .expect("goal 1 runs");
     // The driver falls silent a second later, while the arm is idle; its last state stays queued.
     std::thread::sleep(Duration::from_secs(3));
     match cell.client.move_and_capture(cell.candidate(1)) {
         Err(protocol::ControlError::ArmFault { reason }) => {
-            assert!(reason.contains("s old") && reason.contains("driver"), "{reason}")
+            assert!(
+                reason.contains("s old") && reason.contains("driver"),
+                "{reason}"
+            )
         }
         other => panic!("expected an ArmFault for stale joint states, got {other:?}"),
     }
     let (_, sim) = cell.finish();
-    assert_eq!(executed_goals(&sim).len(), 1, "a goal was sent from a stale state: {sim}");
+    assert_eq!(
+        executed_goals(&sim).len(),
+        1,
+        "a goal was sent from a stale state: {sim}"
+    );
 }
 
 #[test]
 fn a_malformed_camera_image_is_an_error_not_a_crash() {
     let mut cell = UrCell::start("ur-badimg", 9, &["--bad-image-after", "2"], "");
-    cell.client.move_and_capture(cell.candidate(0)).expect("goal 1 runs");
+    cell.client
+        .move_and_capture(cell.candidate(0))
+        .expect("goal 1 runs");
     match cell.client.move_and_capture(cell.candidate(1)) {
         Err(protocol::ControlError::Malformed { reason }) => {
-            assert!(reason.contains("step") && reason.contains("rgb8"), "{reason}")
+            assert!(
+                reason.contains("step") && reason.contains("rgb8"),
+                "{reason}"
+            )
         }
         other => panic!("expected Malformed for the overflowing image, got {other:?}"),
     }

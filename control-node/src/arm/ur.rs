@@ -22,12 +22,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
+use protocol::ros::now_ns;
 use protocol::ros::{Header, JointState, RosImage, Time, IMAGE_TOPIC, JOINT_STATES_TOPIC};
 use protocol::ros2::{
     absolute_name, best_effort, block_on_timeout, join, reliable, subscription, Ros2Config,
 };
 use protocol::{CameraIntrinsics, ControlError, Encoding, FrameSink, ImageLayout};
-use protocol::ros::now_ns;
 use ros2_client::action::{ActionClient, ActionClientQosPolicies};
 use ros2_client::action_msgs::{GoalId, GoalStatusEnum};
 use ros2_client::builtin_interfaces::Time as RosTime;
@@ -230,7 +230,10 @@ impl UrArm {
             arm.joints.drain()?;
             if started.elapsed() > wait {
                 let foreign = if arm.joints.foreign > 0 {
-                    format!(" ({} messages came without the UR joints {:?})", arm.joints.foreign, names)
+                    format!(
+                        " ({} messages came without the UR joints {:?})",
+                        arm.joints.foreign, names
+                    )
                 } else {
                     String::new()
                 };
@@ -301,7 +304,10 @@ impl UrArm {
             match self.fresh() {
                 Ok(m) => {
                     let fastest = m.velocities.iter().map(|v| v.abs()).fold(0.0, f64::max);
-                    if m.velocities.iter().all(|v| v.abs() <= self.cfg.settle_velocity_rad_s) {
+                    if m.velocities
+                        .iter()
+                        .all(|v| v.abs() <= self.cfg.settle_velocity_rad_s)
+                    {
                         return Ok(());
                     }
                     if started.elapsed() > timeout {
@@ -342,7 +348,11 @@ impl UrArm {
     /// The goal the driver receives: every point after the start, with the
     /// positions, velocities and accelerations the limits layer checked
     /// (the controller interpolates quintics between them), the first at t > 0.
-    pub fn goal(names: &[String], t: &JointTrajectory, goal_time_tolerance_s: f64) -> FollowJointTrajectoryGoal {
+    pub fn goal(
+        names: &[String],
+        t: &JointTrajectory,
+        goal_time_tolerance_s: f64,
+    ) -> FollowJointTrajectoryGoal {
         let points = t
             .goal_points()
             .into_iter()
@@ -386,23 +396,31 @@ impl Arm for UrArm {
             return Ok(()); // already there
         }
         let action = self.cfg.controller_action.clone();
-        let goal = Self::goal(&self.joints.names, trajectory, self.cfg.goal_time_tolerance_s);
+        let goal = Self::goal(
+            &self.joints.names,
+            trajectory,
+            self.cfg.goal_time_tolerance_s,
+        );
         let fault = |reason: String| ControlError::ArmFault { reason };
         // Without an answer it is not known whether the goal runs: cancel every goal.
-        let (goal_id, response) =
-            match block_on_timeout(self.action.async_send_goal(goal), Duration::from_secs(5)) {
-                Some(Ok(sent)) => sent,
-                Some(Err(e)) => {
-                    let how = self.halt(None);
-                    return Err(fault(format!("cannot send the trajectory goal on {action}: {e:?}; {how}")));
-                }
-                None => {
-                    let how = self.halt(None);
-                    return Err(fault(format!(
+        let (goal_id, response) = match block_on_timeout(
+            self.action.async_send_goal(goal),
+            Duration::from_secs(5),
+        ) {
+            Some(Ok(sent)) => sent,
+            Some(Err(e)) => {
+                let how = self.halt(None);
+                return Err(fault(format!(
+                    "cannot send the trajectory goal on {action}: {e:?}; {how}"
+                )));
+            }
+            None => {
+                let how = self.halt(None);
+                return Err(fault(format!(
                         "no answer to the trajectory goal on {action} within 5 s (is the controller still active?); {how}"
                     )));
-                }
-            };
+            }
+        };
         if !response.accepted {
             return Err(fault(format!("{action} rejected the trajectory (is the robot program running and the controller active? a protective stop?)")));
         }
@@ -410,7 +428,9 @@ impl Arm for UrArm {
             Ok(r) => r,
             Err(e) => {
                 let how = self.halt(Some(goal_id));
-                return Err(fault(format!("cannot ask {action} for the trajectory's result: {e:?}; {how}")));
+                return Err(fault(format!(
+                    "cannot ask {action} for the trajectory's result: {e:?}; {how}"
+                )));
             }
         };
         // Wait for the result as long as the goal makes progress: the speed
@@ -425,7 +445,9 @@ impl Arm for UrArm {
                 Ok(None) => {}
                 Err(e) => {
                     let how = self.halt(Some(goal_id));
-                    return Err(fault(format!("cannot read the trajectory result on {action}: {e:?}; {how}")));
+                    return Err(fault(format!(
+                        "cannot read the trajectory result on {action}: {e:?}; {how}"
+                    )));
                 }
             }
             while let Ok(Some(f)) = self.action.receive_feedback(goal_id) {
@@ -474,7 +496,10 @@ impl Arm for UrArm {
                 .iter()
                 .zip(&end)
                 .all(|(a, b)| (a - b).abs() <= self.cfg.settle_position_rad);
-            let at_rest = m.velocities.iter().all(|x| x.abs() <= self.cfg.settle_velocity_rad_s);
+            let at_rest = m
+                .velocities
+                .iter()
+                .all(|x| x.abs() <= self.cfg.settle_velocity_rad_s);
             if at_goal && at_rest {
                 break;
             }

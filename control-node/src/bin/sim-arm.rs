@@ -20,6 +20,9 @@
 //! velocity and acceleration of each joint computed from the executed
 //! positions by finite differences, so tests can assert on what the driver did.
 
+// Joint-indexed loops read as the maths does.
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -31,9 +34,9 @@ use clap::Parser;
 use control_node::camera::render;
 use control_node::config::Config;
 use control_node::driver_msgs::*;
-use control_node::rig;
 use control_node::interpolation::{sample, Waypoint};
 use control_node::planner::CONTROLLER_DT;
+use control_node::rig;
 use futures::future::{select, Either};
 use futures::FutureExt;
 use protocol::app::TomlConfig;
@@ -177,9 +180,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     });
                 }
                 // A second after the goal ended: its settle and capture still see the driver.
-                if silence_after.is_some_and(|n| ended >= n) && since.elapsed() > Duration::from_secs(1) {
+                if silence_after.is_some_and(|n| ended >= n)
+                    && since.elapsed() > Duration::from_secs(1)
+                {
                     if !silenced {
-                        println!("sim-arm fault injected: joint states silenced after goal {ended}");
+                        println!(
+                            "sim-arm fault injected: joint states silenced after goal {ended}"
+                        );
                         silenced = true;
                     }
                     std::thread::sleep(Duration::from_millis(10));
@@ -307,7 +314,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 Either::Right((Either::Left((Ok(c), _)), _)) => {
                     // Nothing runs: nothing to cancel.
-                    let _ = server.respond_to_cancel_requests(&c, std::iter::empty()).await;
+                    let _ = server
+                        .respond_to_cancel_requests(&c, std::iter::empty())
+                        .await;
                     println!("sim-arm cancel request while idle: nothing to cancel");
                     continue;
                 }
@@ -341,7 +350,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     accelerations: vec![],
                 }
             };
-            let run = execute(&server, &executing, &state, &names, &before, &points, time_scale, &faults, goals, &stop).await;
+            let run = execute(
+                &server, &executing, &state, &names, &before, &points, time_scale, &faults, goals,
+                &stop,
+            )
+            .await;
             let (status, result) = match run.ended {
                 Ended::Succeeded => (
                     GoalEndStatus::Succeeded,
@@ -351,7 +364,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     },
                 ),
                 Ended::Aborted => {
-                    tracing::warn!(goal = goals, code = faults.abort_code, "fault injected: goal aborted halfway");
+                    tracing::warn!(
+                        goal = goals,
+                        code = faults.abort_code,
+                        "fault injected: goal aborted halfway"
+                    );
                     (
                         GoalEndStatus::Aborted,
                         FollowJointTrajectoryResult {
@@ -432,7 +449,11 @@ impl Run {
 /// until the end, an injected fault, or a cancel.
 #[allow(clippy::too_many_arguments)]
 async fn execute(
-    server: &AsyncActionServer<FollowJointTrajectoryGoal, FollowJointTrajectoryResult, FollowJointTrajectoryFeedback>,
+    server: &AsyncActionServer<
+        FollowJointTrajectoryGoal,
+        FollowJointTrajectoryResult,
+        FollowJointTrajectoryFeedback,
+    >,
     executing: &ros2_client::action::ExecutingGoalHandle<FollowJointTrajectoryGoal>,
     state: &Mutex<State>,
     names: &[String],
@@ -453,7 +474,11 @@ async fn execute(
     let steps = (total / dt).ceil() as usize;
     let started = Instant::now();
     let mut run = Run {
-        ended: if aborts { Ended::Aborted } else { Ended::Succeeded },
+        ended: if aborts {
+            Ended::Aborted
+        } else {
+            Ended::Succeeded
+        },
         peak_velocity: vec![0.0; n],
         peak_acceleration: vec![0.0; n],
         samples: 0,
@@ -476,10 +501,14 @@ async fn execute(
         {
             let mut s = state.lock().unwrap();
             s.q = c.positions.clone();
-            s.v = if done { vec![0.0; n] } else { c.velocities.clone() };
+            s.v = if done {
+                vec![0.0; n]
+            } else {
+                c.velocities.clone()
+            };
             s.at_ns = now_ns();
         }
-        if k % 5 == 0 || done {
+        if k.is_multiple_of(5) || done {
             let feedback = FollowJointTrajectoryFeedback {
                 joint_names: names.to_vec(),
                 desired: JointTrajectoryPoint {
