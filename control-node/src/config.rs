@@ -64,11 +64,23 @@ impl HandEyeSection {
 }
 
 /// `[link]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkSection {
     /// `shm` (iceoryx2, one host) or `ros2` (two hosts on the lab LAN).
     pub transport: protocol::app::TransportKind,
+    /// One learner at a time: the first to move the arm holds it until its
+    /// session ends, or until it has sent no request for this long, seconds.
+    pub lease_s: f64,
+}
+
+impl Default for LinkSection {
+    fn default() -> Self {
+        Self {
+            transport: Default::default(),
+            lease_s: 120.0,
+        }
+    }
 }
 
 /// `[shm]`
@@ -256,6 +268,12 @@ impl Config {
             bail!(
                 "arm.sim_time_scale must be within [0, 10] (got {})",
                 self.arm.sim_time_scale
+            );
+        }
+        if !(self.link.lease_s > 0.0 && self.link.lease_s.is_finite()) {
+            bail!(
+                "link.lease_s = {} must be positive: how long a silent learner keeps the arm, seconds",
+                self.link.lease_s
             );
         }
         if !(self.arm.max_jerk_rad_s3 > 0.0 && self.arm.max_jerk_rad_s3.is_finite()) {

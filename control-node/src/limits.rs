@@ -268,4 +268,8 @@ impl Arm for LimitedArm {
     fn stop(&mut self) -> Result<(), ControlError> {
         self.inner.stop()
     }
+
+    fn set_deadline(&mut self, deadline: Option<std::time::Instant>) {
+        self.inner.set_deadline(deadline)
+    }
 }

@@ -185,6 +185,7 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
     let options = ServeOptions {
         node_name: "control-node".into(),
         stop,
+        lease: std::time::Duration::from_secs_f64(cfg.link.lease_s),
         ..Default::default()
     };
     // Claim the link before the (slow) viewpoint set, so a second node fails at once.

@@ -1,7 +1,7 @@
 //! The control node's [`ControlService`]: viewpoints, planned and checked
 //! moves, and captures, over an [`Arm`] backend behind the limits layer and a [`Camera`].
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use protocol::{
     ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlError, ControlService,
@@ -87,12 +87,32 @@ impl ArmService {
     }
 
     /// Plans from where the arm is to `goal`, executes through the limits layer,
-    /// and returns (path length, duration).
-    fn move_to(&mut self, goal: &[f64]) -> Result<(f64, f64), ControlError> {
+    /// and returns (path length, duration). A move that cannot end before
+    /// `deadline` is not started; one still running then is cancelled.
+    fn move_to(
+        &mut self,
+        goal: &[f64],
+        deadline: Option<Instant>,
+    ) -> Result<(f64, f64), ControlError> {
         let started = Instant::now();
         let now = self.arm.joint_positions()?;
         let plan = self.robot.plan(&now, goal)?;
-        self.arm.execute(&plan.trajectory)?;
+        if let Some(d) = deadline {
+            let left = d.saturating_duration_since(started).as_secs_f64();
+            let needs = plan.trajectory.duration() + self.settle_s;
+            if needs > left {
+                return Err(ControlError::Timeout {
+                    what: format!(
+                        "room for the move: it takes {needs:.1} s, and the learner waits only {left:.1} s more (link.move_timeout_s); the arm did not move"
+                    ),
+                    after_ms: 0,
+                });
+            }
+        }
+        self.arm.set_deadline(deadline);
+        let executed = self.arm.execute(&plan.trajectory);
+        self.arm.set_deadline(None);
+        executed?;
         let simulated = plan.trajectory.duration() + self.settle_s;
         Ok((
             plan.path_length_m,
@@ -147,7 +167,13 @@ impl ControlService for ArmService {
         frame: &mut dyn FrameSink,
     ) -> Result<CaptureMeta, ControlError> {
         let (goal, purpose) = self.goal(request.viewpoint_id)?;
-        let (path_length_m, move_duration_s) = self.move_to(&goal)?;
+        // Cancel before the learner stops waiting, leaving time to stop the
+        // arm and answer: a margin of half the timeout, at most 5 s.
+        let deadline = (request.timeout_ms > 0).then(|| {
+            let timeout = Duration::from_millis(request.timeout_ms as u64);
+            Instant::now() + timeout - (timeout / 2).min(Duration::from_secs(5))
+        });
+        let (path_length_m, move_duration_s) = self.move_to(&goal, deadline)?;
         let joints = self.arm.joint_positions()?;
         let achieved = self.robot.camera_pose(&joints);
         let stamp_ns = protocol::ros::now_ns();
@@ -173,7 +199,7 @@ impl ControlService for ArmService {
 
     fn home(&mut self) -> Result<ArmState, ControlError> {
         let home = self.robot.home.clone();
-        self.move_to(&home)?;
+        self.move_to(&home, None)?;
         self.state()
     }
 }

@@ -427,7 +427,13 @@ fn unknown_viewpoint_is_refused_before_any_motion_naming_the_valid_ids() {
     use protocol::ControlService;
     let before = service.hold().unwrap().joint_positions;
     let err = service
-        .move_and_capture(&protocol::MoveAndCapture { viewpoint_id: 9999 }, &mut frame)
+        .move_and_capture(
+            &protocol::MoveAndCapture {
+                viewpoint_id: 9999,
+                timeout_ms: 0,
+            },
+            &mut frame,
+        )
         .unwrap_err();
     assert!(
         matches!(

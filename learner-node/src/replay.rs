@@ -171,6 +171,7 @@ impl ClientTransport for NoArm {
     fn call(&mut self, request: &Request, _timeout: Duration) -> Result<Response, ControlError> {
         let reply = match request {
             Request::Describe => Ok(Reply::Description(Box::new(self.description.clone()))),
+            Request::Release => Ok(Reply::Released { held: false }),
             Request::MoveAndCapture(m) => Err(ControlError::ArmFault {
                 reason: format!(
                     "replay: viewpoint {} is not in the recording (it holds only what the session captured)",

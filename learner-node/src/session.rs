@@ -887,7 +887,22 @@ pub fn run_session<T: ClientTransport>(
 }
 
 /// [`run_session`], live or over a directory a recording was imported into.
+/// However it ends, the arm is given back (another learner may then hold it).
 pub fn run_session_in<T: ClientTransport>(
+    client: &mut ControlClient<T>,
+    cfg: &Config,
+    dir: &Path,
+    stop: &AtomicBool,
+    mode: Mode,
+) -> anyhow::Result<Report> {
+    let result = session_in(client, cfg, dir, stop, mode);
+    if let Err(e) = client.release() {
+        tracing::debug!(error = %e, "could not release the arm (the control node may be gone)");
+    }
+    result
+}
+
+fn session_in<T: ClientTransport>(
     client: &mut ControlClient<T>,
     cfg: &Config,
     dir: &Path,

@@ -94,7 +94,14 @@ impl<T: ClientTransport> ControlClient<T> {
     /// Moves the camera to `viewpoint_id` and captures.
     pub fn move_and_capture(&mut self, viewpoint_id: u32) -> Result<Capture, ControlError> {
         let response = self.call(
-            Request::MoveAndCapture(MoveAndCapture { viewpoint_id }),
+            Request::MoveAndCapture(MoveAndCapture {
+                viewpoint_id,
+                timeout_ms: self
+                    .timeouts
+                    .move_and_capture
+                    .as_millis()
+                    .min(u32::MAX as u128) as u32,
+            }),
             self.timeouts.move_and_capture,
         )?;
         match response.reply? {
@@ -127,6 +134,15 @@ impl<T: ClientTransport> ControlClient<T> {
         match self.call(Request::Home, self.timeouts.motion)?.reply? {
             Reply::State(s) => Ok(s),
             other => Err(Self::unexpected("home", &other)),
+        }
+    }
+
+    /// Gives the arm back at the end of a session, so another learner may
+    /// hold it; `Ok(false)` when this learner held none.
+    pub fn release(&mut self) -> Result<bool, ControlError> {
+        match self.call(Request::Release, self.timeouts.ping)?.reply? {
+            Reply::Released { held } => Ok(held),
+            other => Err(Self::unexpected("release", &other)),
         }
     }
 

@@ -133,6 +133,10 @@ pub enum CapturePurpose {
 pub struct MoveAndCapture {
     /// Id of a candidate or evaluation viewpoint from the description.
     pub viewpoint_id: u32,
+    /// How long the learner waits for the answer, milliseconds (0: no limit).
+    /// The control node cancels the move on the driver before that passes, so
+    /// a learner that gave up never leaves the arm moving behind its back.
+    pub timeout_ms: u32,
 }
 
 /// Joint state of the arm.
@@ -212,6 +216,9 @@ pub enum Request {
     Home,
     /// Liveness probe.
     Ping,
+    /// Gives the arm back: the lease this learner holds ends (a learner sends
+    /// it when its session ends).
+    Release,
 }
 
 impl Request {
@@ -223,7 +230,14 @@ impl Request {
             Request::Hold => "hold",
             Request::Home => "home",
             Request::Ping => "ping",
+            Request::Release => "release",
         }
+    }
+
+    /// Whether the request moves the arm, and so needs the learner to hold
+    /// it. `hold` does not: stopping is always allowed.
+    pub fn moves_the_arm(&self) -> bool {
+        matches!(self, Request::MoveAndCapture(_) | Request::Home)
     }
 }
 
@@ -238,4 +252,6 @@ pub enum Reply {
     State(ArmState),
     /// Answer to [`Request::Ping`].
     Pong(Liveness),
+    /// Answer to [`Request::Release`]: whether this learner held the arm.
+    Released { held: bool },
 }

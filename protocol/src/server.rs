@@ -55,6 +55,11 @@ pub struct ServeOptions {
     pub poll: Duration,
     /// Set to end the loop (Ctrl-C, SIGTERM).
     pub stop: Arc<AtomicBool>,
+    /// One learner at a time: the first whose request moves the arm holds it
+    /// until it sends [`Request::Release`] or stays silent this long; every
+    /// request it sends renews the lease. Others get [`ControlError::Busy`]
+    /// for motion (describe, ping and hold are open to all).
+    pub lease: Duration,
 }
 
 impl Default for ServeOptions {
@@ -63,6 +68,7 @@ impl Default for ServeOptions {
             node_name: "control-node".into(),
             poll: Duration::from_millis(100),
             stop: Arc::new(AtomicBool::new(false)),
+            lease: Duration::from_secs(120),
         }
     }
 }
@@ -76,6 +82,58 @@ pub struct ServeStats {
     pub errors: u64,
 }
 
+/// Which learner holds the arm, since when it was last heard from.
+#[derive(Debug, Default)]
+struct Lease {
+    holder: Option<(u64, Instant)>,
+}
+
+impl Lease {
+    /// Renews or grants the lease for `client`, or says why `request` is refused.
+    fn admit(&mut self, client: u64, request: &Request, timeout: Duration) -> Option<ControlError> {
+        if let Some((holder, at)) = self.holder {
+            if holder != client && at.elapsed() > timeout {
+                tracing::info!(
+                    learner = %format!("{holder:016x}"),
+                    "the arm's lease lapsed after {:.0} s without a request",
+                    at.elapsed().as_secs_f64()
+                );
+                self.holder = None;
+            }
+        }
+        match self.holder {
+            Some((holder, _)) if holder == client => {
+                self.holder = Some((client, Instant::now()));
+                None
+            }
+            Some((holder, at)) if request.moves_the_arm() => Some(ControlError::Busy {
+                reason: format!(
+                    "the arm is held by learner {holder:016x} (its last request {:.0} s ago); it is released when that learner's session ends, or after {:.0} s without a request from it",
+                    at.elapsed().as_secs_f64(),
+                    timeout.as_secs_f64()
+                ),
+            }),
+            None if request.moves_the_arm() => {
+                tracing::info!(learner = %format!("{client:016x}"), "a learner holds the arm");
+                self.holder = Some((client, Instant::now()));
+                None
+            }
+            _ => None,
+        }
+    }
+
+    /// Ends `client`'s lease; whether it held one.
+    fn release(&mut self, client: u64) -> bool {
+        if self.holder.is_some_and(|(h, _)| h == client) {
+            tracing::info!(learner = %format!("{client:016x}"), "the learner released the arm");
+            self.holder = None;
+            true
+        } else {
+            false
+        }
+    }
+}
+
 /// Serves `service` over `transport` until `options.stop` is set or the
 /// transport reports that no client can come again.
 pub fn serve<T: ServerTransport, S: ControlService + ?Sized>(
@@ -85,6 +143,7 @@ pub fn serve<T: ServerTransport, S: ControlService + ?Sized>(
 ) -> Result<ServeStats, ControlError> {
     let started = Instant::now();
     let mut stats = ServeStats::default();
+    let mut lease = Lease::default();
     while !options.stop.load(Ordering::Relaxed) {
         let incoming = match transport.next_request(options.poll) {
             Ok(Some(incoming)) => incoming,
@@ -93,10 +152,19 @@ pub fn serve<T: ServerTransport, S: ControlService + ?Sized>(
             Err(e) => return Err(e),
         };
         let request = incoming.request.clone();
+        let refusal = match &request {
+            Ok(r) => lease.admit(incoming.client, r, options.lease),
+            Err(_) => None,
+        };
         let served = stats.requests;
         let name = options.node_name.as_str();
         let mut failed = false;
         transport.respond(&incoming, &mut |frame| {
+            if let Some(busy) = &refusal {
+                failed = true;
+                tracing::warn!(error = %busy, "request refused");
+                return Err(busy.clone());
+            }
             let reply = match &request {
                 Err(e) => Err(e.clone()),
                 Ok(Request::Describe) => service.describe().map(|d| Reply::Description(Box::new(d))),
@@ -108,6 +176,9 @@ pub fn serve<T: ServerTransport, S: ControlService + ?Sized>(
                     uptime_s: started.elapsed().as_secs_f64(),
                     requests_served: served,
                 })),
+                Ok(Request::Release) => Ok(Reply::Released {
+                    held: lease.release(incoming.client),
+                }),
             };
             if let Err(e) = &reply {
                 tracing::warn!(request = request.as_ref().map(|r| r.name()).unwrap_or("undecodable"), error = %e, "request refused");

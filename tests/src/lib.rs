@@ -225,3 +225,21 @@ pub fn python() -> PathBuf {
     );
     py
 }
+
+/// A test that needs a privilege or a tool this machine lacks fails, naming
+/// what is missing, unless `PREFVIEW_ALLOW_SKIP` names that capability
+/// (comma-separated, e.g. `netns,unshare`, or `all`). `scripts/test` sets
+/// nothing, so every run proves every capability or says why it cannot.
+pub fn skip_or_fail(capability: &str, why: &str) {
+    let allowed = std::env::var("PREFVIEW_ALLOW_SKIP").unwrap_or_default();
+    if allowed
+        .split(',')
+        .any(|a| a.trim() == capability || a.trim() == "all")
+    {
+        eprintln!("skipped ({capability}, allowed by PREFVIEW_ALLOW_SKIP): {why}");
+    } else {
+        panic!(
+            "{why}\nThis test needs `{capability}`; to skip it knowingly, set PREFVIEW_ALLOW_SKIP={capability}"
+        );
+    }
+}

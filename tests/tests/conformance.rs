@@ -278,6 +278,56 @@ fn peer_killed_mid_request_then_restarted<F: Fixture>(mut f: F) {
     assert_eq!(cap.meta.sequence, 0, "a fresh peer counts from 0");
 }
 
+/// One learner at a time: the first to move the arm holds it, a second gets
+/// `Busy` naming the holder, and after a release the second may move. (Not
+/// run on the in-memory channel, which has one client by construction.)
+fn one_learner_at_a_time<F: Fixture>(mut f: F) {
+    f.start_peer();
+    let mut first = client(&mut f, Duration::from_secs(20));
+    let mut second = client(&mut f, Duration::from_secs(20));
+    let v = *SMALL_VIEWPOINTS.start();
+    first
+        .move_and_capture(v)
+        .expect("the first learner moves the arm");
+    // Describe and ping stay open to everyone.
+    second.describe().expect("describe is open to all");
+    second.liveness().expect("ping is open to all");
+    match second.move_and_capture(v) {
+        Err(ControlError::Busy { reason }) => {
+            assert!(
+                reason.contains("held by learner") && reason.contains("session ends"),
+                "{reason}"
+            )
+        }
+        other => panic!("a second learner moved the arm: {other:?}"),
+    }
+    assert!(
+        !second.release().unwrap(),
+        "the second learner held nothing"
+    );
+    assert!(first.release().unwrap(), "the first learner held the arm");
+    second
+        .move_and_capture(v)
+        .expect("released, the arm is the second learner's");
+    assert!(matches!(
+        first.move_and_capture(v),
+        Err(ControlError::Busy { .. })
+    ));
+}
+
+#[test]
+fn iceoryx2_one_learner_at_a_time() {
+    one_learner_at_a_time(ShmFixture {
+        prefix: unique_prefix("lease"),
+        peer: None,
+    })
+}
+
+#[test]
+fn ros2_one_learner_at_a_time() {
+    one_learner_at_a_time(Ros2Fixture::new("lease"))
+}
+
 macro_rules! suite {
     ($module:ident, $fixture:expr) => {
         mod $module {

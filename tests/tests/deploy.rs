@@ -191,6 +191,7 @@ fn ros2_interface_package_matches_the_wire_structs_field_for_field() {
         request_id: 2,
         request: "ping".into(),
         viewpoint_id: 0,
+        timeout_ms: 0,
     };
     assert_eq!(fields(req), keys(&request));
     let image = protocol::ros::RosImage {

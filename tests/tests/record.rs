@@ -256,15 +256,16 @@ fn a_full_disk_stops_the_session_cleanly_with_everything_so_far_intact() {
     cmd.args(["--user", "--map-root-user", "--mount", "sh", "-c", &script]);
     let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(300));
     if status.code() == Some(97) || out.contains("unshare failed") {
-        eprintln!(
-            "skipped: this machine cannot make a private tmpfs (unshare --user --mount): {out}"
+        tests::skip_or_fail(
+            "unshare",
+            &format!("this machine cannot make a private tmpfs (unshare --user --mount): {out}"),
         );
         return;
     }
-    // A clean stop: an error naming the disk, exit status 1, no panic.
+    // A clean stop: the recorder's own error naming the disk, exit status 1, no panic.
     assert_eq!(status.code(), Some(1), "{out}");
     assert!(
-        out.contains("disk full") || out.contains("No space left"),
+        out.contains("cannot write the session recording") && out.contains("(disk full?)"),
         "{out}"
     );
     assert!(!out.contains("panicked"), "{out}");

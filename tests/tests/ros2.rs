@@ -24,8 +24,11 @@ fn pair_or_skip(tag: &str) -> Option<NetPair> {
     match NetPair::create(tag) {
         Ok(p) => Some(p),
         Err(e) => {
-            println!(
-                "skipped: cannot make two network namespaces here ({e}); run as root with iproute2"
+            tests::skip_or_fail(
+                "netns",
+                &format!(
+                    "cannot make two network namespaces here ({e}); run as root with iproute2"
+                ),
             );
             None
         }
@@ -205,8 +208,9 @@ fn ur_control_config(dir: &Path, domain: u16, connect_timeout_s: f64) -> PathBuf
     text = text.replace("[arm]\n", "[arm]\nbackend = \"ur\"\n");
     text.push_str(&format!(
         "\n[ros2]\ndomain_id = {domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = {connect_timeout_s}\n\
-         # Generous on a loaded 2-core CI machine (the defaults suit a real cell).\n\
-         joint_states_max_age_s = 5.0\nimage_timeout_s = 10.0\n"
+         # The shipped defaults, as on a real cell: states older than 1 s are\n\
+         # stale, an image must come within 2 s of settling.\n\
+         joint_states_max_age_s = 1.0\nimage_timeout_s = 2.0\n"
     ));
     std::fs::write(&p, text).unwrap();
     p
@@ -245,13 +249,18 @@ fn ur_backend_runs_a_session_against_sim_arm_over_the_driver_interfaces() {
         serde_json::from_str(&std::fs::read_to_string(session.join("description.json")).unwrap())
             .unwrap();
     assert_eq!(description["backend"], "ur", "{description}");
-    // The images came through the camera topic, one per viewpoint: they differ.
-    let caps = captures(&session);
+    // The images came through the camera topic, one per viewpoint: every
+    // two colour images differ (a stale frame served twice would not).
+    let caps: Vec<_> = captures(&session)
+        .into_iter()
+        .filter(|(name, _)| !name.ends_with("-roi.png"))
+        .collect();
     assert!(caps.len() >= 12, "{} captures", caps.len());
-    assert!(
-        caps.windows(2).all(|w| w[0].1 != w[1].1),
-        "two captures are identical"
-    );
+    for (i, a) in caps.iter().enumerate() {
+        for b in &caps[i + 1..] {
+            assert!(a.1 != b.1, "{} and {} are the same image", a.0, b.0);
+        }
+    }
     control.signal(libc::SIGINT);
     let (status, out) = control.finish(Duration::from_secs(10));
     assert!(status.success(), "{out}");
@@ -303,21 +312,16 @@ struct UrCell {
 }
 
 impl UrCell {
-    fn start(name: &str, salt: u32, faults: &[&str], extra_ur: &str) -> Self {
+    fn start(name: &str, salt: u32, faults: &[&str]) -> Self {
+        Self::start_with(name, salt, faults, protocol::Timeouts::default())
+    }
+
+    fn start_with(name: &str, salt: u32, faults: &[&str], timeouts: protocol::Timeouts) -> Self {
         use protocol::shm::{ShmClient, ShmConfig};
-        use protocol::{ControlClient, Timeouts};
+        use protocol::ControlClient;
         let dir = tempdir(name);
         let domain = 200 + ((std::process::id() + salt) % 30) as u16;
         let cfg = ur_control_config(&dir, domain, 20.0);
-        if let Some((key, _)) = extra_ur.split_once(" = ") {
-            // [ur] is the file's last section: replace the key there.
-            let text = std::fs::read_to_string(&cfg).unwrap();
-            let kept: Vec<&str> = text
-                .lines()
-                .filter(|l| !l.starts_with(&format!("{key} =")))
-                .collect();
-            std::fs::write(&cfg, format!("{}\n{extra_ur}\n", kept.join("\n"))).unwrap();
-        }
         let mut sim = Command::new(bin("sim-arm"));
         sim.arg("--config").arg(&cfg).args(faults);
         let mut sim = Proc::spawn(sim);
@@ -331,7 +335,7 @@ impl UrCell {
         control.wait_for_line("control-node serving", Duration::from_secs(30));
         let transport =
             ShmClient::connect(&ShmConfig::new(&prefix), Duration::from_secs(10)).expect("connect");
-        let mut client = ControlClient::new(transport, Timeouts::default());
+        let mut client = ControlClient::new(transport, timeouts);
         let description = client.describe().unwrap();
         assert_eq!(description.backend, "ur");
         Self {
@@ -361,7 +365,7 @@ impl UrCell {
 
 #[test]
 fn a_stalled_goal_is_cancelled_and_the_arm_is_at_rest_before_the_error_returns() {
-    let mut cell = UrCell::start("ur-stall", 3, &["--stall-goal", "2"], "");
+    let mut cell = UrCell::start("ur-stall", 3, &["--stall-goal", "2"]);
     cell.client
         .move_and_capture(cell.candidate(0))
         .expect("goal 1 runs");
@@ -387,14 +391,42 @@ fn a_stalled_goal_is_cancelled_and_the_arm_is_at_rest_before_the_error_returns()
 }
 
 #[test]
-fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
-    // The default staleness limit (1 s), not the loosened one of the other tests.
-    let mut cell = UrCell::start(
-        "ur-stale",
-        5,
-        &["--silence-joints-after", "1"],
-        "joint_states_max_age_s = 1.0",
+fn a_move_still_running_at_the_learners_deadline_is_cancelled_on_the_driver() {
+    // The learner waits 6 s for a move: the control node cancels at 3 s.
+    let timeouts = protocol::Timeouts {
+        move_and_capture: Duration::from_secs(6),
+        ..protocol::Timeouts::default()
+    };
+    let mut cell = UrCell::start_with("ur-deadline", 11, &["--stall-goal", "1"], timeouts);
+    let asked = std::time::Instant::now();
+    match cell.client.move_and_capture(cell.candidate(0)) {
+        Err(protocol::ControlError::Timeout { what, .. }) => assert!(
+            what.contains("learner's deadline")
+                && what.contains("the goal was cancelled and the arm is at rest"),
+            "{what}"
+        ),
+        other => panic!("expected the control node's Timeout, got {other:?}"),
+    }
+    // The control node answered (cancelled, at rest) before the learner gave up.
+    assert!(
+        asked.elapsed() < Duration::from_secs(6),
+        "{:?}",
+        asked.elapsed()
     );
+    let next = cell
+        .client
+        .move_and_capture(cell.candidate(1))
+        .expect("the next move runs");
+    assert_eq!(next.meta.viewpoint_id, cell.candidate(1));
+    let (_, sim) = cell.finish();
+    assert!(sim.contains("sim-arm goal 1 canceled"), "{sim}");
+    assert_eq!(executed_goals(&sim).len(), 2, "{sim}");
+}
+
+#[test]
+fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
+    // The default staleness limit (1 s).
+    let mut cell = UrCell::start("ur-stale", 5, &["--silence-joints-after", "1"]);
     cell.client
         .move_and_capture(cell.candidate(0))
         .expect("goal 1 runs");
@@ -419,7 +451,7 @@ fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
 
 #[test]
 fn a_malformed_camera_image_is_an_error_not_a_crash() {
-    let mut cell = UrCell::start("ur-badimg", 9, &["--bad-image-after", "2"], "");
+    let mut cell = UrCell::start("ur-badimg", 9, &["--bad-image-after", "2"]);
     cell.client
         .move_and_capture(cell.candidate(0))
         .expect("goal 1 runs");
@@ -739,6 +771,7 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
                 request_id: 8,
                 request: "move_and_capture".into(),
                 viewpoint_id: 12,
+                timeout_ms: 60_000,
             }
         ),
         entry(

@@ -49,6 +49,10 @@ pub trait Arm: Send {
     fn execute(&mut self, trajectory: &JointTrajectory) -> Result<(), ControlError>;
     /// Stops where the arm is, and returns once it is at rest.
     fn stop(&mut self) -> Result<(), ControlError>;
+    /// The instant by which the current move must be over (the learner stops
+    /// waiting soon after): past it, a backend that executes in real time
+    /// cancels the goal, waits for rest and returns `Timeout`. `None`: no limit.
+    fn set_deadline(&mut self, _deadline: Option<std::time::Instant>) {}
 }
 
 /// A camera that writes frames straight into the transport's buffers.

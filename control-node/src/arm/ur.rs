@@ -172,6 +172,8 @@ pub struct UrArm {
     >,
     joints: Joints,
     settle_s: f64,
+    /// When the learner stops waiting for the current move (see [`Arm::set_deadline`]).
+    deadline: Option<Instant>,
     node: Node,
 }
 
@@ -222,6 +224,7 @@ impl UrArm {
                 foreign: 0,
             },
             settle_s,
+            deadline: None,
             node,
         };
         let wait = Duration::from_secs_f64(cfg.connect_timeout_s);
@@ -456,6 +459,15 @@ impl Arm for UrArm {
                     (progress, progressed_at) = (t, Instant::now());
                 }
             }
+            if self.deadline.is_some_and(|d| Instant::now() >= d) {
+                let how = self.halt(Some(goal_id));
+                return Err(ControlError::Timeout {
+                    what: format!(
+                        "the trajectory on {action} within the learner's deadline ({progress:.2} of {planned:.2} s done); {how}"
+                    ),
+                    after_ms: started.elapsed().as_millis() as u64,
+                });
+            }
             let overdue = started.elapsed().as_secs_f64() > planned + patience.as_secs_f64();
             if overdue && progressed_at.elapsed() > patience {
                 let how = self.halt(Some(goal_id));
@@ -518,6 +530,10 @@ impl Arm for UrArm {
         }
         std::thread::sleep(Duration::from_secs_f64(self.settle_s));
         Ok(())
+    }
+
+    fn set_deadline(&mut self, deadline: Option<Instant>) {
+        self.deadline = deadline;
     }
 
     fn stop(&mut self) -> Result<(), ControlError> {

@@ -184,10 +184,12 @@ pub struct ControlRequest {
     pub client_id: u64,
     /// The learner's number for this request (a resend keeps it).
     pub request_id: u64,
-    /// `describe`, `move_and_capture`, `hold`, `home` or `ping`.
+    /// `describe`, `move_and_capture`, `hold`, `home`, `ping` or `release`.
     pub request: String,
     /// The viewpoint of a `move_and_capture`.
     pub viewpoint_id: u32,
+    /// How long the learner waits for a `move_and_capture`, ms (0: no limit).
+    pub timeout_ms: u32,
 }
 impl ros2_client::Message for ControlRequest {}
 
@@ -301,6 +303,10 @@ fn request_to_ros(client_id: u64, request_id: u64, r: &Request) -> ControlReques
             Request::MoveAndCapture(m) => m.viewpoint_id,
             _ => 0,
         },
+        timeout_ms: match r {
+            Request::MoveAndCapture(m) => m.timeout_ms,
+            _ => 0,
+        },
     }
 }
 
@@ -309,13 +315,15 @@ fn request_from_ros(r: &ControlRequest) -> Result<Request, ControlError> {
         "describe" => Request::Describe,
         "move_and_capture" => Request::MoveAndCapture(MoveAndCapture {
             viewpoint_id: r.viewpoint_id,
+            timeout_ms: r.timeout_ms,
         }),
         "hold" => Request::Hold,
         "home" => Request::Home,
         "ping" => Request::Ping,
+        "release" => Request::Release,
         other => {
             return Err(ControlError::malformed(format!(
-                "unknown request '{other}': use describe, move_and_capture, hold, home or ping"
+                "unknown request '{other}': use describe, move_and_capture, hold, home, ping or release"
             )))
         }
     })
@@ -1149,6 +1157,13 @@ impl ServerTransport for Ros2Server {
                     ),
                     Reply::State(_) => "arm state".into(),
                     Reply::Pong(l) => format!("{} up {:.1} s", l.node, l.uptime_s),
+                    Reply::Released { held } => {
+                        if *held {
+                            "the arm is released".into()
+                        } else {
+                            "this learner held no arm".into()
+                        }
+                    }
                 };
                 (true, text, encode(r)?, frame.image, frame.mask)
             }
@@ -1231,10 +1246,14 @@ mod tests {
     fn requests_round_trip_through_their_ros_form() {
         for r in [
             Request::Describe,
-            Request::MoveAndCapture(MoveAndCapture { viewpoint_id: 7 }),
+            Request::MoveAndCapture(MoveAndCapture {
+                viewpoint_id: 7,
+                timeout_ms: 60_000,
+            }),
             Request::Hold,
             Request::Home,
             Request::Ping,
+            Request::Release,
         ] {
             assert_eq!(request_from_ros(&request_to_ros(1, 2, &r)).unwrap(), r);
         }
@@ -1243,6 +1262,7 @@ mod tests {
             request_id: 1,
             request: "dance".into(),
             viewpoint_id: 0,
+            timeout_ms: 0,
         };
         assert!(request_from_ros(&bad)
             .unwrap_err()
