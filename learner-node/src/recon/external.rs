@@ -348,9 +348,16 @@ impl ExternalModel {
         poses: &[Isometry3<f64>],
         k: &CameraIntrinsics,
     ) -> Result<Vec<Vec<u8>>, ReconError> {
-        let req = self
-            .work
-            .join(format!("request-{}", crate::store::now().to_bits()));
+        // One folder per call, unique even for concurrent calls of one process
+        // (the page renders on several threads), removed however the call ends.
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let req = self.work.join(format!(
+            "request-{}-{}-{n}",
+            crate::store::now().to_bits(),
+            std::process::id()
+        ));
+        let _cleanup = RemoveOnDrop(req.clone());
         let renders = req.join("renders");
         std::fs::create_dir_all(&renders).map_err(io(&renders))?;
         let frames = poses
@@ -429,6 +436,19 @@ impl ExternalModel {
                 Ok(data)
             })
             .collect()
+    }
+}
+
+/// Removes a temporary folder when dropped.
+struct RemoveOnDrop(PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        if let Err(e) = std::fs::remove_dir_all(&self.0) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!(folder = %self.0.display(), error = %e, "a temporary render folder could not be removed");
+            }
+        }
     }
 }
 
