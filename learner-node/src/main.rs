@@ -182,7 +182,7 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
                 config.ui.port = p;
             }
             let ui = learner_node::web::UiServer::start(&config.ui, &session_dir)?;
-            eprintln!("operator page: {}", ui.url);
+            ui.announce();
             while !stop.load(Ordering::Relaxed) {
                 std::thread::sleep(Duration::from_millis(100));
             }

@@ -913,8 +913,7 @@ pub fn run_session_in<T: ClientTransport>(
     let _ui = match (cfg.operator.kind.as_str(), mode) {
         ("web", Mode::Live) => {
             let ui = crate::web::UiServer::start(&cfg.ui, dir)?;
-            tracing::info!(url = %ui.url, "operator page");
-            eprintln!("operator page: {}", ui.url);
+            ui.announce();
             Some(StopOnDrop(Some(ui)))
         }
         _ => None,

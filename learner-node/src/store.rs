@@ -106,6 +106,9 @@ impl Store {
             .map_err(sq)?;
         conn.pragma_update(None, "synchronous", "FULL")
             .map_err(sq)?;
+        // Per connection, off by default in SQLite: a question or answer naming a missing segment is refused.
+        conn.pragma_update(None, "foreign_keys", "ON")
+            .map_err(sq)?;
         conn.execute_batch(
             "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
              INSERT OR IGNORE INTO meta VALUES ('schema_version', 1);
@@ -124,6 +127,31 @@ impl Store {
                  key TEXT PRIMARY KEY, pair TEXT NOT NULL, mu REAL NOT NULL);",
         )
         .map_err(sq)?;
+        Ok(Self {
+            conn,
+            path: path.into(),
+        })
+    }
+
+    /// Another connection to a store that [`Store::open`] opened and checked
+    /// before (the operator page keeps a few): its per-connection settings
+    /// only, and no write, so it never waits for another connection's write.
+    pub fn connect(path: &Path) -> Result<Self, StoreError> {
+        let sq = |source| StoreError::Sqlite {
+            path: path.into(),
+            source,
+        };
+        let conn = Connection::open_with_flags(
+            path,
+            rusqlite::OpenFlags::SQLITE_OPEN_READ_WRITE | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
+        )
+        .map_err(sq)?;
+        conn.busy_timeout(std::time::Duration::from_secs(10))
+            .map_err(sq)?;
+        conn.pragma_update(None, "synchronous", "FULL")
+            .map_err(sq)?;
+        conn.pragma_update(None, "foreign_keys", "ON")
+            .map_err(sq)?;
         Ok(Self {
             conn,
             path: path.into(),
@@ -292,15 +320,20 @@ pub struct Question {
     pub created: f64,
 }
 
-/// What became of one submitted answer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What became of one submitted answer. Only `Stored` changed the store:
+/// an answer is final, never overwritten.
+#[derive(Debug, Clone, PartialEq)]
 pub enum AnswerOutcome {
     /// Committed now.
     Stored,
-    /// The same idempotency key was stored before: nothing new, the first answer stands.
+    /// The same key with the same choice was stored before: nothing new.
     Repeat,
-    /// The pair already has an answer under another key: refused.
-    AlreadyAnswered,
+    /// The same key was stored before with another choice (μ `stored_mu`): refused, that one stands.
+    KeyUsedWithOtherChoice { stored_mu: f64 },
+    /// The pair already has an answer (μ `stored_mu`) under another key: refused.
+    AlreadyAnswered { stored_mu: f64 },
+    /// The key was used for another pair: refused, nothing stored for this one.
+    KeyOfAnotherPair { pair: String },
     /// No such question.
     UnknownPair,
 }
@@ -374,11 +407,22 @@ impl Store {
             })
             .optional()
             .map_err(&sq)?;
+        let stored_mu = |tx: &rusqlite::Transaction| -> Result<Option<f64>, StoreError> {
+            tx.query_row("SELECT mu FROM preferences WHERE pair = ?1", [pair], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(&sq)
+        };
         if let Some(p) = seen {
-            return Ok(if p == pair {
+            if p != pair {
+                return Ok(AnswerOutcome::KeyOfAnotherPair { pair: p });
+            }
+            let stored = stored_mu(&tx)?.unwrap_or(f64::NAN);
+            return Ok(if (stored - mu).abs() < 1e-9 {
                 AnswerOutcome::Repeat
             } else {
-                AnswerOutcome::AlreadyAnswered
+                AnswerOutcome::KeyUsedWithOtherChoice { stored_mu: stored }
             });
         }
         let q: Option<(i64, i64, String, String)> = tx
@@ -399,7 +443,8 @@ impl Store {
             )
             .map_err(&sq)?;
         if n == 0 {
-            return Ok(AnswerOutcome::AlreadyAnswered);
+            let stored = stored_mu(&tx)?.unwrap_or(f64::NAN);
+            return Ok(AnswerOutcome::AlreadyAnswered { stored_mu: stored });
         }
         tx.execute(
             "INSERT INTO answer_keys (key, pair, mu) VALUES (?1, ?2, ?3)",
@@ -408,6 +453,33 @@ impl Store {
         .map_err(&sq)?;
         tx.commit().map_err(&sq)?;
         Ok(AnswerOutcome::Stored)
+    }
+}
+
+impl Store {
+    /// The pair and μ an idempotency key stored, if it stored one.
+    pub fn answer_for_key(&self, key: &str) -> Result<Option<(String, f64)>, StoreError> {
+        self.conn
+            .query_row(
+                "SELECT pair, mu FROM answer_keys WHERE key = ?1",
+                [key],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()
+            .map_err(self.sq())
+    }
+}
+
+impl StoreError {
+    /// SQLite gave up waiting for another connection's write (`busy_timeout` passed).
+    pub fn is_busy(&self) -> bool {
+        matches!(
+            self,
+            StoreError::Sqlite {
+                source: rusqlite::Error::SqliteFailure(e, _),
+                ..
+            } if matches!(e.code, rusqlite::ErrorCode::DatabaseBusy | rusqlite::ErrorCode::DatabaseLocked)
+        )
     }
 }
 
@@ -483,6 +555,77 @@ mod tests {
             s.add_preference(&p, &serde_json::json!({})),
             Err(StoreError::UnknownSegment { segment: 99, .. })
         ));
+    }
+
+    /// Questions and a store with one segment-1 vs segment-2 question.
+    fn asked(name: &str) -> Store {
+        let s = Store::open(&tmp(name)).unwrap();
+        let a = s.add_segment(0, &[1], 0.0).unwrap();
+        let b = s.add_segment(0, &[2], 0.0).unwrap();
+        for pair in ["p1", "p2"] {
+            let q = Question {
+                pair: pair.into(),
+                segment_a: a,
+                segment_b: b,
+                model_ids: vec![],
+                created: now(),
+            };
+            assert!(s.post_question(&q, &serde_json::json!({})).unwrap());
+        }
+        s
+    }
+
+    #[test]
+    fn a_key_resent_with_another_choice_is_refused_and_the_stored_choice_named() {
+        let mut s = asked("key-choice");
+        assert_eq!(s.answer("p1", 1.0, "web", "K").unwrap(), AnswerOutcome::Stored);
+        assert_eq!(s.answer("p1", 1.0, "web", "K").unwrap(), AnswerOutcome::Repeat);
+        assert_eq!(
+            s.answer("p1", 0.0, "web", "K").unwrap(),
+            AnswerOutcome::KeyUsedWithOtherChoice { stored_mu: 1.0 }
+        );
+        assert_eq!(
+            s.answer("p1", 0.5, "web", "K2").unwrap(),
+            AnswerOutcome::AlreadyAnswered { stored_mu: 1.0 }
+        );
+        let prefs = s.preferences().unwrap();
+        assert_eq!(prefs.len(), 1);
+        assert_eq!((prefs[0].pair.as_str(), prefs[0].mu), ("p1", 1.0));
+        assert_eq!(s.answer_for_key("K").unwrap(), Some(("p1".into(), 1.0)));
+        assert_eq!(s.answer_for_key("K2").unwrap(), None);
+    }
+
+    #[test]
+    fn a_key_of_another_pair_is_refused_and_leaves_that_pair_unanswered() {
+        let mut s = asked("key-pair");
+        assert_eq!(s.answer("p1", 0.0, "web", "K").unwrap(), AnswerOutcome::Stored);
+        assert_eq!(
+            s.answer("p2", 0.0, "web", "K").unwrap(),
+            AnswerOutcome::KeyOfAnotherPair { pair: "p1".into() }
+        );
+        let open: Vec<_> = s
+            .questions()
+            .unwrap()
+            .into_iter()
+            .filter(|q| !q.1)
+            .map(|q| q.0.pair)
+            .collect();
+        assert_eq!(open, vec!["p2".to_string()]);
+        assert_eq!(s.answer("p2", 0.5, "web", "K3").unwrap(), AnswerOutcome::Stored);
+    }
+
+    #[test]
+    fn sqlite_itself_refuses_a_question_naming_a_missing_segment() {
+        let s = asked("foreign");
+        for conn in [&s.conn, &Store::connect(&s.path).unwrap().conn] {
+            let err = conn
+                .execute(
+                    "INSERT INTO questions (pair, segment_a, segment_b, poses, model_ids, created) VALUES ('bad', 1, 999, '{}', '[]', 0)",
+                    [],
+                )
+                .expect_err("a question naming segment 999 was stored");
+            assert!(err.to_string().contains("FOREIGN KEY"), "{err}");
+        }
     }
 
     #[test]

@@ -5,32 +5,62 @@
 //! Views are rendered on the server from the reconstruction backend (the
 //! models the session saved), so what the operator judges is what the reward
 //! is learned from. Questions and answers live in the preference store: the
-//! page answers from its own SQLite connection, each answer committed before
-//! the page shows it as saved, one answer per idempotency key, so a double
-//! click or a resubmitted request stores one answer and a learner restart
-//! loses no question.
+//! page answers from its own SQLite connections, each answer committed before
+//! the page shows it as saved, one answer per pair and per idempotency key:
+//! the same key and choice again is a harmless repeat, the same key with
+//! another choice or another key for an answered pair is a 409 naming the
+//! stored choice, and a key that belongs to another pair is a 422. Answers are
+//! final: nothing overwrites a stored one.
 //!
-//! Security for a LAN tool: a token (printed at start) is required for every
-//! request that reads models or writes answers; the Host header must name
-//! this server (no DNS rebinding); writes are POSTs whose Origin, when sent,
-//! must be this server. Anything else is 403, with a JSON body saying why.
+//! Security for a LAN tool: a token is required for every request that reads
+//! models or writes answers, in the `X-PrefView-Token` header only (never in an
+//! address, which browsers keep in histories and servers in logs); the address
+//! with the token is shown once on the terminal that started the learner, never
+//! in the log or the session's files. The Host header must name this server (no
+//! DNS rebinding); writes are POSTs whose Origin, when sent, must be this
+//! server. Every response carries `nosniff`, `no-referrer`, `no-store` and a
+//! CSP without inline scripts that forbids framing. The HTTP limits (body and
+//! header caps, timeouts, connection limits) are in [`server`].
+
+pub mod server;
 
 use std::collections::HashSet;
-use std::io::{Cursor, Read};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
 use nalgebra::{Isometry3, Point3, Vector3};
 use protocol::{CameraIntrinsics, Description};
 use serde::{Deserialize, Serialize};
-use tiny_http::{Header, Method, Request, Response, Server};
 
 use crate::recon::{Reconstructor, SceneModel};
-use crate::store::{AnswerOutcome, Store};
+use crate::store::{AnswerOutcome, Store, StoreError};
+pub use server::{Limits, Request, Response};
 
 const PAGE: &str = include_str!("../assets/ui/index.html");
+const SCRIPT: &str = include_str!("../assets/ui/app.js");
+const STYLE: &str = include_str!("../assets/ui/app.css");
+
+/// The page's scripts and styles are its own files: no inline script or style
+/// runs, and no other site may frame it (clickjacking the answer buttons).
+pub const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
+
+/// Headers on every response, refusals included.
+fn security_headers() -> Vec<(String, String)> {
+    [
+        ("Content-Security-Policy", CONTENT_SECURITY_POLICY),
+        ("X-Content-Type-Options", "nosniff"),
+        ("X-Frame-Options", "DENY"),
+        ("Referrer-Policy", "no-referrer"),
+        ("Cross-Origin-Resource-Policy", "same-origin"),
+        // Renders, state and answers are per session and token-gated: no cache keeps them.
+        ("Cache-Control", "no-store"),
+    ]
+    .iter()
+    .map(|(n, v)| (n.to_string(), v.to_string()))
+    .collect()
+}
 
 /// `[ui]`: where the page is served and how it renders.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -41,7 +71,9 @@ pub struct UiConfig {
     pub bind: String,
     /// TCP port; 0 picks a free one (printed at start).
     pub port: u16,
-    /// The access token; a random one is made at start when empty.
+    /// The access token; a random one is made at start when empty. Never
+    /// written out: not to config.json, the recording or `config show`.
+    #[serde(skip_serializing)]
     pub token: String,
     /// Extra `host[:port]` values accepted in the Host header (e.g. `inspect-pc.lab:8765`).
     pub allowed_hosts: Vec<String>,
@@ -138,7 +170,7 @@ pub struct ViewRequest {
 /// Shared state of the page's request threads.
 pub struct App {
     dir: PathBuf,
-    store: Mutex<Store>,
+    stores: StorePool,
     description: Description,
     backend: Arc<dyn Reconstructor>,
     models: Mutex<Vec<(i64, Arc<Loaded>)>>,
@@ -183,19 +215,51 @@ struct AnswerBody {
     key: String,
 }
 
-fn json_response<T: Serialize>(status: u16, body: &T) -> Response<Cursor<Vec<u8>>> {
-    Response::from_data(serde_json::to_vec(body).expect("JSON"))
-        .with_status_code(status)
-        .with_header(header("Content-Type", "application/json"))
-        .with_header(header("Cache-Control", "no-store"))
+/// The page's name of a stored μ.
+fn choice_name(mu: f64) -> &'static str {
+    if mu > 0.75 {
+        "left"
+    } else if mu < 0.25 {
+        "right"
+    } else {
+        "equal"
+    }
 }
 
-fn error(status: u16, message: impl Into<String>) -> Response<Cursor<Vec<u8>>> {
-    json_response(status, &serde_json::json!({ "error": message.into() }))
+fn json_response<T: Serialize>(status: u16, body: &T) -> Response {
+    match serde_json::to_vec(body) {
+        Ok(b) => Response::new(status, "application/json", b),
+        Err(e) => Response::error(500, format!("the response could not be encoded: {e}")),
+    }
 }
 
-fn header(name: &str, value: &str) -> Header {
-    Header::from_bytes(name.as_bytes(), value.as_bytes()).expect("valid header")
+fn error(status: u16, message: impl Into<String>) -> Response {
+    Response::error(status, message)
+}
+
+/// The store's connections: one per request at a time, taken from a small
+/// pool, so no lock is held while SQLite waits for a busy database, and a
+/// request that panics drops its connection instead of poisoning a shared one.
+struct StorePool {
+    path: PathBuf,
+    idle: Mutex<Vec<Store>>,
+}
+
+impl StorePool {
+    fn with<T>(&self, f: impl FnOnce(&mut Store) -> Result<T, StoreError>) -> Result<T, StoreError> {
+        // A Vec's push and pop cannot be left half done: a poisoned lock is safe to use.
+        let taken = self.idle.lock().unwrap_or_else(PoisonError::into_inner).pop();
+        let mut store = match taken {
+            Some(s) => s,
+            None => Store::connect(&self.path)?,
+        };
+        let r = f(&mut store);
+        let mut idle = self.idle.lock().unwrap_or_else(PoisonError::into_inner);
+        if idle.len() < 8 {
+            idle.push(store);
+        }
+        r
+    }
 }
 
 fn query(url: &str) -> Vec<(String, String)> {
@@ -265,7 +329,9 @@ impl App {
             Ok(t) => serde_json::from_str(&t).context("config.json")?,
             Err(_) => crate::config::Config::default(),
         };
-        let store = Store::open(&dir.join("preferences.sqlite"))?;
+        // Opened once in full (integrity and schema checks); the pool's connections after it.
+        let path = dir.join("preferences.sqlite");
+        let store = Store::open(&path)?;
         let target = crate::session::look_at_target(&description);
         let first = description
             .candidates
@@ -295,7 +361,10 @@ impl App {
         hosts.extend(cfg.allowed_hosts.iter().cloned());
         Ok(Self {
             dir: dir.into(),
-            store: Mutex::new(store),
+            stores: StorePool {
+                path,
+                idle: Mutex::new(vec![store]),
+            },
             backend: crate::session::backend_for(&config),
             description,
             models: Mutex::new(vec![]),
@@ -308,10 +377,8 @@ impl App {
     }
 
     fn segment(&self, id: i64) -> anyhow::Result<crate::store::Segment> {
-        self.store
-            .lock()
-            .unwrap()
-            .segments()?
+        self.stores
+            .with(|s| s.segments())?
             .into_iter()
             .find(|s| s.id == id)
             .with_context(|| format!("no segment {id}"))
@@ -319,10 +386,11 @@ impl App {
 
     /// The model of a segment, loaded once (the last few are kept).
     pub fn loaded(&self, segment: i64) -> anyhow::Result<Arc<Loaded>> {
+        // The cache is a Vec of finished entries: a poisoned lock still guards a whole one.
         if let Some((_, l)) = self
             .models
             .lock()
-            .unwrap()
+            .unwrap_or_else(PoisonError::into_inner)
             .iter()
             .find(|(s, _)| *s == segment)
         {
@@ -370,7 +438,7 @@ impl App {
             roi,
             path: path_points,
         });
-        let mut models = self.models.lock().unwrap();
+        let mut models = self.models.lock().unwrap_or_else(PoisonError::into_inner);
         models.retain(|(s, _)| *s != segment);
         models.push((segment, l.clone()));
         if models.len() > 8 {
@@ -457,32 +525,34 @@ impl App {
     }
 
     fn state(&self) -> anyhow::Result<State> {
-        let store = self.store.lock().unwrap();
+        let (segments, questions) = self.stores.with(|s| Ok((s.segments()?, s.questions()?)))?;
         let segs: std::collections::HashMap<i64, crate::store::Segment> =
-            store.segments()?.into_iter().map(|s| (s.id, s)).collect();
-        let questions = store.questions()?;
+            segments.into_iter().map(|s| (s.id, s)).collect();
         let side = |id: i64| {
-            let s = &segs[&id];
-            SideInfo {
+            segs.get(&id).map(|s| SideInfo {
                 segment: id,
                 viewpoints: s.viewpoints.clone(),
                 path_length_m: s.path_length_m,
                 round: s.round,
-            }
+            })
         };
+        let mut pending = vec![];
+        for (q, _) in questions.iter().filter(|q| !q.1) {
+            match (side(q.segment_a), side(q.segment_b)) {
+                (Some(a), Some(b)) => pending.push(PairInfo {
+                    pair: q.pair.clone(),
+                    a,
+                    b,
+                }),
+                // Only a store written without foreign keys can hold one: leave it out, say why.
+                _ => tracing::warn!(pair = %q.pair, segment_a = q.segment_a, segment_b = q.segment_b, "a question names a segment the store does not hold; the page leaves it out"),
+            }
+        }
         Ok(State {
             scene: self.description.scene.clone(),
             answered: questions.iter().filter(|q| q.1).count(),
             total: questions.len(),
-            pending: questions
-                .iter()
-                .filter(|q| !q.1)
-                .map(|(q, _)| PairInfo {
-                    pair: q.pair.clone(),
-                    a: side(q.segment_a),
-                    b: side(q.segment_b),
-                })
-                .collect(),
+            pending,
             initial_view: [self.initial.0, self.initial.1, self.initial.2],
             render_size: [self.k.width, self.k.height],
         })
@@ -490,55 +560,54 @@ impl App {
 
     fn pair_segments(&self, pair: &str) -> anyhow::Result<Option<(i64, i64)>> {
         Ok(self
-            .store
-            .lock()
-            .unwrap()
-            .questions()?
+            .stores
+            .with(|s| s.questions())?
             .into_iter()
             .find(|(q, _)| q.pair == pair)
             .map(|(q, _)| (q.segment_a, q.segment_b)))
     }
 
     /// Answers one HTTP request.
-    pub fn handle(&self, req: &mut Request) -> Response<Cursor<Vec<u8>>> {
-        let host = req
-            .headers()
-            .iter()
-            .find(|h| h.field.equiv("Host"))
-            .map(|h| h.value.as_str().to_string());
-        let Some(host) = host.filter(|h| self.hosts.iter().any(|a| a.eq_ignore_ascii_case(h)))
+    pub fn handle(&self, req: &Request) -> Response {
+        let Some(host) = req
+            .header("Host")
+            .filter(|h| self.hosts.iter().any(|a| a.eq_ignore_ascii_case(h)))
         else {
             return error(403, "the Host header does not name this server; add the name you use to ui.allowed_hosts");
         };
-        let url = req.url().to_string();
-        let path = url.split('?').next().unwrap_or("").to_string();
-        let q = query(&url);
+        let path = req.path();
+        let q = query(&req.target);
         let get = |k: &str| q.iter().find(|(n, _)| n == k).map(|(_, v)| v.as_str());
-        let token = req
-            .headers()
-            .iter()
-            .find(|h| h.field.equiv("X-PrefView-Token"))
-            .map(|h| h.value.as_str().to_string())
-            .or_else(|| get("token").map(str::to_string));
-        let authorised = token.is_some_and(|t| constant_time_eq(&t, &self.token));
-        match (req.method(), path.as_str()) {
-            (Method::Get, "/") | (Method::Get, "/index.html") => Response::from_string(PAGE)
-                .with_header(header("Content-Type", "text/html; charset=utf-8"))
-                .with_header(header(
-                    "Content-Security-Policy",
-                    "default-src 'self'; img-src 'self' blob:; style-src 'unsafe-inline'; script-src 'unsafe-inline'; connect-src 'self'",
-                ))
-                .with_header(header("Cache-Control", "no-store")),
+        if path.starts_with("/api/") && get("token").is_some() {
+            return error(
+                403,
+                "the token goes in the X-PrefView-Token header, never in the address (browsers keep addresses in their history); open the page from the address the learner showed",
+            );
+        }
+        let authorised = req
+            .header("X-PrefView-Token")
+            .is_some_and(|t| constant_time_eq(t, &self.token));
+        match (req.method.as_str(), path) {
+            ("GET", "/" | "/index.html") => {
+                Response::new(200, "text/html; charset=utf-8", PAGE)
+            }
+            ("GET", "/app.js") => Response::new(200, "text/javascript; charset=utf-8", SCRIPT),
+            ("GET", "/app.css") => Response::new(200, "text/css; charset=utf-8", STYLE),
             (_, "/api/state" | "/api/render" | "/api/answer") if !authorised => error(
                 403,
-                "missing or wrong token: open the address the learner printed at start (it ends in ?token=…)",
+                "missing or wrong token: open the address with the token that the learner showed on its terminal (…/#token=…), or the ui.token of its config",
             ),
-            (Method::Get, "/api/state") => match self.state() {
+            ("GET", "/api/state") => match self.state() {
                 Ok(s) => json_response(200, &s),
-                Err(e) => error(500, format!("{e:#}")),
+                Err(e) => store_error(e, "the questions could not be read"),
             },
-            (Method::Get, "/api/render") => {
-                let num = |k: &str, d: f64| get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(d);
+            ("GET", "/api/render") => {
+                let num = |k: &str, d: f64| {
+                    get(k)
+                        .and_then(|v| v.parse::<f64>().ok())
+                        .filter(|v| v.is_finite())
+                        .unwrap_or(d)
+                };
                 let Some(pair) = get("pair") else {
                     return error(400, "render needs ?pair=");
                 };
@@ -546,7 +615,7 @@ impl App {
                 let segs = match self.pair_segments(pair) {
                     Ok(Some(s)) => s,
                     Ok(None) => return error(404, format!("unknown pair {pair:?}")),
-                    Err(e) => return error(500, format!("{e:#}")),
+                    Err(e) => return store_error(e, "the question could not be read"),
                 };
                 let seg = match side {
                     "a" => segs.0,
@@ -565,93 +634,147 @@ impl App {
                     Err(e) => return error(409, format!("{e:#}")),
                 };
                 let rgb = self.render(&l, &v);
-                let png = match crate::imageio::encode_png(self.k.width, self.k.height, 3, &rgb) {
-                    Ok(p) => p,
-                    Err(e) => return error(500, format!("{e:#}")),
-                };
-                Response::from_data(png)
-                    // A Content-Length, not chunks: the image is whole in memory.
-                    .with_chunked_threshold(usize::MAX)
-                    .with_header(header("Content-Type", "image/png"))
-                    .with_header(header("Cache-Control", "no-store"))
-                    .with_header(header(
+                match crate::imageio::encode_png(self.k.width, self.k.height, 3, &rgb) {
+                    Ok(png) => Response::new(200, "image/png", png).with_header(
                         "X-Render-Ms",
                         &format!("{:.1}", t.elapsed().as_secs_f64() * 1e3),
-                    ))
-            }
-            (Method::Post, "/api/answer") => {
-                let origin = req
-                    .headers()
-                    .iter()
-                    .find(|h| h.field.equiv("Origin"))
-                    .map(|h| h.value.as_str().to_string());
-                if let Some(o) = origin {
-                    if !o.eq_ignore_ascii_case(&format!("http://{host}")) {
-                        return error(403, format!("cross-origin write from {o} refused"));
-                    }
-                }
-                let mut body = String::new();
-                if req
-                    .as_reader()
-                    .take(64 * 1024)
-                    .read_to_string(&mut body)
-                    .is_err()
-                {
-                    return error(400, "the body is not UTF-8 text");
-                }
-                let a: AnswerBody = match serde_json::from_str(&body) {
-                    Ok(a) => a,
-                    Err(e) => {
-                        return error(
-                            400,
-                            format!("the body must be JSON {{\"pair\", \"choice\", \"key\"}}: {e}"),
-                        )
-                    }
-                };
-                let mu = match a.choice.as_str() {
-                    "left" | "a" => 1.0,
-                    "right" | "b" => 0.0,
-                    "equal" => 0.5,
-                    other => {
-                        return error(
-                            400,
-                            format!("choice must be \"left\", \"right\" or \"equal\" (got {other:?})"),
-                        )
-                    }
-                };
-                if a.key.is_empty() || a.key.len() > 200 {
-                    return error(400, "key (the idempotency key) must be 1 to 200 characters");
-                }
-                let outcome = self.store.lock().unwrap().answer(&a.pair, mu, "web", &a.key);
-                let progress = self.state().map(|s| (s.answered, s.total)).unwrap_or((0, 0));
-                match outcome {
-                    Ok(AnswerOutcome::Stored) => {
-                        tracing::info!(pair = %a.pair, choice = %a.choice, "answer stored");
-                        json_response(200, &serde_json::json!({"stored": true, "repeat": false, "answered": progress.0, "total": progress.1}))
-                    }
-                    Ok(AnswerOutcome::Repeat) => json_response(200, &serde_json::json!({"stored": true, "repeat": true, "answered": progress.0, "total": progress.1})),
-                    Ok(AnswerOutcome::AlreadyAnswered) => error(409, format!("pair {} already has an answer; it was kept", a.pair)),
-                    Ok(AnswerOutcome::UnknownPair) => error(404, format!("unknown pair {:?}", a.pair)),
-                    Err(e) => error(500, format!("the answer was NOT stored: {e}")),
+                    ),
+                    Err(e) => error(500, format!("{e:#}")),
                 }
             }
-            (_, "/" | "/index.html" | "/api/state" | "/api/render") => {
-                error(405, "use GET").with_header(header("Allow", "GET"))
+            ("POST", "/api/answer") => self.answer(req, host),
+            (_, "/" | "/index.html" | "/app.js" | "/app.css" | "/api/state" | "/api/render") => {
+                error(405, "use GET").with_header("Allow", "GET")
             }
-            (_, "/api/answer") => error(405, "answers are POSTs").with_header(header("Allow", "POST")),
+            (_, "/api/answer") => error(405, "answers are POSTs").with_header("Allow", "POST"),
             _ => error(404, format!("no such page {path}")),
+        }
+    }
+
+    /// `(answered, total)`, for the page's progress line.
+    fn progress(&self) -> (usize, usize) {
+        self.stores
+            .with(|s| s.questions())
+            .map(|q| (q.iter().filter(|q| q.1).count(), q.len()))
+            .unwrap_or((0, 0))
+    }
+
+    fn answer(&self, req: &Request, host: &str) -> Response {
+        if let Some(o) = req.header("Origin") {
+            if !o.eq_ignore_ascii_case(&format!("http://{host}")) {
+                return error(403, format!("cross-origin write from {o} refused"));
+            }
+        }
+        let Ok(body) = std::str::from_utf8(&req.body) else {
+            return error(400, "the body is not UTF-8 text");
+        };
+        let a: AnswerBody = match serde_json::from_str(body) {
+            Ok(a) => a,
+            Err(e) => {
+                return error(
+                    400,
+                    format!("the body must be JSON {{\"pair\", \"choice\", \"key\"}}: {e}"),
+                )
+            }
+        };
+        let mu = match a.choice.as_str() {
+            "left" | "a" => 1.0,
+            "right" | "b" => 0.0,
+            "equal" => 0.5,
+            other => {
+                return error(
+                    400,
+                    format!("choice must be \"left\", \"right\" or \"equal\" (got {other:?})"),
+                )
+            }
+        };
+        if a.key.is_empty() || a.key.len() > 200 {
+            return error(400, "key (the idempotency key) must be 1 to 200 characters");
+        }
+        let outcome = self.stores.with(|s| s.answer(&a.pair, mu, "web", &a.key));
+        let saved = |repeat: bool, mu: f64| {
+            let (answered, total) = self.progress();
+            json_response(
+                200,
+                &serde_json::json!({"stored": true, "repeat": repeat, "choice": choice_name(mu), "answered": answered, "total": total}),
+            )
+        };
+        match outcome {
+            Ok(AnswerOutcome::Stored) => {
+                tracing::info!(pair = %a.pair, choice = %choice_name(mu), "answer stored");
+                saved(false, mu)
+            }
+            Ok(AnswerOutcome::Repeat) => saved(true, mu),
+            Ok(AnswerOutcome::KeyUsedWithOtherChoice { stored_mu }) => json_response(
+                409,
+                &serde_json::json!({
+                    "error": format!("this key already answered pair {} with {:?}; that stored answer was kept, {:?} was not stored (answers are final)", a.pair, choice_name(stored_mu), a.choice),
+                    "stored_choice": choice_name(stored_mu),
+                }),
+            ),
+            Ok(AnswerOutcome::AlreadyAnswered { stored_mu }) => json_response(
+                409,
+                &serde_json::json!({
+                    "error": format!("pair {} already has an answer, {:?}, stored under another key; it was kept (answers are final)", a.pair, choice_name(stored_mu)),
+                    "stored_choice": choice_name(stored_mu),
+                }),
+            ),
+            Ok(AnswerOutcome::KeyOfAnotherPair { pair }) => error(
+                422,
+                format!("key {:?} belongs to pair {pair}, not {}; nothing was stored: send this pair's answer with a new key", a.key, a.pair),
+            ),
+            Ok(AnswerOutcome::UnknownPair) => error(404, format!("unknown pair {:?}", a.pair)),
+            Err(e) => store_error(e.into(), "the answer was NOT stored"),
+        }
+    }
+}
+
+/// 503 when the store stayed busy past its wait (try again), 500 otherwise; both say what failed.
+fn store_error(e: anyhow::Error, what: &str) -> Response {
+    let busy = e
+        .chain()
+        .any(|c| c.downcast_ref::<StoreError>().is_some_and(StoreError::is_busy));
+    if busy {
+        error(503, format!("{what}: the preference store stayed busy (another process is writing to it); try again in a moment ({e:#})")).with_header("Retry-After", "2")
+    } else {
+        error(500, format!("{what}: {e:#}"))
+    }
+}
+
+impl server::Handler for App {
+    fn handle(&self, req: &Request) -> Response {
+        App::handle(self, req)
+    }
+
+    fn panicked(&self, req: &Request, message: &str) -> Response {
+        if req.path() != "/api/answer" {
+            return error(500, format!("the server failed on this request: {message}"));
+        }
+        // Whether the answer made it is the store's to say, by its key.
+        let key = serde_json::from_slice::<AnswerBody>(&req.body).map(|a| a.key);
+        match key.map(|k| self.stores.with(|s| s.answer_for_key(&k))) {
+            Ok(Ok(Some((_pair, mu)))) => json_response(
+                200,
+                &serde_json::json!({"stored": true, "repeat": true, "choice": choice_name(mu),
+                    "note": format!("the server failed after storing this answer: {message}")}),
+            ),
+            _ => error(
+                500,
+                format!("the answer was NOT stored: the server failed while handling it ({message}); press again to retry"),
+            ),
         }
     }
 }
 
 /// The running page.
 pub struct UiServer {
-    /// `http://host:port/?token=…`, what the operator opens.
-    pub url: String,
+    /// `http://host:port/`: the page's address without its token.
+    pub address: String,
     pub token: String,
     pub port: u16,
-    server: Arc<Server>,
-    threads: Vec<std::thread::JoinHandle<()>>,
+    /// The token came from `ui.token` (so the operator has it) rather than chance.
+    configured: bool,
+    server: server::HttpServer,
 }
 
 impl UiServer {
@@ -659,54 +782,69 @@ impl UiServer {
     pub fn start(cfg: &UiConfig, dir: &Path) -> anyhow::Result<Self> {
         cfg.check()?;
         let addr = format!("{}:{}", cfg.bind, cfg.port);
-        let server = Server::http(&addr).map_err(|e| {
+        let listener = std::net::TcpListener::bind(&addr).map_err(|e| {
             anyhow::anyhow!("cannot serve the operator page on {addr}: {e} (another program on the port? set ui.port, or 0 for a free one)")
         })?;
-        let port = server
-            .server_addr()
-            .to_ip()
-            .map(|a| a.port())
-            .unwrap_or(cfg.port);
+        let port = listener.local_addr().map(|a| a.port()).unwrap_or(cfg.port);
         let token = if cfg.token.is_empty() {
             random_token()
         } else {
             cfg.token.clone()
         };
         let app = Arc::new(App::open(dir, cfg, token.clone(), port)?);
-        let server = Arc::new(server);
-        let threads = (0..cfg.workers)
-            .map(|_| {
-                let (server, app) = (server.clone(), app.clone());
-                std::thread::spawn(move || {
-                    for mut req in server.incoming_requests() {
-                        let resp = app.handle(&mut req);
-                        let _ = req.respond(resp);
-                    }
-                })
-            })
-            .collect();
+        let limits = Limits {
+            workers: cfg.workers,
+            ..Limits::default()
+        };
+        let server = server::HttpServer::serve(listener, limits, security_headers(), app)
+            .context("cannot start the operator page's server")?;
         let shown = if cfg.bind == "0.0.0.0" {
             "127.0.0.1"
         } else {
             &cfg.bind
         };
         Ok(Self {
-            url: format!("http://{shown}:{port}/?token={token}"),
+            address: format!("http://{shown}:{port}/"),
             token,
             port,
+            configured: !cfg.token.is_empty(),
             server,
-            threads,
         })
     }
 
-    /// Stops serving and waits for the request threads.
+    /// The address with its token, what the operator opens. In the fragment:
+    /// browsers never send it to a server, and the page removes it at load.
+    pub fn address_with_token(&self) -> String {
+        format!("{}#token={}", self.address, self.token)
+    }
+
+    /// Tells the operator where the page is. The log (stderr, which journald,
+    /// docker and redirections keep) gets the address without the token; the
+    /// controlling terminal, if the learner has one, gets it with the token, once.
+    pub fn announce(&self) {
+        let on_terminal = std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/tty")
+            .and_then(|mut tty| {
+                use std::io::Write;
+                writeln!(
+                    tty,
+                    "open the operator page at {} (the token is shown here only, never logged)",
+                    self.address_with_token()
+                )
+            })
+            .is_ok();
+        let how = match (on_terminal, self.configured) {
+            (true, _) => "its address with the token is on the terminal that started the learner",
+            (false, true) => "open it with #token= and the ui.token of the config after the address",
+            (false, false) => "there is no terminal to show its random token on, so nobody can answer: set ui.token in the config (16 or more characters) and give it to the operator",
+        };
+        eprintln!("operator page: {} ({how})", self.address);
+    }
+
+    /// Stops serving and waits for the requests being handled.
     pub fn stop(self) {
-        for _ in &self.threads {
-            self.server.unblock();
-        }
-        for t in self.threads {
-            let _ = t.join();
-        }
+        self.server.stop();
     }
 }
 
@@ -773,7 +911,10 @@ mod tests {
         let target = Point3::new(0.3, 0.0, 0.0);
         let app = App {
             dir: d.clone(),
-            store: Mutex::new(Store::open(&d.join("p.sqlite")).unwrap()),
+            stores: StorePool {
+                path: d.join("p.sqlite"),
+                idle: Mutex::new(vec![]),
+            },
             description,
             backend: Arc::new(crate::recon::grid::GridReconstructor::default()),
             models: Mutex::new(vec![]),
