@@ -236,3 +236,43 @@ fn hanging_external_command_times_out() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Issue 16, defect 8: every render of the operator page left a `request-<time>`
+/// folder behind in the model's work folder, filling the disk over a session.
+#[test]
+fn renders_leave_no_request_folder_behind_even_when_concurrent() {
+    let dir = work("cleanup");
+    let model = std::sync::Arc::new(
+        backend(&dir, &[])
+            .fit(&views(), &JobControl::default())
+            .unwrap(),
+    );
+    let threads: Vec<_> = (0..4)
+        .map(|i| {
+            let model = model.clone();
+            std::thread::spawn(move || {
+                let pose = look(Point3::new(0.15, -0.12 + 0.02 * i as f64, 0.28));
+                model.render(&pose, &K)
+            })
+        })
+        .collect();
+    for t in threads {
+        let r = t.join().unwrap();
+        // Each render came back whole (no two calls shared a folder).
+        assert!(r.opacity.iter().all(|o| *o == 1.0), "a concurrent render failed");
+    }
+    let mut left = vec![];
+    let mut todo = vec![dir.clone()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            if e.path().is_dir() {
+                if e.file_name().to_string_lossy().starts_with("request-") {
+                    left.push(e.path());
+                }
+                todo.push(e.path());
+            }
+        }
+    }
+    assert!(left.is_empty(), "render folders left behind: {left:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
