@@ -587,9 +587,10 @@ fn fifty_idle_connections_do_not_keep_the_page_from_answering_within_a_second() 
     let (mut ui, port) = serve_ui(&session, &dir.join("learner.toml"));
     let pair = pending(port)[0].clone();
     let mut idle = vec![];
-    for i in 0..50 {
+    // The bodiless POSTs first, so a server that hands them to its request threads has done so.
+    for i in (0..50).map(|i| i * 3 / 50) {
         let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-        let raw = match i % 3 {
+        let raw = match i {
             // The reproduction: a body declared and never sent.
             0 => format!("POST /api/answer HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 5000\r\n\r\n"),
             // Half a header.
@@ -600,7 +601,7 @@ fn fifty_idle_connections_do_not_keep_the_page_from_answering_within_a_second() 
         s.write_all(raw.as_bytes()).unwrap();
         idle.push(s);
     }
-    std::thread::sleep(Duration::from_millis(300));
+    std::thread::sleep(Duration::from_millis(1500));
     for path in [
         "/".to_string(),
         "/api/state".to_string(),
