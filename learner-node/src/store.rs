@@ -107,8 +107,7 @@ impl Store {
         conn.pragma_update(None, "synchronous", "FULL")
             .map_err(sq)?;
         // Per connection, off by default in SQLite: a question or answer naming a missing segment is refused.
-        conn.pragma_update(None, "foreign_keys", "ON")
-            .map_err(sq)?;
+        conn.pragma_update(None, "foreign_keys", "ON").map_err(sq)?;
         conn.execute_batch(
             "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
              INSERT OR IGNORE INTO meta VALUES ('schema_version', 1);
@@ -150,8 +149,7 @@ impl Store {
             .map_err(sq)?;
         conn.pragma_update(None, "synchronous", "FULL")
             .map_err(sq)?;
-        conn.pragma_update(None, "foreign_keys", "ON")
-            .map_err(sq)?;
+        conn.pragma_update(None, "foreign_keys", "ON").map_err(sq)?;
         Ok(Self {
             conn,
             path: path.into(),
@@ -578,8 +576,14 @@ mod tests {
     #[test]
     fn a_key_resent_with_another_choice_is_refused_and_the_stored_choice_named() {
         let mut s = asked("key-choice");
-        assert_eq!(s.answer("p1", 1.0, "web", "K").unwrap(), AnswerOutcome::Stored);
-        assert_eq!(s.answer("p1", 1.0, "web", "K").unwrap(), AnswerOutcome::Repeat);
+        assert_eq!(
+            s.answer("p1", 1.0, "web", "K").unwrap(),
+            AnswerOutcome::Stored
+        );
+        assert_eq!(
+            s.answer("p1", 1.0, "web", "K").unwrap(),
+            AnswerOutcome::Repeat
+        );
         assert_eq!(
             s.answer("p1", 0.0, "web", "K").unwrap(),
             AnswerOutcome::KeyUsedWithOtherChoice { stored_mu: 1.0 }
@@ -598,7 +602,10 @@ mod tests {
     #[test]
     fn a_key_of_another_pair_is_refused_and_leaves_that_pair_unanswered() {
         let mut s = asked("key-pair");
-        assert_eq!(s.answer("p1", 0.0, "web", "K").unwrap(), AnswerOutcome::Stored);
+        assert_eq!(
+            s.answer("p1", 0.0, "web", "K").unwrap(),
+            AnswerOutcome::Stored
+        );
         assert_eq!(
             s.answer("p2", 0.0, "web", "K").unwrap(),
             AnswerOutcome::KeyOfAnotherPair { pair: "p1".into() }
@@ -611,7 +618,10 @@ mod tests {
             .map(|q| q.0.pair)
             .collect();
         assert_eq!(open, vec!["p2".to_string()]);
-        assert_eq!(s.answer("p2", 0.5, "web", "K3").unwrap(), AnswerOutcome::Stored);
+        assert_eq!(
+            s.answer("p2", 0.5, "web", "K3").unwrap(),
+            AnswerOutcome::Stored
+        );
     }
 
     #[test]

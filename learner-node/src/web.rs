@@ -246,9 +246,16 @@ struct StorePool {
 }
 
 impl StorePool {
-    fn with<T>(&self, f: impl FnOnce(&mut Store) -> Result<T, StoreError>) -> Result<T, StoreError> {
+    fn with<T>(
+        &self,
+        f: impl FnOnce(&mut Store) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
         // A Vec's push and pop cannot be left half done: a poisoned lock is safe to use.
-        let taken = self.idle.lock().unwrap_or_else(PoisonError::into_inner).pop();
+        let taken = self
+            .idle
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .pop();
         let mut store = match taken {
             Some(s) => s,
             None => Store::connect(&self.path)?,
@@ -545,7 +552,9 @@ impl App {
                     b,
                 }),
                 // Only a store written without foreign keys can hold one: leave it out, say why.
-                _ => tracing::warn!(pair = %q.pair, segment_a = q.segment_a, segment_b = q.segment_b, "a question names a segment the store does not hold; the page leaves it out"),
+                _ => {
+                    tracing::warn!(pair = %q.pair, segment_a = q.segment_a, segment_b = q.segment_b, "a question names a segment the store does not hold; the page leaves it out")
+                }
             }
         }
         Ok(State {
@@ -731,9 +740,10 @@ impl App {
 
 /// 503 when the store stayed busy past its wait (try again), 500 otherwise; both say what failed.
 fn store_error(e: anyhow::Error, what: &str) -> Response {
-    let busy = e
-        .chain()
-        .any(|c| c.downcast_ref::<StoreError>().is_some_and(StoreError::is_busy));
+    let busy = e.chain().any(|c| {
+        c.downcast_ref::<StoreError>()
+            .is_some_and(StoreError::is_busy)
+    });
     if busy {
         error(503, format!("{what}: the preference store stayed busy (another process is writing to it); try again in a moment ({e:#})")).with_header("Retry-After", "2")
     } else {

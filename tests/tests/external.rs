@@ -259,7 +259,10 @@ fn renders_leave_no_request_folder_behind_even_when_concurrent() {
     for t in threads {
         let r = t.join().unwrap();
         // Each render came back whole (no two calls shared a folder).
-        assert!(r.opacity.iter().all(|o| *o == 1.0), "a concurrent render failed");
+        assert!(
+            r.opacity.iter().all(|o| *o == 1.0),
+            "a concurrent render failed"
+        );
     }
     let mut left = vec![];
     let mut todo = vec![dir.clone()];

@@ -540,10 +540,7 @@ fn files_containing(dir: &Path, needle: &str) -> Vec<PathBuf> {
             if p.is_dir() {
                 todo.push(p);
             } else if let Ok(bytes) = std::fs::read(&p) {
-                if bytes
-                    .windows(needle.len())
-                    .any(|w| w == needle.as_bytes())
-                {
+                if bytes.windows(needle.len()).any(|w| w == needle.as_bytes()) {
                     hits.push(p);
                 }
             }
@@ -618,7 +615,10 @@ fn fifty_idle_connections_do_not_keep_the_page_from_answering_within_a_second() 
         .unwrap_or_else(|e| panic!("GET {path} got no reply with 50 idle connections open: {e}"));
         let s = t.elapsed().as_secs_f64();
         assert_eq!(r.code, 200, "GET {path}: {}", r.body);
-        assert!(s < limit, "GET {path} took {s:.2} s with 50 idle connections open");
+        assert!(
+            s < limit,
+            "GET {path} took {s:.2} s with 50 idle connections open"
+        );
     }
     assert_alive(&mut ui, "50 idle connections");
     drop(idle);
@@ -633,11 +633,19 @@ fn a_key_resent_with_another_choice_is_409_naming_the_stored_choice() {
     let pair = pending(port)[0].clone();
     let (code, b) = post_answer(port, &pair, "left", "K");
     assert_eq!(code, 200, "{b}");
-    assert_eq!((b["repeat"].as_bool(), b["choice"].as_str()), (Some(false), Some("left")), "{b}");
+    assert_eq!(
+        (b["repeat"].as_bool(), b["choice"].as_str()),
+        (Some(false), Some("left")),
+        "{b}"
+    );
     // A resend of the same press: a harmless repeat that says what is stored.
     let (code, b) = post_answer(port, &pair, "left", "K");
     assert_eq!(code, 200, "{b}");
-    assert_eq!((b["repeat"].as_bool(), b["choice"].as_str()), (Some(true), Some("left")), "{b}");
+    assert_eq!(
+        (b["repeat"].as_bool(), b["choice"].as_str()),
+        (Some(true), Some("left")),
+        "{b}"
+    );
     // The same key with another choice: refused, and the stored choice named.
     let (code, b) = post_answer(port, &pair, "right", "K");
     assert_eq!(code, 409, "{b}");
@@ -665,7 +673,10 @@ fn a_key_of_another_pair_is_422_and_that_pair_stays_open() {
     assert_eq!(code, 422, "{b}");
     let why = b["error"].as_str().unwrap();
     assert!(why.contains(&first) && why.contains("new key"), "{why}");
-    assert!(pending(port).contains(&second), "the other pair was marked answered");
+    assert!(
+        pending(port).contains(&second),
+        "the other pair was marked answered"
+    );
     let (code, b) = post_answer(port, &second, "right", "K3");
     assert_eq!((code, b["choice"].as_str()), (200, Some("right")), "{b}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -676,11 +687,7 @@ fn a_key_of_another_pair_is_422_and_that_pair_stays_open() {
 fn a_configured_token_is_in_no_log_no_session_file_and_not_in_the_recording() {
     let f = fixture();
     let session = f.dir.join("s");
-    assert!(
-        f.output.contains("operator page: http"),
-        "{}",
-        f.output
-    );
+    assert!(f.output.contains("operator page: http"), "{}", f.output);
     assert!(
         !f.output.contains(FIXTURE_TOKEN),
         "the token is in the session's log:\n{}",
@@ -689,7 +696,11 @@ fn a_configured_token_is_in_no_log_no_session_file_and_not_in_the_recording() {
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(session.join("config.json")).unwrap())
             .unwrap();
-    assert!(config["ui"].is_object() && config["ui"].get("token").is_none(), "{}", config["ui"]);
+    assert!(
+        config["ui"].is_object() && config["ui"].get("token").is_none(),
+        "{}",
+        config["ui"]
+    );
     let mcap = std::fs::read(session.join("session.mcap")).unwrap();
     assert!(
         mcap.windows(17).any(|w| w == b"/prefview/session"),
@@ -702,14 +713,16 @@ fn a_configured_token_is_in_no_log_no_session_file_and_not_in_the_recording() {
 /// A process with a pseudo-terminal as its controlling terminal (as when an
 /// operator starts it in a shell), stdout and stderr still captured as a log;
 /// returns it and the lines it wrote to the terminal.
-fn spawn_on_terminal(
-    mut cmd: std::process::Command,
-) -> (Proc, std::sync::mpsc::Receiver<String>) {
+fn spawn_on_terminal(mut cmd: std::process::Command) -> (Proc, std::sync::mpsc::Receiver<String>) {
     use std::os::fd::FromRawFd;
     use std::os::unix::process::CommandExt;
     let (master, path) = unsafe {
         let master = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
-        assert!(master >= 0, "posix_openpt: {}", std::io::Error::last_os_error());
+        assert!(
+            master >= 0,
+            "posix_openpt: {}",
+            std::io::Error::last_os_error()
+        );
         assert_eq!(libc::grantpt(master), 0);
         assert_eq!(libc::unlockpt(master), 0);
         let mut name = [0 as libc::c_char; 128];
@@ -753,7 +766,8 @@ fn spawn_on_terminal(
 fn a_random_token_is_shown_once_on_the_terminal_and_never_in_the_log() {
     let (dir, session) = copy_fixture("web-tty");
     let mut c = std::process::Command::new(tests::bin("learner-node"));
-    c.args(["serve-ui", "--port", "0", "--session-dir"]).arg(&session);
+    c.args(["serve-ui", "--port", "0", "--session-dir"])
+        .arg(&session);
     let (mut ui, terminal) = spawn_on_terminal(c);
     let line = ui.wait_for_line("operator page: http", Duration::from_secs(30));
     let port = port_of(&page_address(&line));
@@ -767,7 +781,13 @@ fn a_random_token_is_shown_once_on_the_terminal_and_never_in_the_log() {
         .unwrap_or_else(|| panic!("no address with a token on the terminal: {shown:?}"))
         .to_string();
     assert_eq!(token.len(), 32, "{shown}");
-    let (code, b) = http(port, "GET", "/api/state", &[("X-PrefView-Token", &token)], "");
+    let (code, b) = http(
+        port,
+        "GET",
+        "/api/state",
+        &[("X-PrefView-Token", &token)],
+        "",
+    );
     assert_eq!(code, 200, "{b}");
     // In the address, the token is refused: it belongs in the header.
     let (code, b) = http(port, "GET", &format!("/api/state?token={token}"), &[], "");
@@ -777,7 +797,10 @@ fn a_random_token_is_shown_once_on_the_terminal_and_never_in_the_log() {
     let (_, log) = ui.finish(Duration::from_secs(30));
     assert!(!log.contains(&token), "the token is in the log:\n{log}");
     let again: Vec<String> = terminal.try_iter().filter(|l| l.contains(&token)).collect();
-    assert!(again.is_empty(), "the token was shown more than once: {again:?}");
+    assert!(
+        again.is_empty(),
+        "the token was shown more than once: {again:?}"
+    );
     let hits = files_containing(&session, &token);
     assert!(hits.is_empty(), "the token is written in {hits:?}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -791,7 +814,9 @@ fn every_response_forbids_sniffing_framing_referrers_caching_and_inline_scripts(
     let pair = pending(port)[0].clone();
     let t = token_header();
     let render = format!("/api/render?pair={pair}&side=a");
-    let cases: [(&str, &str, Vec<(&str, &str)>, &str, u16); 8] = [
+    // (method, path, headers, body, status)
+    type Case<'a> = (&'a str, &'a str, Vec<(&'a str, &'a str)>, &'a str, u16);
+    let cases: [Case; 8] = [
         ("GET", "/", vec![], "", 200),
         ("GET", "/app.js", vec![], "", 200),
         ("GET", "/app.css", vec![], "", 200),
@@ -810,22 +835,44 @@ fn every_response_forbids_sniffing_framing_referrers_caching_and_inline_scripts(
         .unwrap();
         let what = format!("{method} {path} -> {}", r.head);
         assert_eq!(r.code, code, "{what}");
-        assert_eq!(r.header("X-Content-Type-Options").as_deref(), Some("nosniff"), "{what}");
-        assert_eq!(r.header("Referrer-Policy").as_deref(), Some("no-referrer"), "{what}");
-        assert_eq!(r.header("Cache-Control").as_deref(), Some("no-store"), "{what}");
-        assert_eq!(r.header("X-Frame-Options").as_deref(), Some("DENY"), "{what}");
+        assert_eq!(
+            r.header("X-Content-Type-Options").as_deref(),
+            Some("nosniff"),
+            "{what}"
+        );
+        assert_eq!(
+            r.header("Referrer-Policy").as_deref(),
+            Some("no-referrer"),
+            "{what}"
+        );
+        assert_eq!(
+            r.header("Cache-Control").as_deref(),
+            Some("no-store"),
+            "{what}"
+        );
+        assert_eq!(
+            r.header("X-Frame-Options").as_deref(),
+            Some("DENY"),
+            "{what}"
+        );
         let csp = r.header("Content-Security-Policy").unwrap_or_default();
         assert!(csp.contains("frame-ancestors 'none'"), "{what}");
         let script = csp
             .split(';')
             .find(|d| d.trim().starts_with("script-src"))
             .unwrap_or_else(|| panic!("no script-src: {what}"));
-        assert!(!script.contains("unsafe-inline") && script.contains("'self'"), "{what}");
+        assert!(
+            !script.contains("unsafe-inline") && script.contains("'self'"),
+            "{what}"
+        );
     }
     // The page has no inline script or style for that CSP to allow.
     let (_, page) = http(port, "GET", "/", &[], "");
     assert!(page.contains(r#"<script src="/app.js""#), "{page}");
-    assert!(!page.contains("<script>") && !page.contains("<style>") && !page.contains("style="), "{page}");
+    assert!(
+        !page.contains("<script>") && !page.contains("<style>") && !page.contains("style="),
+        "{page}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -850,10 +897,19 @@ fn a_question_that_panicked_the_old_page_leaves_it_serving_every_request() {
     // More requests than the page has request threads (ui.workers = 4).
     for i in 0..6 {
         let open = pending(port);
-        assert!(!open.contains(&"seg1-seg999".to_string()), "request {i}: {open:?}");
+        assert!(
+            !open.contains(&"seg1-seg999".to_string()),
+            "request {i}: {open:?}"
+        );
         assert_eq!(open.len() as i64, before - 1, "request {i}: {open:?}");
     }
-    let (code, b) = http(port, "GET", "/api/render?pair=seg1-seg999&side=b", &[token_header()], "");
+    let (code, b) = http(
+        port,
+        "GET",
+        "/api/render?pair=seg1-seg999&side=b",
+        &[token_header()],
+        "",
+    );
     assert!(code == 409 && b.contains("no segment 999"), "{code} {b}");
     // The store still takes answers: nothing was poisoned.
     let pair = pending(port)[0].clone();
@@ -888,7 +944,10 @@ fn a_busy_store_delays_only_the_answer_that_waits_for_it() {
     .unwrap();
     let waited = t.elapsed().as_secs_f64();
     assert_eq!(r.code, 200, "{}", r.body);
-    assert!(waited < 1.0, "the page's state took {waited:.1} s while an answer waited for the store");
+    assert!(
+        waited < 1.0,
+        "the page's state took {waited:.1} s while an answer waited for the store"
+    );
     db.execute_batch("COMMIT").unwrap();
     let (code, b) = poster.join().unwrap();
     assert_eq!((code, b["choice"].as_str()), (200, Some("right")), "{b}");
@@ -943,7 +1002,7 @@ fn twenty_clients_with_hostile_requests_mixed_in_lose_and_duplicate_no_answer() 
         .map(|c| {
             let real = real.clone();
             std::thread::spawn(move || {
-                let mut dice = Dice(0x9e37_79b9_7f4a_7c15 ^ (c + 1) * 0x1000_0001);
+                let mut dice = Dice(0x9e37_79b9_7f4a_7c15 ^ ((c + 1) * 0x1000_0001));
                 let mut t = Tally {
                     render_ms: vec![],
                     answers: vec![],
@@ -1032,7 +1091,12 @@ fn twenty_clients_with_hostile_requests_mixed_in_lose_and_duplicate_no_answer() 
     assert_alive(&mut ui, "the load");
     assert_eq!(ui.child.id(), pid);
     let failures: Vec<&String> = tallies.iter().flat_map(|t| &t.failures).collect();
-    assert!(failures.is_empty(), "{} failures, first: {:?}", failures.len(), &failures[..failures.len().min(5)]);
+    assert!(
+        failures.is_empty(),
+        "{} failures, first: {:?}",
+        failures.len(),
+        &failures[..failures.len().min(5)]
+    );
 
     // Every acknowledged answer is in the store with the acknowledged choice; none twice.
     let answers: Vec<_> = tallies.iter().flat_map(|t| &t.answers).collect();
@@ -1043,14 +1107,25 @@ fn twenty_clients_with_hostile_requests_mixed_in_lose_and_duplicate_no_answer() 
         .into_iter()
         .map(|p| (p.pair, p.mu))
         .collect();
-    let name = |mu: f64| if mu == 1.0 { "left" } else if mu == 0.0 { "right" } else { "equal" };
+    let name = |mu: f64| {
+        if mu == 1.0 {
+            "left"
+        } else if mu == 0.0 {
+            "right"
+        } else {
+            "equal"
+        }
+    };
     let (mut lost, mut fresh) = (0, std::collections::HashMap::<&str, usize>::new());
     for (pair, key, _choice, code, said, repeat) in &answers {
         match code {
             200 | 409 => {
                 if stored.get(pair.as_str()).map(|mu| name(*mu)) != Some(said.as_str()) {
                     lost += 1;
-                    eprintln!("{pair} ({key}): the page said {said:?} ({code}), the store holds {:?}", stored.get(pair.as_str()));
+                    eprintln!(
+                        "{pair} ({key}): the page said {said:?} ({code}), the store holds {:?}",
+                        stored.get(pair.as_str())
+                    );
                 }
                 if *code == 200 && !repeat {
                     *fresh.entry(pair.as_str()).or_default() += 1;
@@ -1060,8 +1135,14 @@ fn twenty_clients_with_hostile_requests_mixed_in_lose_and_duplicate_no_answer() 
         }
     }
     let duplicated = fresh.values().filter(|n| **n > 1).count();
-    let unacknowledged = stored.keys().filter(|p| p.starts_with("load-") && !fresh.contains_key(p.as_str())).count();
-    let mut ms: Vec<f64> = tallies.iter().flat_map(|t| t.render_ms.iter().copied()).collect();
+    let unacknowledged = stored
+        .keys()
+        .filter(|p| p.starts_with("load-") && !fresh.contains_key(p.as_str()))
+        .count();
+    let mut ms: Vec<f64> = tallies
+        .iter()
+        .flat_map(|t| t.render_ms.iter().copied())
+        .collect();
     ms.sort_by(f64::total_cmp);
     assert!(ms.len() >= 20, "only {} renders", ms.len());
     let pct = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
@@ -1076,6 +1157,9 @@ fn twenty_clients_with_hostile_requests_mixed_in_lose_and_duplicate_no_answer() 
     eprintln!("load: {figures}");
     std::fs::write(artifacts().join("load.json"), figures.to_string()).unwrap();
     assert_eq!((lost, duplicated, unacknowledged), (0, 0, 0), "{figures}");
-    assert!(fresh.len() >= 5 && conflicts >= 1, "too few answers to judge: {figures}");
+    assert!(
+        fresh.len() >= 5 && conflicts >= 1,
+        "too few answers to judge: {figures}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

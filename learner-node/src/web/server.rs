@@ -175,7 +175,11 @@ struct Admitted {
 impl Drop for Admitted {
     fn drop(&mut self) {
         // Counters only: a panic elsewhere cannot leave them half-updated, so a poisoned lock is safe to use.
-        let mut open = self.shared.open.lock().unwrap_or_else(PoisonError::into_inner);
+        let mut open = self
+            .shared
+            .open
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
         open.total = open.total.saturating_sub(1);
         if let Some(n) = open.per_client.get_mut(&self.ip) {
             *n -= 1;
@@ -223,7 +227,9 @@ impl Shared {
                     // The handler's value wins over the server's default of the same name.
                     headers.insert(n, v);
                 }
-                _ => tracing::warn!(header = %name, "a response header that is not valid HTTP was left out"),
+                _ => {
+                    tracing::warn!(header = %name, "a response header that is not valid HTTP was left out")
+                }
             }
         }
         if close {
@@ -259,33 +265,37 @@ impl Shared {
             );
         }
         let (parts, body) = req.into_parts();
-        let body = match tokio::time::timeout(
-            self.limits.body_timeout,
-            Limited::new(body, max).collect(),
-        )
-        .await
-        {
-            Err(_) => {
-                let s = self.limits.body_timeout.as_secs_f64();
-                return self.finish(
-                    Response::error(408, format!("the request body did not arrive within {s:.0} s")),
-                    true,
-                );
-            }
-            Ok(Err(e)) if e.is::<http_body_util::LengthLimitError>() => {
-                return self.finish(
-                    Response::error(413, format!("the request body is over the page's limit of {max} bytes")),
-                    true,
-                )
-            }
-            Ok(Err(e)) => {
-                return self.finish(
-                    Response::error(400, format!("the request body could not be read: {e}")),
-                    true,
-                )
-            }
-            Ok(Ok(c)) => c.to_bytes().to_vec(),
-        };
+        let body =
+            match tokio::time::timeout(self.limits.body_timeout, Limited::new(body, max).collect())
+                .await
+            {
+                Err(_) => {
+                    let s = self.limits.body_timeout.as_secs_f64();
+                    return self.finish(
+                        Response::error(
+                            408,
+                            format!("the request body did not arrive within {s:.0} s"),
+                        ),
+                        true,
+                    );
+                }
+                Ok(Err(e)) if e.is::<http_body_util::LengthLimitError>() => {
+                    return self.finish(
+                        Response::error(
+                            413,
+                            format!("the request body is over the page's limit of {max} bytes"),
+                        ),
+                        true,
+                    )
+                }
+                Ok(Err(e)) => {
+                    return self.finish(
+                        Response::error(400, format!("the request body could not be read: {e}")),
+                        true,
+                    )
+                }
+                Ok(Ok(c)) => c.to_bytes().to_vec(),
+            };
         let request = Request {
             method: parts.method.as_str().to_string(),
             target: parts
@@ -309,7 +319,9 @@ impl Shared {
         let handler = self.handler.clone();
         let resp = tokio::task::spawn_blocking(move || run_handler(&*handler, &request))
             .await
-            .unwrap_or_else(|e| Response::error(500, format!("the server failed on this request: {e}")));
+            .unwrap_or_else(|e| {
+                Response::error(500, format!("the server failed on this request: {e}"))
+            });
         self.finish(resp, last)
     }
 }
@@ -576,7 +588,11 @@ mod tests {
             if req.path() == "/panic" {
                 panic!("on purpose");
             }
-            Response::new(200, "text/plain", format!("{} {} {}", req.method, req.target, req.body.len()))
+            Response::new(
+                200,
+                "text/plain",
+                format!("{} {} {}", req.method, req.target, req.body.len()),
+            )
         }
         fn panicked(&self, _: &Request, message: &str) -> Response {
             Response::error(500, format!("NOT done: {message}"))
@@ -610,13 +626,26 @@ mod tests {
         });
         let port = s.local_addr().port();
         for _ in 0..3 {
-            let r = exchange(port, b"GET /panic HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+            let r = exchange(
+                port,
+                b"GET /panic HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+            );
             assert!(r.starts_with("HTTP/1.1 500"), "{r}");
             assert!(r.contains("NOT done: on purpose"), "{r}");
-            assert!(r.to_ascii_lowercase().contains("x-content-type-options: nosniff"), "{r}");
+            assert!(
+                r.to_ascii_lowercase()
+                    .contains("x-content-type-options: nosniff"),
+                "{r}"
+            );
         }
-        let r = exchange(port, b"GET /ok HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
-        assert!(r.starts_with("HTTP/1.1 200") && r.ends_with("GET /ok 0"), "{r}");
+        let r = exchange(
+            port,
+            b"GET /ok HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(
+            r.starts_with("HTTP/1.1 200") && r.ends_with("GET /ok 0"),
+            "{r}"
+        );
         s.stop();
     }
 
@@ -631,7 +660,8 @@ mod tests {
         assert!(r.starts_with("HTTP/1.1 413"), "{r}");
         assert!(r.contains("over the page's limit of 65536 bytes"), "{r}");
         // Chunked: counted as it arrives.
-        let mut chunked = b"POST /a HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n".to_vec();
+        let mut chunked =
+            b"POST /a HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n".to_vec();
         for _ in 0..20 {
             chunked.extend_from_slice(b"1000\r\n");
             chunked.extend(std::iter::repeat_n(b'x', 4096));
@@ -668,17 +698,28 @@ mod tests {
         assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
         assert!(!r.contains("200 OK"), "{r}");
         // A body that never arrives: 408.
-        let r = exchange(port, b"POST /a HTTP/1.1\r\nHost: x\r\nContent-Length: 10\r\n\r\nab");
+        let r = exchange(
+            port,
+            b"POST /a HTTP/1.1\r\nHost: x\r\nContent-Length: 10\r\n\r\nab",
+        );
         assert!(r.starts_with("HTTP/1.1 408"), "{r}");
         // Three idle connections are the limit for one address; the fourth is told why.
-        let idle: Vec<Std> = (0..3).map(|_| Std::connect(("127.0.0.1", port)).unwrap()).collect();
+        let idle: Vec<Std> = (0..3)
+            .map(|_| Std::connect(("127.0.0.1", port)).unwrap())
+            .collect();
         std::thread::sleep(Duration::from_millis(100));
         let r = exchange(port, b"GET /a HTTP/1.1\r\nHost: x\r\n\r\n");
-        assert!(r.starts_with("HTTP/1.1 503") && r.contains("limit for one client"), "{r}");
+        assert!(
+            r.starts_with("HTTP/1.1 503") && r.contains("limit for one client"),
+            "{r}"
+        );
         drop(idle);
         // Their places are freed when they time out or close.
         std::thread::sleep(Duration::from_millis(500));
-        let r = exchange(port, b"GET /a HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        let r = exchange(
+            port,
+            b"GET /a HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
         assert!(r.starts_with("HTTP/1.1 200"), "{r}");
         s.stop();
     }
