@@ -75,6 +75,10 @@ pub struct UiConfig {
     /// written out: not to config.json, the recording or `config show`.
     #[serde(skip_serializing)]
     pub token: String,
+    /// A file whose first line is the token, for a learner with no terminal to
+    /// show a random one on (systemd, docker): e.g. made by
+    /// `openssl rand -hex 16 > /etc/prefview/ui-token`, mode 600.
+    pub token_file: Option<PathBuf>,
     /// Extra `host[:port]` values accepted in the Host header (e.g. `inspect-pc.lab:8765`).
     pub allowed_hosts: Vec<String>,
     /// Size of the rendered views, pixels.
@@ -90,6 +94,7 @@ impl Default for UiConfig {
             bind: "127.0.0.1".into(),
             port: 8765,
             token: String::new(),
+            token_file: None,
             allowed_hosts: vec![],
             render_width: 256,
             render_height: 192,
@@ -115,6 +120,9 @@ impl UiConfig {
         }
         if !self.token.is_empty() && self.token.len() < 16 {
             bail!("ui.token must be at least 16 characters (or empty for a random one)");
+        }
+        if !self.token.is_empty() && self.token_file.is_some() {
+            bail!("ui.token and ui.token_file are both set: keep one of them");
         }
         Ok(())
     }
@@ -310,6 +318,32 @@ fn constant_time_eq(a: &str, b: &str) -> bool {
             .zip(b.bytes())
             .fold(0u8, |acc, (x, y)| acc | (x ^ y))
             == 0
+}
+
+/// The token of `ui.token` or `ui.token_file`, if either is set.
+fn configured_token(cfg: &UiConfig) -> anyhow::Result<Option<String>> {
+    if !cfg.token.is_empty() {
+        return Ok(Some(cfg.token.clone()));
+    }
+    let Some(file) = &cfg.token_file else {
+        return Ok(None);
+    };
+    let text = std::fs::read_to_string(file).with_context(|| {
+        format!(
+            "ui.token_file {} cannot be read; create it with e.g. `openssl rand -hex 16 > {}` (mode 600)",
+            file.display(),
+            file.display()
+        )
+    })?;
+    let token = text.lines().next().unwrap_or("").trim();
+    if token.len() < 16 {
+        bail!(
+            "ui.token_file {} holds a token of {} characters; it must be at least 16 (e.g. `openssl rand -hex 16`)",
+            file.display(),
+            token.len()
+        );
+    }
+    Ok(Some(token.to_string()))
 }
 
 fn random_token() -> String {
@@ -796,11 +830,8 @@ impl UiServer {
             anyhow::anyhow!("cannot serve the operator page on {addr}: {e} (another program on the port? set ui.port, or 0 for a free one)")
         })?;
         let port = listener.local_addr().map(|a| a.port()).unwrap_or(cfg.port);
-        let token = if cfg.token.is_empty() {
-            random_token()
-        } else {
-            cfg.token.clone()
-        };
+        let configured = configured_token(cfg)?;
+        let token = configured.clone().unwrap_or_else(random_token);
         let app = Arc::new(App::open(dir, cfg, token.clone(), port)?);
         let limits = Limits {
             workers: cfg.workers,
@@ -817,7 +848,7 @@ impl UiServer {
             address: format!("http://{shown}:{port}/"),
             token,
             port,
-            configured: !cfg.token.is_empty(),
+            configured: configured.is_some(),
             server,
         })
     }
@@ -846,8 +877,8 @@ impl UiServer {
             .is_ok();
         let how = match (on_terminal, self.configured) {
             (true, _) => "its address with the token is on the terminal that started the learner",
-            (false, true) => "open it with #token= and the ui.token of the config after the address",
-            (false, false) => "there is no terminal to show its random token on, so nobody can answer: set ui.token in the config (16 or more characters) and give it to the operator",
+            (false, true) => "open it with #token= and the configured token (ui.token or ui.token_file) after the address",
+            (false, false) => "there is no terminal to show its random token on, so nobody can answer: set ui.token_file (or ui.token) in the config to a secret of 16 or more characters and give it to the operator",
         };
         eprintln!("operator page: {} ({how})", self.address);
     }
@@ -981,6 +1012,39 @@ mod tests {
         assert!(count(&plain, [0, 230, 0]) > 5);
         assert!(count(&plain, [255, 40, 40]) > 5);
         assert!(count(&plain, [255, 220, 0]) > 5);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_token_file_gives_the_token_and_a_short_or_missing_one_is_named() {
+        let d = std::env::temp_dir().join(format!("prefview-web-token-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let file = d.join("ui-token");
+        let cfg = UiConfig {
+            token_file: Some(file.clone()),
+            ..UiConfig::default()
+        };
+        let err = configured_token(&cfg).unwrap_err().to_string();
+        assert!(
+            err.contains("ui.token_file") && err.contains("openssl rand"),
+            "{err}"
+        );
+        std::fs::write(&file, "short\n").unwrap();
+        let err = configured_token(&cfg).unwrap_err().to_string();
+        assert!(
+            err.contains("5 characters") && err.contains("at least 16"),
+            "{err}"
+        );
+        std::fs::write(&file, "0123456789abcdef0123\nignored\n").unwrap();
+        assert_eq!(
+            configured_token(&cfg).unwrap().as_deref(),
+            Some("0123456789abcdef0123")
+        );
+        let both = UiConfig {
+            token: "x".repeat(16),
+            ..cfg
+        };
+        assert!(both.check().unwrap_err().to_string().contains("keep one"));
         let _ = std::fs::remove_dir_all(&d);
     }
 
