@@ -588,6 +588,9 @@ mod tests {
             if req.path() == "/panic" {
                 panic!("on purpose");
             }
+            if req.path() == "/big" {
+                return Response::new(200, "application/octet-stream", vec![7u8; BIG]);
+            }
             Response::new(
                 200,
                 "text/plain",
@@ -598,6 +601,8 @@ mod tests {
             Response::error(500, format!("NOT done: {message}"))
         }
     }
+
+    const BIG: usize = 64 << 20;
 
     fn server(limits: Limits) -> HttpServer {
         HttpServer::serve(
@@ -721,6 +726,53 @@ mod tests {
             b"GET /a HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
         );
         assert!(r.starts_with("HTTP/1.1 200"), "{r}");
+        s.stop();
+    }
+
+    #[test]
+    fn a_client_that_does_not_read_its_response_is_cut_off_after_the_write_timeout() {
+        let s = server(Limits {
+            write_timeout: Duration::from_millis(300),
+            ..Limits::default()
+        });
+        let port = s.local_addr().port();
+        let mut c = Std::connect(("127.0.0.1", port)).unwrap();
+        c.write_all(b"GET /big HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            .unwrap();
+        // Socket buffers take a few MB; the rest of the 64 MB waits for a reader that never comes.
+        std::thread::sleep(Duration::from_millis(1500));
+        c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut got = 0usize;
+        let mut buf = vec![0u8; 1 << 20];
+        loop {
+            match c.read(&mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => got += n,
+            }
+        }
+        assert!(
+            got < BIG / 2,
+            "{got} bytes arrived: the stalled write was not cut off"
+        );
+        let r = exchange(
+            port,
+            b"GET /ok HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(r.starts_with("HTTP/1.1 200"), "{r}");
+        s.stop();
+    }
+
+    #[test]
+    fn a_keep_alive_connection_closes_after_its_request_limit() {
+        let s = server(Limits {
+            max_requests_per_connection: 2,
+            ..Limits::default()
+        });
+        let port = s.local_addr().port();
+        let one = b"GET /n HTTP/1.1\r\nHost: x\r\n\r\n";
+        let r = exchange(port, &[&one[..], &one[..], &one[..]].concat());
+        assert_eq!(r.matches("HTTP/1.1 200").count(), 2, "{r}");
+        assert!(r.to_ascii_lowercase().contains("connection: close"), "{r}");
         s.stop();
     }
 }
