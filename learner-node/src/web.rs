@@ -933,11 +933,9 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_roi_is_tinted_on_demand_and_the_path_is_drawn_in_order() {
+    /// A page over `d` (its store `d/p.sqlite`) and the pattern service's description.
+    fn app_in(d: &Path) -> App {
         use protocol::ControlService;
-        let d = std::env::temp_dir().join(format!("prefview-web-unit-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
         let description = protocol::testing::PatternService::default()
             .describe()
             .unwrap();
@@ -949,9 +947,8 @@ mod tests {
             cx: 32.0,
             cy: 24.0,
         };
-        let target = Point3::new(0.3, 0.0, 0.0);
-        let app = App {
-            dir: d.clone(),
+        App {
+            dir: d.to_path_buf(),
             stores: StorePool {
                 path: d.join("p.sqlite"),
                 idle: Mutex::new(vec![]),
@@ -962,9 +959,62 @@ mod tests {
             token: "t".repeat(16),
             hosts: vec![],
             k,
-            target,
+            target: Point3::new(0.3, 0.0, 0.0),
             initial: (0.0, 60.0, 0.5),
+        }
+    }
+
+    #[test]
+    fn a_panic_while_answering_says_not_stored_unless_its_key_was_stored() {
+        use server::Handler;
+        let d = std::env::temp_dir().join(format!("prefview-web-panic-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        let mut store = Store::open(&d.join("p.sqlite")).unwrap();
+        let a = store.add_segment(0, &[1], 0.0).unwrap();
+        let b = store.add_segment(0, &[2], 0.0).unwrap();
+        let q = crate::store::Question {
+            pair: "p1".into(),
+            segment_a: a,
+            segment_b: b,
+            model_ids: vec![],
+            created: 0.0,
         };
+        store.post_question(&q, &serde_json::json!({})).unwrap();
+        let app = app_in(&d);
+        let req = |target: &str| Request {
+            method: "POST".into(),
+            target: target.into(),
+            headers: vec![],
+            body: br#"{"pair":"p1","choice":"right","key":"K"}"#.to_vec(),
+            peer: std::net::Ipv4Addr::LOCALHOST.into(),
+        };
+        let r = app.panicked(&req("/api/answer"), "boom");
+        let body = String::from_utf8_lossy(&r.body).to_string();
+        assert_eq!(r.status, 500, "{body}");
+        assert!(
+            body.contains("NOT stored") && body.contains("boom"),
+            "{body}"
+        );
+        // Had the failure come after the commit, the page is told it is stored, and what.
+        store.answer("p1", 0.0, "web", "K").unwrap();
+        let r = app.panicked(&req("/api/answer"), "boom");
+        let body = String::from_utf8_lossy(&r.body).to_string();
+        assert_eq!(r.status, 200, "{body}");
+        assert!(
+            body.contains(r#""stored":true"#) && body.contains(r#""choice":"right""#),
+            "{body}"
+        );
+        let r = app.panicked(&req("/api/state"), "boom");
+        assert_eq!(r.status, 500);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn the_roi_is_tinted_on_demand_and_the_path_is_drawn_in_order() {
+        let d = std::env::temp_dir().join(format!("prefview-web-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let app = app_in(&d);
         // ROI: a 3 cm square of the plane around the target.
         let mut roi = HashSet::new();
         for i in -5..5 {
