@@ -170,7 +170,33 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
     b.screenshot(&shots.join("04-after-four.png"));
     // The session trains, runs its online round on the arm and posts two more.
     answer(&mut b, 5, &|b| b.key("1", "Digit1", 49));
-    answer(&mut b, 6, &|b| b.click("#equal"));
+    // The sixth pair is answered elsewhere first (another tab, a colleague's
+    // curl): the page's press is refused, and the page shows the stored choice.
+    b.wait_for(
+        "!document.querySelector('#left').disabled",
+        Duration::from_secs(120),
+        "the sixth question",
+    );
+    let title = b.eval("document.title");
+    let sixth = title
+        .as_str()
+        .unwrap()
+        .trim_start_matches("PrefView — ")
+        .to_string();
+    let (code, body) = http(
+        port_of(&url),
+        "POST",
+        "/api/answer",
+        &[("X-PrefView-Token", token)],
+        &format!(r#"{{"pair":"{sixth}","choice":"right","key":"elsewhere"}}"#),
+    );
+    assert_eq!(code, 200, "{body}");
+    b.click("#equal");
+    b.wait_for(
+        "document.querySelector('#status').textContent.includes('\"right is better\" is stored')",
+        Duration::from_secs(30),
+        "the stored choice shown",
+    );
     b.screenshot(&shots.join("05-done.png"));
     let latencies = b.eval("window.prefview.latencies");
     let mut l: Vec<f64> = latencies
@@ -193,10 +219,13 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
 
     let (status, out) = learner.finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
-    // Every answer is in the store, once, as the page sent it.
+    // Every answer is in the store, once, as the page sent it; the sixth as sent elsewhere.
     let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
     let prefs = store.preferences().unwrap();
     assert_eq!(prefs.len(), 6, "{prefs:?}");
+    assert_eq!(answered.as_array().unwrap().len(), 5, "{answered}");
+    let p6 = prefs.iter().find(|p| p.pair == sixth).unwrap();
+    assert_eq!(p6.mu, 0.0, "{p6:?}");
     for a in answered.as_array().unwrap() {
         let p = prefs
             .iter()
