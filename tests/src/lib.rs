@@ -243,3 +243,32 @@ pub fn skip_or_fail(capability: &str, why: &str) {
         );
     }
 }
+
+/// Colour captures (not ROI masks) in a session's capture cache.
+pub fn colour_captures(session: &std::path::Path) -> usize {
+    std::fs::read_dir(session.join("captures"))
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .filter(|e| {
+                    let n = e.file_name().to_string_lossy().into_owned();
+                    n.ends_with(".png") && !n.ends_with("-roi.png")
+                })
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+/// Waits until the session at `session` has cached `n` colour captures: a
+/// readiness signal instead of a fixed sleep. Panics after `timeout`.
+pub fn wait_for_captures(session: &std::path::Path, n: usize, timeout: std::time::Duration) {
+    let started = std::time::Instant::now();
+    while colour_captures(session) < n {
+        assert!(
+            started.elapsed() < timeout,
+            "{} has {} of {n} captures after {timeout:?}",
+            session.display(),
+            colour_captures(session)
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}

@@ -165,7 +165,8 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     // Real-time motion, so the session is mid-move when the cable is cut.
     let control_cfg = small_control_config(&dir, 1.0);
     let (mut learner, _control, session) = start_two_hosts(&pair, &dir, &control_cfg, 3);
-    std::thread::sleep(Duration::from_secs(3));
+    // Mid-session: once the first captures are in.
+    tests::wait_for_captures(&session, 2, Duration::from_secs(60));
     pair.set_link_a(false).unwrap();
     let t = std::time::Instant::now();
     learner.wait_for_line(
@@ -180,9 +181,9 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     let (status, out) = learner.finish(Duration::from_secs(400));
     assert!(status.success(), "{out}");
     assert!(out.contains("| RLHF (ours) |"), "{out}");
-    // The cut was noticed by the heartbeat, not after DDS's lease.
+    // The cut was noticed by the heartbeat (1 s peer timeout), not after DDS's lease.
     assert!(
-        noticed < Duration::from_secs(5),
+        noticed < Duration::from_secs(2),
         "noticed after {noticed:?}"
     );
     // Nothing lost: every capture the session made is in its cache and in its recording.

@@ -208,7 +208,7 @@ fn ctrl_c_stops_demo_and_control_node_cleanly() {
     );
     let mut demo = Proc::spawn(cmd);
     demo.wait_for_line("control-node serving", Duration::from_secs(30));
-    std::thread::sleep(Duration::from_millis(2500));
+    tests::wait_for_captures(&session, 2, Duration::from_secs(60));
     demo.signal(libc::SIGINT);
     let t = Instant::now();
     let (status, out) = demo.finish(Duration::from_secs(20));
@@ -219,8 +219,8 @@ fn ctrl_c_stops_demo_and_control_node_cleanly() {
         "the control node was not stopped cleanly:\n{out}"
     );
     // What was captured before the stop is kept.
-    let kept = std::fs::read_dir(session.join("captures")).unwrap().count();
-    assert!(kept >= 2, "{kept} files in the capture cache");
+    let kept = tests::colour_captures(&session);
+    assert!(kept >= 2, "{kept} colour captures in the cache");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -234,7 +234,7 @@ fn crash_of_the_control_node_is_reported_not_hung() {
     );
     let mut demo = Proc::spawn(cmd);
     demo.wait_for_line("control-node serving", Duration::from_secs(30));
-    std::thread::sleep(Duration::from_millis(1000));
+    tests::wait_for_captures(&dir.join("s"), 1, Duration::from_secs(60));
     // Find the child control node and kill it hard.
     let out = Command::new("pgrep")
         .args(["-P", &demo.child.id().to_string()])
@@ -344,7 +344,8 @@ fn control_node_killed_mid_session_pauses_it_and_restarting_it_resumes() {
         .arg("--config")
         .arg(small_learner_config(&dir, 3));
     let mut learner = Proc::spawn(learner);
-    std::thread::sleep(Duration::from_millis(2500));
+    // Mid-session: once it has captured something.
+    tests::wait_for_captures(&dir.join("s"), 2, Duration::from_secs(60));
     control.signal(libc::SIGKILL);
     drop(control);
     learner.wait_for_line(

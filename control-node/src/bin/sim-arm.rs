@@ -179,9 +179,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         effort: vec![0.0],
                     });
                 }
-                // A second after the goal ended: its settle and capture still see the driver.
-                if silence_after.is_some_and(|n| ended >= n)
-                    && since.elapsed() > Duration::from_secs(1)
+                // A second after the goal ended (its settle and capture still see
+                // the driver), and from then on for good: the driver died.
+                if silenced
+                    || (silence_after.is_some_and(|n| ended >= n)
+                        && since.elapsed() > Duration::from_secs(1))
                 {
                     if !silenced {
                         println!(
