@@ -177,6 +177,23 @@ fn segment_segment_distance(
     ((p1 + d1 * s) - (p2 + d2 * t)).norm()
 }
 
+/// Distances from 9 points along the axis of `c` to the box `(pose, half extents)`.
+fn tile_distances<'a>(
+    c: &'a Capsule,
+    (pose, half): &'a (Isometry3<f64>, Vector3<f64>),
+) -> impl Iterator<Item = f64> + 'a {
+    let inv = pose.inverse();
+    (0..=8).map(move |s| {
+        let p = inv * (c.a + (c.b - c.a) * (s as f64 / 8.0));
+        let q = Point3::new(
+            p.x.clamp(-half.x, half.x),
+            p.y.clamp(-half.y, half.y),
+            p.z.clamp(-half.z, half.z),
+        );
+        (p - q).norm()
+    })
+}
+
 /// Collision model of the cell.
 #[derive(Debug, Clone)]
 pub struct CollisionModel {
@@ -215,18 +232,9 @@ impl CollisionModel {
                     ),
                 ));
             }
-            for (k, (pose, half)) in self.boxes.iter().enumerate() {
-                let inv = pose.inverse();
-                for s in 0..=8 {
-                    let p = inv * (c.a + (c.b - c.a) * (s as f64 / 8.0));
-                    let q = Point3::new(
-                        p.x.clamp(-half.x, half.x),
-                        p.y.clamp(-half.y, half.y),
-                        p.z.clamp(-half.z, half.z),
-                    );
-                    if (p - q).norm() < c.radius + self.clearance {
-                        return Some((LINKS[i], format!("touches tile {k}")));
-                    }
+            for (k, tile) in self.boxes.iter().enumerate() {
+                if tile_distances(c, tile).any(|d| d < c.radius + self.clearance) {
+                    return Some((LINKS[i], format!("touches tile {k}")));
                 }
             }
         }
@@ -250,16 +258,9 @@ impl CollisionModel {
             // The tiles are tested at 9 points along the axis: a point between
             // two of them is at most half their spacing from one.
             let half_spacing = (c.b - c.a).norm() / 16.0;
-            for (pose, half) in &self.boxes {
-                let inv = pose.inverse();
-                for s in 0..=8 {
-                    let p = inv * (c.a + (c.b - c.a) * (s as f64 / 8.0));
-                    let q = Point3::new(
-                        p.x.clamp(-half.x, half.x),
-                        p.y.clamp(-half.y, half.y),
-                        p.z.clamp(-half.z, half.z),
-                    );
-                    m = m.min((p - q).norm() - half_spacing - c.radius - self.clearance);
+            for tile in &self.boxes {
+                for d in tile_distances(c, tile) {
+                    m = m.min(d - half_spacing - c.radius - self.clearance);
                 }
             }
         }

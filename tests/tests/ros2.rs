@@ -578,29 +578,9 @@ fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
 
 #[test]
 fn ur_backend_reports_a_protective_stop_as_an_arm_fault_and_recovers() {
-    use protocol::shm::{ShmClient, ShmConfig};
-    use protocol::{ControlClient, ControlError, Timeouts};
-    let dir = tempdir("ur-abort");
-    let domain = 200 + ((std::process::id() + 7) % 30) as u16;
-    let cfg = ur_control_config(&dir, domain, 20.0);
-    let mut sim = Command::new(bin("sim-arm"));
-    sim.arg("--config")
-        .arg(&cfg)
-        .args(["--abort-goal", "2", "--error-code", "-4"]);
-    let mut sim = Proc::spawn(sim);
-    sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
-    let prefix = unique_prefix("urabort");
-    let mut control = Command::new(bin("control-node"));
-    control
-        .args(["serve", "--prefix", &prefix, "--config"])
-        .arg(&cfg);
-    let mut control = Proc::spawn(control);
-    control.wait_for_line("control-node serving", Duration::from_secs(30));
-    let transport =
-        ShmClient::connect(&ShmConfig::new(&prefix), Duration::from_secs(10)).expect("connect");
-    let mut client = ControlClient::new(transport, Timeouts::default());
-    let d = client.describe().unwrap();
-    assert_eq!(d.backend, "ur");
+    use protocol::ControlError;
+    let mut cell = UrCell::start("ur-abort", 7, &["--abort-goal", "2", "--error-code", "-4"]);
+    let (client, d) = (&mut cell.client, cell.description.clone());
     let first = client
         .move_and_capture(d.candidates[0].id)
         .expect("goal 1 runs");
@@ -609,7 +589,8 @@ fn ur_backend_reports_a_protective_stop_as_an_arm_fault_and_recovers() {
             reason.contains("Aborted")
                 && reason.contains("error code -4")
                 && reason.contains("PATH_TOLERANCE_VIOLATED")
-                && reason.contains("injected fault"),
+                && reason.contains("injected fault")
+                && reason.contains("the arm is at rest"),
             "{reason}"
         ),
         other => panic!("expected ArmFault for the aborted goal, got {other:?}"),
@@ -620,7 +601,7 @@ fn ur_backend_reports_a_protective_stop_as_an_arm_fault_and_recovers() {
         .expect("goal 3 runs");
     assert_ne!(first.meta.joint_positions, third.meta.joint_positions);
     assert_eq!(third.meta.viewpoint_id, d.candidates[2].id);
-    let _ = std::fs::remove_dir_all(&dir);
+    cell.finish();
 }
 
 const SEP: &str =

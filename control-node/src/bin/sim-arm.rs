@@ -246,28 +246,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 };
                 let _ = info.publish(CameraInfo::pinhole(&k, header.clone()));
                 let bad = bad_after.is_some_and(|n| ended >= n);
-                let _ = image.publish(if bad {
-                    // step · height wraps to a few bytes in 32 bits.
-                    let step = (u32::MAX / k.height.max(1)) + 1;
-                    RosImage {
-                        header,
-                        height: k.height,
-                        width: k.width,
-                        encoding: "rgb8".into(),
-                        is_bigendian: 0,
-                        step,
-                        data: vec![0; (k.width * 3) as usize],
-                    }
+                // A bad image: step · height wraps to a few bytes in 32 bits.
+                let (step, data) = if bad {
+                    (
+                        (u32::MAX / k.height.max(1)) + 1,
+                        vec![0; (k.width * 3) as usize],
+                    )
                 } else {
-                    RosImage {
-                        header,
-                        height: k.height,
-                        width: k.width,
-                        encoding: "rgb8".into(),
-                        is_bigendian: 0,
-                        step: k.width * 3,
-                        data: px.clone(),
-                    }
+                    (k.width * 3, px.clone())
+                };
+                let _ = image.publish(RosImage {
+                    header,
+                    height: k.height,
+                    width: k.width,
+                    encoding: "rgb8".into(),
+                    is_bigendian: 0,
+                    step,
+                    data,
                 });
                 if let Some(d) = period.checked_sub(t.elapsed()) {
                     std::thread::sleep(d);
