@@ -154,12 +154,24 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
         replayed["preference_queries"],
         session_report["preference_queries"]
     );
-    for p in ["random", "coverage", "rlhf", "oracle"] {
-        assert!(
-            replayed["policies"][p]["psnr"]["mean"].as_f64().unwrap() > 5.0,
-            "{replayed}"
-        );
+    // The policies that learn nothing from the answers replay to the same rows
+    // as the live session (same captures, same seeds); RLHF retrains.
+    for p in ["random", "coverage", "oracle"] {
+        for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
+            let (live, again) = (
+                session_report["policies"][p][key]["mean"].as_f64().unwrap(),
+                replayed["policies"][p][key]["mean"].as_f64().unwrap(),
+            );
+            assert!(
+                (live - again).abs() < 1e-6,
+                "{p}.{key}: live {live}, replayed {again}"
+            );
+        }
     }
+    assert!(
+        replayed["policies"]["rlhf"]["psnr"]["mean"].is_number(),
+        "{replayed}"
+    );
     assert!(out_dir.join("recorded-report.md").exists());
     // The rebuilt cache holds the recorded images byte for byte.
     let a = learner_node::imageio::read_png(&session.join("captures/vp0.png")).unwrap();

@@ -35,7 +35,6 @@ fn demo_runs_a_session_and_writes_its_directory() {
         }
         assert!(p["lpips"].is_null(), "LPIPS must be null without weights");
         assert!(p["path_length_m"]["mean"].as_f64().unwrap() > 0.05);
-        assert!(p["psnr"]["mean"].as_f64().unwrap() > 8.0, "{policy}: {p}");
     }
     // 4 initial questions + 2 in the online round.
     assert_eq!(report["preference_queries"], 6);
@@ -73,6 +72,51 @@ fn demo_runs_a_session_and_writes_its_directory() {
         })
         .count();
     assert_eq!(pngs, candidates + d["evaluation"].as_array().unwrap().len());
+    // Independent floors, scored the same way against each ground truth: a
+    // flat mid-grey image, and a flat image of the ground truth's own mean
+    // colour. Printed, not asserted: the small test reconstructions score
+    // below both (measured 16.2 dB against 17.7 and 18.8 dB), which is the
+    // fidelity problem, not a test to pass yet.
+    let floors: Vec<(f64, f64)> = d["evaluation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| {
+            let id = v["id"].as_u64().unwrap();
+            let (_, _, ch, rgb) =
+                learner_node::imageio::read_png(&session.join(format!("captures/vp{id}.png")))
+                    .unwrap();
+            assert_eq!(ch, 3);
+            let n = (rgb.len() / 3) as f64;
+            let mean: Vec<u8> = (0..3)
+                .map(|c| {
+                    (rgb.iter()
+                        .skip(c)
+                        .step_by(3)
+                        .map(|&x| x as f64)
+                        .sum::<f64>()
+                        / n)
+                        .round() as u8
+                })
+                .collect();
+            let flat: Vec<u8> = (0..rgb.len()).map(|i| mean[i % 3]).collect();
+            let grey = vec![128u8; rgb.len()];
+            (
+                learner_node::metrics::psnr(&grey, &rgb, None).unwrap(),
+                learner_node::metrics::psnr(&flat, &rgb, None).unwrap(),
+            )
+        })
+        .collect();
+    let k = floors.len() as f64;
+    let grey = floors.iter().map(|f| f.0).sum::<f64>() / k;
+    let mean_colour = floors.iter().map(|f| f.1).sum::<f64>() / k;
+    for policy in ["random", "coverage", "rlhf", "oracle"] {
+        let psnr = report["policies"][policy]["psnr"]["mean"].as_f64().unwrap();
+        eprintln!(
+            "{policy}: {psnr:.2} dB; flat mid-grey {grey:.2} dB, flat mean colour {mean_colour:.2} dB"
+        );
+        assert!(psnr > 8.0, "{policy}: {psnr:.2} dB");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

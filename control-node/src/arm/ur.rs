@@ -258,6 +258,20 @@ impl UrArm {
             );
         }
         tracing::info!(action = %cfg.controller_action, joints = %cfg.joint_states_topic, "UR driver found");
+        // A goal left by a control node that died mid-move would keep the arm
+        // moving unsupervised: cancel whatever runs, and start only at rest.
+        let cancelled = block_on_timeout(
+            arm.action.async_cancel_goal(GoalId::ZERO, RosTime::ZERO),
+            Duration::from_secs(2),
+        );
+        if !matches!(cancelled, Some(Ok(_))) {
+            tracing::warn!(action = %cfg.controller_action, "the driver did not answer a cancel of leftover goals");
+        }
+        if let Err(why) = arm.wait_for_rest(Duration::from_secs(5)) {
+            anyhow::bail!(
+                "the arm is not at rest at start ({why}): a goal from before may still run; stop it from the teach pendant"
+            );
+        }
         Ok(arm)
     }
 

@@ -169,7 +169,10 @@ impl Services {
         let prefix = config.prefix.trim_end_matches('/').to_string();
         let node_name =
             NodeName::new(&format!("prefview-{role}")).map_err(ice("node name".into()))?;
+        // An explicit configuration: iceoryx2 then looks for no config file
+        // (and prints no "No config file was loaded" at every start).
         let node = NodeBuilder::new()
+            .config(&iceoryx2::config::Config::default())
             .name(&node_name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Flavour>()
