@@ -198,7 +198,7 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
             };
             let server = ShmServer::bind(&shm)
                 .with_context(|| format!("cannot serve on shm prefix '{}'", cfg.shm.prefix))?;
-            let mut service = backend_service(cfg)?;
+            let mut service = backend_service(cfg, &options.stop)?;
             tracing::info!(prefix = %cfg.shm.prefix, backend = ?cfg.arm.backend, "control-node serving over iceoryx2");
             serve(server, &mut *service, &options)?
         }
@@ -212,7 +212,7 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
                     ros.namespace, ros.domain_id
                 )
             })?;
-            let mut service = backend_service(cfg)?;
+            let mut service = backend_service(cfg, &options.stop)?;
             tracing::info!(namespace = %ros.namespace, domain = ros.domain_id, backend = ?cfg.arm.backend, "control-node serving over ROS 2");
             serve(server, &mut *service, &options)?
         }
@@ -225,10 +225,15 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn backend_service(cfg: &Config) -> anyhow::Result<Box<dyn protocol::ControlService>> {
+/// The service of `cfg`'s backend; the UR backend cancels a running goal as
+/// soon as `stop` is set (Ctrl-C, SIGTERM), not only between requests.
+fn backend_service(
+    cfg: &Config,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<Box<dyn protocol::ControlService>> {
     Ok(match cfg.arm.backend {
         Backend::Sim => Box::new(rig::sim_service(cfg)?),
-        Backend::Ur => Box::new(rig::ur_service(cfg)?),
+        Backend::Ur => Box::new(rig::ur_service(cfg, stop.clone())?),
     })
 }
 

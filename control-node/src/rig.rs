@@ -1,6 +1,7 @@
 //! Builds the whole simulated cell from a configuration: robot, scene,
 //! camera, viewpoint set and the service over them.
 
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -88,13 +89,14 @@ pub fn sim_service(cfg: &Config) -> anyhow::Result<ArmService> {
 }
 
 /// Everything for `control-node serve --arm ur`: the same viewpoint set and
-/// limits, the real arm and camera over ROS 2.
-pub fn ur_service(cfg: &Config) -> anyhow::Result<ArmService> {
+/// limits, the real arm and camera over ROS 2. Setting `stop` cancels a
+/// running move at once.
+pub fn ur_service(cfg: &Config, stop: Arc<AtomicBool>) -> anyhow::Result<ArmService> {
     let scene = scene(cfg)?;
     let robot = robot(cfg, &scene).context("cannot set up the arm")?;
     let ros = cfg.ros2.resolve()?;
     let names = robot.limits.names.clone();
-    let arm = crate::arm::ur::UrArm::connect(&ros, &cfg.ur, &names, cfg.arm.settle_s)?;
+    let arm = crate::arm::ur::UrArm::connect(&ros, &cfg.ur, &names, cfg.arm.settle_s, stop)?;
     let k = intrinsics(cfg);
     let camera = crate::arm::ur::UrCamera::connect(
         &ros,

@@ -425,6 +425,40 @@ fn a_move_still_running_at_the_learners_deadline_is_cancelled_on_the_driver() {
 }
 
 #[test]
+fn ctrl_c_of_the_control_node_mid_move_cancels_the_goal_before_it_exits() {
+    let UrCell {
+        mut sim,
+        control,
+        mut client,
+        description,
+        dir,
+    } = UrCell::start("ur-sigint", 13, &["--stall-goal", "1"]);
+    let id = description.candidates[0].id;
+    let mover = std::thread::spawn(move || client.move_and_capture(id));
+    sim.wait_for_line("sim-arm goal 1 accepted", Duration::from_secs(20));
+    let t = std::time::Instant::now();
+    control.signal(libc::SIGINT);
+    let (status, out) = control.finish(Duration::from_secs(20));
+    assert!(status.success(), "{out}");
+    assert!(
+        t.elapsed() < Duration::from_secs(6),
+        "stopped after {:?}",
+        t.elapsed()
+    );
+    assert!(
+        out.contains("the control node is stopping")
+            && out.contains("the goal was cancelled and the arm is at rest"),
+        "{out}"
+    );
+    // The learner hears of it, one way or the other, and is not left hanging.
+    assert!(mover.join().unwrap().is_err());
+    sim.signal(libc::SIGINT);
+    let (_, sim_out) = sim.finish(Duration::from_secs(10));
+    assert!(sim_out.contains("sim-arm goal 1 canceled"), "{sim_out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
     // The default staleness limit (1 s).
     let mut cell = UrCell::start("ur-stale", 5, &["--silence-joints-after", "1"]);

@@ -18,6 +18,7 @@
 //! `sim-arm` speaks exactly these interfaces, so this backend is tested end to
 //! end without hardware. It is always wrapped in the limits layer.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -174,17 +175,21 @@ pub struct UrArm {
     settle_s: f64,
     /// When the learner stops waiting for the current move (see [`Arm::set_deadline`]).
     deadline: Option<Instant>,
+    /// Set when the control node is told to stop: a running goal is cancelled at once.
+    stop: Arc<AtomicBool>,
     node: Node,
 }
 
 impl UrArm {
     /// Joins the graph and waits for the driver's joint states and its trajectory action.
-    /// `settle_s` is waited after the arm is at rest at the goal (vibrations).
+    /// `settle_s` is waited after the arm is at rest at the goal (vibrations);
+    /// setting `stop` cancels a running goal at once.
     pub fn connect(
         ros: &Ros2Config,
         cfg: &UrSection,
         names: &[String],
         settle_s: f64,
+        stop: Arc<AtomicBool>,
     ) -> anyhow::Result<Self> {
         let (_context, mut node) = join(ros, "prefview_ur_arm")?;
         let mapping = cfg.mapping()?;
@@ -225,6 +230,7 @@ impl UrArm {
             },
             settle_s,
             deadline: None,
+            stop,
             node,
         };
         let wait = Duration::from_secs_f64(cfg.connect_timeout_s);
@@ -472,6 +478,12 @@ impl Arm for UrArm {
                 if t > progress + 1e-6 {
                     (progress, progressed_at) = (t, Instant::now());
                 }
+            }
+            if self.stop.load(Ordering::Relaxed) {
+                let how = self.halt(Some(goal_id));
+                return Err(fault(format!(
+                    "the control node is stopping (Ctrl-C or SIGTERM) during the trajectory on {action}; {how}"
+                )));
             }
             if self.deadline.is_some_and(|d| Instant::now() >= d) {
                 let how = self.halt(Some(goal_id));

@@ -337,6 +337,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 continue;
             };
             goals += 1;
+            println!("sim-arm goal {goals} accepted ({} points)", points.len());
             let before = {
                 let s = state.lock().unwrap();
                 // The controller holds positions and velocities; the UR has no acceleration state.
