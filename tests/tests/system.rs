@@ -437,6 +437,18 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
         );
         std::thread::sleep(Duration::from_millis(100));
     }
+    // What the killed run left: its segments and answers.
+    let store = || learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
+    let segments_before = store().segments().unwrap();
+    assert!(
+        !segments_before.is_empty(),
+        "the killed run stored no segment"
+    );
+    let answered_before = store().preferences().unwrap();
+    assert!(
+        !answered_before.is_empty(),
+        "the killed run stored no answer"
+    );
     let (status, out) = run().finish(Duration::from_secs(300));
     assert!(status.success(), "resumed session failed:\n{out}");
     let report: serde_json::Value =
@@ -444,6 +456,60 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
             .unwrap();
     // Nothing asked twice, nothing lost: exactly the configured questions.
     assert_eq!(report["preference_queries"], 6, "{report}");
+    // Resumed, not redone: every segment and answer from before the kill is
+    // still there, unchanged and not repeated (a run started from scratch
+    // would explore and ask again).
+    let segments_after = store().segments().unwrap();
+    for a in &segments_before {
+        let same: Vec<_> = segments_after
+            .iter()
+            .filter(|b| b.round == a.round && b.viewpoints == a.viewpoints)
+            .collect();
+        assert_eq!(
+            same.len(),
+            1,
+            "segment {} (round {}) after the resume: {same:?}",
+            a.id,
+            a.round
+        );
+        assert_eq!(same[0].id, a.id);
+    }
+    let answered_after = store().preferences().unwrap();
+    for a in &answered_before {
+        assert!(
+            // Same choice, and stored at the same instant: kept, not asked again.
+            answered_after
+                .iter()
+                .any(|b| b.pair == a.pair && b.mu == a.mu && b.time == a.time),
+            "answer to {} lost, changed or asked again",
+            a.pair
+        );
+    }
+    // And it ends where a never-killed session ends: the policies that do not
+    // learn from the answers give the same rows.
+    let reference = dir.join("reference");
+    let (status, out) = Proc::spawn(demo_command(
+        &reference,
+        &small_learner_config(&dir, 4),
+        &small_control_config(&dir, 0.0),
+    ))
+    .finish(Duration::from_secs(300));
+    assert!(status.success(), "reference session failed:\n{out}");
+    let whole: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(reference.join("report.json")).unwrap())
+            .unwrap();
+    for p in ["random", "coverage", "oracle"] {
+        for key in ["path_length_m", "psnr", "roi_psnr"] {
+            let (a, b) = (
+                report["policies"][p][key]["mean"].as_f64().unwrap(),
+                whole["policies"][p][key]["mean"].as_f64().unwrap(),
+            );
+            assert!(
+                (a - b).abs() < 1e-9,
+                "{p}.{key}: resumed {a}, never killed {b}"
+            );
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
