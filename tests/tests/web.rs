@@ -149,27 +149,37 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
     std::thread::sleep(Duration::from_millis(800));
     b.screenshot(&shots.join("03-roi.png"));
 
-    // Four answers: click, key, key, click; each saved before the next.
-    let answer = |b: &mut Browser, n: usize, how: &dyn Fn(&mut Browser)| {
+    // Four answers: click, key, key, click; each saved before the next. The
+    // test keeps what it pressed on which pair (the pair is in the title),
+    // to judge the store by, not the page's own record.
+    let mut pressed: Vec<(String, f64)> = vec![];
+    let mut answer = |b: &mut Browser, n: usize, mu: f64, how: &dyn Fn(&mut Browser)| {
         b.wait_for(
             "!document.querySelector('#left').disabled",
             Duration::from_secs(120),
             "a question",
         );
+        let title = b.eval("document.title");
+        let pair = title
+            .as_str()
+            .unwrap()
+            .trim_start_matches("PrefView — ")
+            .to_string();
         how(b);
         b.wait_for(
             &format!("window.prefview.answered.length >= {n} && document.querySelector('#status').textContent.startsWith('saved')"),
             Duration::from_secs(30),
             &format!("answer {n} saved"),
         );
+        pressed.push((pair, mu));
     };
-    answer(&mut b, 1, &|b| b.click("#left"));
-    answer(&mut b, 2, &|b| b.key("ArrowRight", "ArrowRight", 39));
-    answer(&mut b, 3, &|b| b.key("0", "Digit0", 48));
-    answer(&mut b, 4, &|b| b.click("#right"));
+    answer(&mut b, 1, 1.0, &|b| b.click("#left"));
+    answer(&mut b, 2, 0.0, &|b| b.key("ArrowRight", "ArrowRight", 39));
+    answer(&mut b, 3, 0.5, &|b| b.key("0", "Digit0", 48));
+    answer(&mut b, 4, 0.0, &|b| b.click("#right"));
     b.screenshot(&shots.join("04-after-four.png"));
     // The session trains, runs its online round on the arm and posts two more.
-    answer(&mut b, 5, &|b| b.key("1", "Digit1", 49));
+    answer(&mut b, 5, 1.0, &|b| b.key("1", "Digit1", 49));
     // The sixth pair is answered elsewhere first (another tab, a colleague's
     // curl): the page's press is refused, and the page shows the stored choice.
     b.wait_for(
@@ -226,6 +236,15 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
     assert_eq!(answered.as_array().unwrap().len(), 5, "{answered}");
     let p6 = prefs.iter().find(|p| p.pair == sixth).unwrap();
     assert_eq!(p6.mu, 0.0, "{p6:?}");
+    // The store holds what was pressed: left is 1, right 0, "can't tell" 0.5.
+    assert_eq!(pressed.len(), 5);
+    for (pair, mu) in &pressed {
+        let p = prefs
+            .iter()
+            .find(|p| &p.pair == pair)
+            .unwrap_or_else(|| panic!("the answer to {pair} is not in the store"));
+        assert_eq!(p.mu, *mu, "{pair}: pressed {mu}, stored {}", p.mu);
+    }
     for a in answered.as_array().unwrap() {
         let p = prefs
             .iter()
