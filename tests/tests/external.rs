@@ -190,6 +190,42 @@ fn renders_of_the_external_tool_come_back_at_the_requested_poses() {
 }
 
 #[test]
+fn an_export_without_the_opengl_axis_flip_gives_renders_that_miss() {
+    // The standing mutation: the same exchange, with every pose read as an
+    // exporter without the OpenCV -> OpenGL flip would have written it. The
+    // render check above must tell: most pixels land on the wrong colour.
+    let dir = work("unflip");
+    let model = backend(&dir, &["--unflip"])
+        .fit(&views(), &JobControl::default())
+        .unwrap();
+    let held_out = look(Point3::new(0.15, -0.12, 0.28));
+    let r = model.render(&held_out, &K);
+    let truth = truth(&held_out);
+    let drawn: Vec<(&[u8], &[u8])> = r
+        .rgb
+        .chunks(3)
+        .zip(truth.chunks(3))
+        .filter(|(x, _)| *x != [0, 0, 0])
+        .collect();
+    let right = drawn
+        .iter()
+        .filter(|(x, y)| {
+            x.iter()
+                .zip(y.iter())
+                .all(|(p, q)| (*p as i32 - *q as i32).abs() < 30)
+        })
+        .count();
+    let share = right as f64 / drawn.len().max(1) as f64;
+    let covered = drawn.len() as f64 / (r.rgb.len() / 3) as f64;
+    eprintln!("without the flip: {covered:.2} of the view drawn, {share:.2} of it right");
+    assert!(
+        covered < 0.7 || share < 0.6,
+        "without the flip {covered:.2} of the view is drawn and {share:.2} of it right: the render check cannot see the flip"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn failing_external_command_reports_its_stderr() {
     let dir = work("fail");
     std::env::set_var("STANDIN_FAIL", "1");

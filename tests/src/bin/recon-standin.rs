@@ -4,6 +4,9 @@
 //! training images onto the plane z = Z. Written from the file formats alone
 //! (OpenGL camera-to-world, pixel centres at +0.5), independently of the
 //! exporter, so that a wrong axis or pose convention shows as a bad render.
+//! `train ... --unflip` stands for an exporter without the OpenCV → OpenGL
+//! axis flip: every pose it reads is flipped back (diag(1, −1, −1) on the
+//! camera axes), which a test requires to ruin the renders.
 
 use std::fs::File;
 use std::io::BufWriter;
@@ -58,9 +61,10 @@ fn main() {
                 eprintln!("standin: CUDA out of memory (simulated)");
                 std::process::exit(3);
             }
+            let unflip = std::env::args().any(|a| a == "--unflip");
             std::fs::write(
                 work.join("model.json"),
-                serde_json::json!({"data": data}).to_string(),
+                serde_json::json!({"data": data, "unflip": unflip}).to_string(),
             )
             .unwrap();
         }
@@ -71,6 +75,21 @@ fn main() {
                     .as_str()
                     .unwrap(),
             );
+            let unflip = read_json(&work.join("model.json"))["unflip"]
+                .as_bool()
+                .unwrap_or(false);
+            // Camera-to-world as the exporter wrote it, or, for --unflip, as an
+            // exporter that forgot the axis flip would have.
+            let pose = |v: &serde_json::Value| {
+                let mut m = matrix(v);
+                if unflip {
+                    for row in m.iter_mut().take(3) {
+                        row[1] = -row[1];
+                        row[2] = -row[2];
+                    }
+                }
+                m
+            };
             let t = read_json(&data.join("transforms.json"));
             let plane_z: f64 = arg("--plane-z").parse().unwrap();
             let (fx, fy, cx, cy) = (
@@ -85,7 +104,7 @@ fn main() {
                 .iter()
                 .map(|f| {
                     (
-                        matrix(&f["transform_matrix"]),
+                        pose(&f["transform_matrix"]),
                         read_png(&data.join(f["file_path"].as_str().unwrap())),
                     )
                 })
@@ -97,7 +116,7 @@ fn main() {
             );
             let out_dir = PathBuf::from(arg("--renders"));
             for (n, f) in req["frames"].as_array().unwrap().iter().enumerate() {
-                let c2w = matrix(&f["transform_matrix"]);
+                let c2w = pose(&f["transform_matrix"]);
                 // Nearest training camera by viewing direction (the -z column in OpenGL).
                 let fwd = |m: &M4| [-m[0][2], -m[1][2], -m[2][2]];
                 let want = fwd(&c2w);
