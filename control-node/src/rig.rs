@@ -133,7 +133,7 @@ pub fn start_rules(cfg: &Config) -> StartRules {
     StartRules {
         max_state_age_s: cfg.ur.joint_states_max_age_s,
         rest_velocity_rad_s: cfg.ur.settle_velocity_rad_s,
-        start_tolerance_rad: 0.01,
+        ..StartRules::default()
     }
 }
 

@@ -272,3 +272,23 @@ pub fn wait_for_captures(session: &std::path::Path, n: usize, timeout: std::time
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
 }
+
+/// The rows of the policies that learn nothing from the operator's answers
+/// (random, coverage, oracle-greedy): `a` and `b` must agree on them, key by
+/// key, within `tolerance`.
+pub fn assert_same_fixed_rows(
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    tolerance: f64,
+    what: &str,
+) {
+    for p in ["random", "coverage", "oracle"] {
+        for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
+            let (x, y) = (
+                a["policies"][p][key]["mean"].as_f64().unwrap(),
+                b["policies"][p][key]["mean"].as_f64().unwrap(),
+            );
+            assert!((x - y).abs() < tolerance, "{p}.{key}: {x} vs {y} ({what})");
+        }
+    }
+}

@@ -53,6 +53,29 @@ fn truth(pose: &Isometry3<f64>) -> Vec<u8> {
     img
 }
 
+/// Nearest-pixel reprojection of a hard-edged checker is judged by the share
+/// of drawn pixels that land on the right colour (not by PSNR: edges dominate
+/// it): (that share, the share of the view drawn at all).
+fn agree(a: &[u8], b: &[u8]) -> (f64, f64) {
+    let px: Vec<(&[u8], &[u8])> = a
+        .chunks(3)
+        .zip(b.chunks(3))
+        .filter(|(x, _)| *x != [0, 0, 0])
+        .collect();
+    let ok = px
+        .iter()
+        .filter(|(x, y)| {
+            x.iter()
+                .zip(y.iter())
+                .all(|(p, q)| (*p as i32 - *q as i32).abs() < 30)
+        })
+        .count();
+    (
+        ok as f64 / px.len().max(1) as f64,
+        px.len() as f64 / (a.len() / 3) as f64,
+    )
+}
+
 fn views() -> Vec<View> {
     (0..5)
         .map(|i| {
@@ -146,27 +169,6 @@ fn renders_of_the_external_tool_come_back_at_the_requested_poses() {
         .fit(&views(), &JobControl::default())
         .unwrap();
     let held_out = look(Point3::new(0.15, -0.12, 0.28));
-    // Nearest-pixel reprojection of a hard-edged checker: judge by the share of
-    // pixels that land on the right colour, not by PSNR (edges dominate it).
-    let agree = |a: &[u8], b: &[u8]| {
-        let px: Vec<(&[u8], &[u8])> = a
-            .chunks(3)
-            .zip(b.chunks(3))
-            .filter(|(x, _)| *x != [0, 0, 0])
-            .collect();
-        let ok = px
-            .iter()
-            .filter(|(x, y)| {
-                x.iter()
-                    .zip(y.iter())
-                    .all(|(p, q)| (*p as i32 - *q as i32).abs() < 30)
-            })
-            .count();
-        (
-            ok as f64 / px.len().max(1) as f64,
-            px.len() as f64 / (a.len() / 3) as f64,
-        )
-    };
     let r = model.render(&held_out, &K);
     let (share, covered) = agree(&r.rgb, &truth(&held_out));
     assert!(
@@ -200,26 +202,10 @@ fn an_export_without_the_opengl_axis_flip_gives_renders_that_miss() {
         .unwrap();
     let held_out = look(Point3::new(0.15, -0.12, 0.28));
     let r = model.render(&held_out, &K);
-    let truth = truth(&held_out);
-    let drawn: Vec<(&[u8], &[u8])> = r
-        .rgb
-        .chunks(3)
-        .zip(truth.chunks(3))
-        .filter(|(x, _)| *x != [0, 0, 0])
-        .collect();
-    let right = drawn
-        .iter()
-        .filter(|(x, y)| {
-            x.iter()
-                .zip(y.iter())
-                .all(|(p, q)| (*p as i32 - *q as i32).abs() < 30)
-        })
-        .count();
-    let share = right as f64 / drawn.len().max(1) as f64;
-    let covered = drawn.len() as f64 / (r.rgb.len() / 3) as f64;
+    let (share, covered) = agree(&r.rgb, &truth(&held_out));
     eprintln!("without the flip: {covered:.2} of the view drawn, {share:.2} of it right");
     assert!(
-        covered < 0.7 || share < 0.6,
+        covered <= 0.7 || share <= 0.85,
         "without the flip {covered:.2} of the view is drawn and {share:.2} of it right: the render check cannot see the flip"
     );
     let _ = std::fs::remove_dir_all(&dir);

@@ -156,18 +156,7 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
     );
     // The policies that learn nothing from the answers replay to the same rows
     // as the live session (same captures, same seeds); RLHF retrains.
-    for p in ["random", "coverage", "oracle"] {
-        for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
-            let (live, again) = (
-                session_report["policies"][p][key]["mean"].as_f64().unwrap(),
-                replayed["policies"][p][key]["mean"].as_f64().unwrap(),
-            );
-            assert!(
-                (live - again).abs() < 1e-6,
-                "{p}.{key}: live {live}, replayed {again}"
-            );
-        }
-    }
+    tests::assert_same_fixed_rows(&session_report, &replayed, 1e-6, "live, replayed");
     assert!(
         replayed["policies"]["rlhf"]["psnr"]["mean"].is_number(),
         "{replayed}"

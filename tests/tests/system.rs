@@ -498,18 +498,7 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
     let whole: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(reference.join("report.json")).unwrap())
             .unwrap();
-    for p in ["random", "coverage", "oracle"] {
-        for key in ["path_length_m", "psnr", "roi_psnr"] {
-            let (a, b) = (
-                report["policies"][p][key]["mean"].as_f64().unwrap(),
-                whole["policies"][p][key]["mean"].as_f64().unwrap(),
-            );
-            assert!(
-                (a - b).abs() < 1e-9,
-                "{p}.{key}: resumed {a}, never killed {b}"
-            );
-        }
-    }
+    tests::assert_same_fixed_rows(&report, &whole, 1e-9, "resumed, never killed");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

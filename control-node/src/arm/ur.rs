@@ -289,6 +289,14 @@ impl UrArm {
                 reason: format!("no joint states of the UR joints on {}", self.joints.topic),
             });
         };
+        if *stamp == 0 {
+            return Err(ControlError::ArmFault {
+                reason: format!(
+                    "joint states on {} carry no header stamp, so their age is unknown: is this the UR driver's joint_state_broadcaster?",
+                    self.joints.topic
+                ),
+            });
+        }
         let now = now_ns();
         if *stamp > now + 500_000_000 {
             return Err(ControlError::ArmFault {
