@@ -5,7 +5,7 @@
 //! in-process over the memory transport, the web operator) runs until its
 //! first questions are posted; then the page's render endpoint is asked, over
 //! HTTP as the browser asks it, for a sweep of orbit views of both sides of a
-//! pair at the page's 256×192, with and without the ROI highlight. Prints one
+//! pair at the page's 320×240, with and without the ROI highlight. Prints one
 //! JSON line per case: `p50_ms`, `p95_ms` (request to last byte) and the
 //! server's own `render_p50_ms`, and the first (cold, model load + ROI lift) request.
 
@@ -137,7 +137,7 @@ fn main() {
         }
         println!(
             "{}",
-            serde_json::json!({"case": if roi {"render 256x192 with ROI"} else {"render 256x192"},
+            serde_json::json!({"case": if roi {"render 320x240 with ROI"} else {"render 320x240"},
                 "requests": total.len(),
                 "p50_ms": (pct(&mut total, 0.5) * 10.0).round() / 10.0,
                 "p95_ms": (pct(&mut total, 0.95) * 10.0).round() / 10.0,

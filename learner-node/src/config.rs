@@ -96,10 +96,13 @@ impl Default for RlhfSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReconSection {
-    /// `grid` (built in, CPU) or `external` (a GPU trainer through `[recon.external]`).
+    /// `grid` (built-in voxel grid, CPU), `gaussians` (built-in 3D Gaussian
+    /// splatting, CPU) or `external` (a GPU trainer through `[recon.external]`).
     pub backend: String,
     /// The built-in voxel grid's knobs.
     pub grid: crate::recon::grid::GridConfig,
+    /// The built-in Gaussian splatting's knobs.
+    pub gaussians: crate::recon::gaussians::GaussianConfig,
     /// Commands of the external trainer.
     pub external: Option<crate::recon::external::ExternalConfig>,
 }
@@ -109,6 +112,7 @@ impl Default for ReconSection {
         Self {
             backend: "grid".into(),
             grid: Default::default(),
+            gaussians: Default::default(),
             external: None,
         }
     }
@@ -124,6 +128,10 @@ pub struct EvaluationSection {
     pub oracle_candidates: u32,
     /// Oracle-greedy: iterations of the quick reconstructions it searches with.
     pub oracle_iterations: u32,
+    /// Oracle-greedy: its quick reconstructions fit and are scored at
+    /// 1/`quick_downsample` of the camera's resolution (the quick fidelity;
+    /// segments, the operator's views and every reported score are at full).
+    pub quick_downsample: u32,
 }
 
 impl Default for EvaluationSection {
@@ -132,6 +140,7 @@ impl Default for EvaluationSection {
             trajectories: 4,
             oracle_candidates: 5,
             oracle_iterations: 60,
+            quick_downsample: 2,
         }
     }
 }
@@ -227,9 +236,9 @@ impl Config {
         }
         self.ui.check()?;
         match (self.recon.backend.as_str(), &self.recon.external) {
-            ("grid", _) | ("external", Some(_)) => {}
+            ("grid" | "gaussians", _) | ("external", Some(_)) => {}
             ("external", None) => bail!("recon.backend = \"external\" needs a [recon.external] table with name, train, render, work_dir, timeout_s"),
-            (other, _) => bail!("recon.backend must be \"grid\" or \"external\" (got {other:?})"),
+            (other, _) => bail!("recon.backend must be \"grid\", \"gaussians\" or \"external\" (got {other:?})"),
         }
         if self.reward.ensemble < 1
             || self.ppo.batch_size < 1

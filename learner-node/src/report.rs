@@ -44,6 +44,12 @@ pub fn markdown(r: &Report) -> String {
         r.reward_model_accuracy.map(|a| format!("{:.0} %", a * 100.0)).unwrap_or_else(|| "N/A".into()),
         r.motion_cost_lambda
     );
+    if let Some(f) = &r.fidelity {
+        s += &format!(
+            "Fidelity: the segments the operator compares and every score below are reconstructed and rendered at {}×{} (full); oracle-greedy searches its candidates with {}-iteration grid reconstructions at {}×{} (quick).\n\n",
+            f.full[0], f.full[1], f.quick_iterations, f.quick[0], f.quick[1]
+        );
+    }
     s += "| Policy | Path length (m) | PSNR ↑ | SSIM ↑ | LPIPS ↓ | ROI PSNR ↑ | ROI SSIM ↑ |\n|---|---|---|---|---|---|---|\n";
     for (key, name) in ORDER {
         if let Some(p) = r.policies.get(key) {
@@ -242,8 +248,12 @@ fn roi_crops(
         cx.saturating_sub(half).min(w - 2 * half),
         cy.saturating_sub(half).min(h - 2 * half),
     );
-    let mut panels = vec![truth.clone()];
-    for key in ["random", "rlhf"] {
+    let mut panels = vec![("Truth".to_string(), truth.clone())];
+    for (key, name) in [
+        ("random", "Random"),
+        ("rlhf", "RLHF"),
+        ("oracle", "Oracle-greedy"),
+    ] {
         let Some(t) = r.policies.get(key).and_then(|p| p.trajectories.first()) else {
             continue;
         };
@@ -257,27 +267,47 @@ fn roi_crops(
                 intrinsics: *k,
             })
             .collect();
-        panels.push(
+        panels.push((
+            name.to_string(),
             backend
                 .fit(&views, &JobControl::default())?
                 .render(pose, k)
                 .rgb,
-        );
+        ));
     }
-    let (s, side) = (3usize, 2 * half);
-    let (ow, oh) = (panels.len() * (side * s + 4), side * s);
-    let mut out = vec![255u8; ow * oh * 3];
-    for (p, img) in panels.iter().enumerate() {
-        for y in 0..side * s {
-            for x in 0..side * s {
-                let (sx, sy) = (x0 + x / s, y0 + y / s);
-                let src = (sy * w + sx) * 3;
-                let dst = (y * ow + p * (side * s + 4) + x) * 3;
-                out[dst..dst + 3].copy_from_slice(&img[src..src + 3]);
+    // Each crop magnified to about 240 pixels, nearest neighbour, under its label.
+    let side = 2 * half;
+    let s = (240 / side).max(1);
+    let (cell, label, gap) = (side * s, 28usize, 6usize);
+    let (ow, oh) = (panels.len() * (cell + gap), cell + label + 22);
+    let root = BitMapBackend::new(path, (ow as u32, oh as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let style = ("sans-serif", 18).into_font().color(&BLACK);
+    for (p, (name, img)) in panels.iter().enumerate() {
+        let mut buf = vec![0u8; cell * cell * 3];
+        for y in 0..cell {
+            for x in 0..cell {
+                let src = ((y0 + y / s) * w + x0 + x / s) * 3;
+                buf[(y * cell + x) * 3..(y * cell + x) * 3 + 3].copy_from_slice(&img[src..src + 3]);
             }
         }
+        let left = (p * (cell + gap)) as i32;
+        root.draw_text(name, &style, (left + 4, 5))?;
+        let bitmap =
+            BitMapElement::with_owned_buffer((left, label as i32), (cell as u32, cell as u32), buf)
+                .context("ROI crop buffer")?;
+        root.draw(&bitmap)?;
     }
-    crate::imageio::write_raw_png(path, ow as u32, oh as u32, 3, &out)
+    root.draw_text(
+        &format!(
+            "{}×{} render, {} backend, first evaluation trajectory of each policy",
+            w, h, r.backend
+        ),
+        &("sans-serif", 14).into_font().color(&BLACK),
+        (4, (cell + label + 3) as i32),
+    )?;
+    root.present()?;
+    Ok(())
 }
 
 /// Writes the figures into `dir`.

@@ -121,9 +121,24 @@ pub struct Report {
     pub reward_model_accuracy: Option<f64>,
     pub motion_cost_lambda: f64,
     pub steps_per_trajectory: u32,
+    /// Which fidelity was used where.
+    #[serde(default)]
+    pub fidelity: Option<Fidelity>,
     pub policies: std::collections::BTreeMap<String, PolicyResult>,
     pub rounds: Vec<RoundRecord>,
     pub wall_s: f64,
+}
+
+/// The two fidelities of a session: full for the reconstructions the
+/// operator compares and every reported score; quick for oracle-greedy's
+/// candidate search.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fidelity {
+    /// Capture, reconstruction and scoring size, [width, height].
+    pub full: [u32; 2],
+    /// Oracle-greedy's quick reconstructions: size and grid iterations.
+    pub quick: [u32; 2],
+    pub quick_iterations: u32,
 }
 
 /// Ground truth at one held-out evaluation viewpoint.
@@ -241,23 +256,45 @@ impl<'a, T: ClientTransport> Session<'a, T> {
     }
 
     fn score_model(&self, model: &dyn SceneModel) -> Scores {
+        self.score_model_at(model, 1)
+    }
+
+    /// Scores at 1/`downsample` of the camera's resolution (the quick fidelity at > 1).
+    fn score_model_at(&self, model: &dyn SceneModel, downsample: u32) -> Scores {
+        let k = crate::recon::scaled_intrinsics(&self.k, downsample);
         let per: Vec<Scores> = self
             .eval
             .iter()
             .map(|e| {
-                let r = model.render(&e.pose, &self.k);
+                let r = model.render(&e.pose, &k);
+                let (truth, mask) = if downsample > 1 {
+                    let v = View {
+                        rgb: e.rgb.clone(),
+                        mask: e.mask.clone(),
+                        world_from_camera: e.pose,
+                        intrinsics: self.k,
+                    }
+                    .downsampled(downsample);
+                    (v.rgb, v.mask)
+                } else {
+                    (e.rgb.clone(), e.mask.clone())
+                };
                 let mut s = score(
                     &r.rgb,
-                    &e.rgb,
-                    self.k.width as usize,
-                    self.k.height as usize,
-                    e.mask.as_deref(),
+                    &truth,
+                    k.width as usize,
+                    k.height as usize,
+                    mask.as_deref(),
                 );
-                s.lpips = self.lpips.as_ref().and_then(|l| {
-                    l.distance(&r.rgb, &e.rgb)
-                        .map_err(|e| tracing::error!(error = %e, "LPIPS failed"))
-                        .ok()
-                });
+                s.lpips = self
+                    .lpips
+                    .as_ref()
+                    .filter(|_| downsample == 1)
+                    .and_then(|l| {
+                        l.distance(&r.rgb, &e.rgb)
+                            .map_err(|e| tracing::error!(error = %e, "LPIPS failed"))
+                            .ok()
+                    });
                 s
             })
             .collect();
@@ -356,7 +393,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 self.views(&ids),
                 self.dir
                     .join("recon")
-                    .join(format!("segment-{seg}.safetensors")),
+                    .join(format!("segment-{seg}.{}", self.backend.model_extension())),
             );
             pending = Some((seg, job));
             bar.inc(1);
@@ -374,9 +411,11 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             let job = ReconJob::spawn(
                 self.backend.clone(),
                 self.views(&s.viewpoints),
-                self.dir
-                    .join("recon")
-                    .join(format!("segment-{}.safetensors", s.id)),
+                self.dir.join("recon").join(format!(
+                    "segment-{}.{}",
+                    s.id,
+                    self.backend.model_extension()
+                )),
             );
             self.finish(s.id, job)?;
         }
@@ -648,7 +687,10 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             ppo_returns: returns,
             segment_roi_psnr: MeanStd::of(&roi).map(|m| m.mean),
         };
-        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = ?rec.reward_holdout_accuracy, train_accuracy = rec.train_accuracy_fmt(), "reward model and policy trained");
+        let holdout = rec
+            .reward_holdout_accuracy
+            .map_or_else(|| "none held out".to_string(), |a| format!("{a:.2}"));
+        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = rec.train_accuracy_fmt(), "reward model and policy trained");
         if let Some(r) = &mut self.recorder {
             r.json(record::ROUND_TOPIC, &rec)?;
         }
@@ -692,8 +734,12 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 ..self.cfg.recon.grid.clone()
             },
         };
-        let m = quick.fit(&self.views(ids), &JobControl::default())?;
-        Ok(SyntheticOperator::score(&self.score_model(m.as_ref())))
+        let f = self.cfg.evaluation.quick_downsample.max(1);
+        let views: Vec<View> = self.views(ids).iter().map(|v| v.downsampled(f)).collect();
+        let m = quick.fit(&views, &JobControl::default())?;
+        Ok(SyntheticOperator::score(
+            &self.score_model_at(m.as_ref(), f),
+        ))
     }
 
     fn evaluate(
@@ -868,6 +914,11 @@ pub fn backend_for(cfg: &Config) -> Arc<dyn Reconstructor> {
         Some(ext) if cfg.recon.backend == "external" => {
             Arc::new(crate::recon::external::ExternalReconstructor {
                 config: ext.clone(),
+            })
+        }
+        _ if cfg.recon.backend == "gaussians" => {
+            Arc::new(crate::recon::gaussians::GaussianReconstructor {
+                config: cfg.recon.gaussians.clone(),
             })
         }
         _ => Arc::new(GridReconstructor {
@@ -1120,6 +1171,14 @@ fn session_in<T: ClientTransport>(
             .and_then(|r| r.reward_holdout_accuracy.or(Some(r.reward_train_accuracy))),
         motion_cost_lambda: cfg.ppo.motion_cost,
         steps_per_trajectory: cfg.session.steps,
+        fidelity: Some(Fidelity {
+            full: [s.k.width, s.k.height],
+            quick: {
+                let q = crate::recon::scaled_intrinsics(&s.k, cfg.evaluation.quick_downsample);
+                [q.width, q.height]
+            },
+            quick_iterations: cfg.evaluation.oracle_iterations,
+        }),
         policies,
         rounds: s.rounds.clone(),
         wall_s: started.elapsed().as_secs_f64(),

@@ -96,8 +96,8 @@ impl Default for UiConfig {
             token: String::new(),
             token_file: None,
             allowed_hosts: vec![],
-            render_width: 256,
-            render_height: 192,
+            render_width: 320,
+            render_height: 240,
             workers: 4,
         }
     }

@@ -226,6 +226,28 @@ pub fn python() -> PathBuf {
     py
 }
 
+/// Runs `tests/python/<script>` with `args` in the test Python; asserts it
+/// succeeded and returns the JSON it printed.
+pub fn python_check(script: &str, args: &[&std::ffi::OsStr]) -> serde_json::Value {
+    let out = std::process::Command::new(python())
+        .arg(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("python")
+                .join(script),
+        )
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{script} {args:?}: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("{script} printed no JSON ({e}): {stdout}"))
+}
+
 /// A test that needs a privilege or a tool this machine lacks fails, naming
 /// what is missing, unless `PREFVIEW_ALLOW_SKIP` names that capability
 /// (comma-separated, e.g. `netns,unshare`, or `all`). `scripts/test` sets

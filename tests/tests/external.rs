@@ -301,3 +301,83 @@ fn renders_leave_no_request_folder_behind_even_when_concurrent() {
     assert!(left.is_empty(), "render folders left behind: {left:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The Gaussian backend's model file, read by PyPI plyfile: the reference
+/// 3DGS layout, and the values the Rust writer meant.
+#[test]
+fn gaussian_models_are_standard_3dgs_ply_files() {
+    use learner_node::recon::gaussians::{ply, GaussianConfig, GaussianReconstructor};
+    let views: Vec<View> = [
+        Point3::new(0.25, 0.0, 0.3),
+        Point3::new(0.0, 0.25, 0.3),
+        Point3::new(-0.2, -0.1, 0.35),
+    ]
+    .iter()
+    .map(|&eye| {
+        let pose = look(eye);
+        View {
+            rgb: truth(&pose),
+            mask: None,
+            world_from_camera: pose,
+            intrinsics: K,
+        }
+    })
+    .collect();
+    let backend = GaussianReconstructor {
+        config: GaussianConfig {
+            iterations: 40,
+            densify_from: 20,
+            densify_every: 20,
+            ..Default::default()
+        },
+    };
+    let model = backend.fit(&views, &JobControl::default()).unwrap();
+    let dir = std::env::temp_dir().join(format!("prefview-ply-check-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.ply");
+    model.save(&path).unwrap();
+    let (fitted, _) = ply::read(&path).unwrap();
+    assert!(fitted.len() > 100, "{} Gaussians", fitted.len());
+    // Known rows, each value telling its Gaussian and parameter apart, as the
+    // writer means them: x y z, normals (zero), f_dc, f_rest channel-major,
+    // opacity logit, log-scales, rotation w x y z.
+    let known: Vec<[f32; 23]> = (0..7)
+        .map(|i| std::array::from_fn(|p| i as f32 * 100.0 + p as f32 + 0.25))
+        .collect();
+    let known_path = dir.join("known.ply");
+    ply::write(&known_path, &known, [0.5; 3]).unwrap();
+    let names = ply::property_names();
+    let rows: Vec<serde_json::Map<String, serde_json::Value>> = known
+        .iter()
+        .map(|g| {
+            let mut values = vec![g[0], g[1], g[2], 0.0, 0.0, 0.0];
+            values.extend((0..3).map(|c| g[11 + c]));
+            for c in 0..3 {
+                values.extend((1..4).map(|k| g[11 + 3 * k + c]));
+            }
+            values.push(g[10]);
+            values.extend(&g[3..10]);
+            names
+                .iter()
+                .cloned()
+                .zip(values.into_iter().map(|v| serde_json::json!(v)))
+                .collect()
+        })
+        .collect();
+    for (file, count, rows) in [
+        (&path, fitted.len(), vec![]),
+        (&known_path, known.len(), rows),
+    ] {
+        let expected = dir.join("expected.json");
+        std::fs::write(
+            &expected,
+            serde_json::json!({"count": count, "rows": rows}).to_string(),
+        )
+        .unwrap();
+        let py = tests::python_check("check_ply.py", &[file.as_os_str(), expected.as_os_str()]);
+        assert_eq!(py["count"], count, "{py}");
+    }
+    // And the Rust reader gives back exactly what was written.
+    assert_eq!(ply::read(&known_path).unwrap(), (known, Some([0.5; 3])));
+    let _ = std::fs::remove_dir_all(&dir);
+}

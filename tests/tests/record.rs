@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use tests::{bin, demo_command, python, small_control_config, small_learner_config, tempdir, Proc};
+use tests::{bin, demo_command, small_control_config, small_learner_config, tempdir, Proc};
 
 /// Runs a small session to its end; returns its directory.
 fn recorded_session(dir: &Path) -> PathBuf {
@@ -94,19 +94,7 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
             cached += 1;
         }
     }
-    let out = Command::new(python())
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_mcap.py"))
-        .arg(&file)
-        .arg(&expected)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let py: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let py = tests::python_check("check_mcap.py", &[file.as_os_str(), expected.as_os_str()]);
     for c in report["channels"].as_array().unwrap() {
         let topic = c["topic"].as_str().unwrap();
         assert_eq!(py["counts"][topic], c["messages"], "{topic}: {py}");

@@ -51,6 +51,17 @@ pub struct GridConfig {
     pub margin_m: f64,
     /// Seed of the ray sampling.
     pub seed: u64,
+    /// Opacity of one march step in an untrained voxel (DVGO's low initial
+    /// alpha: free space starts free).
+    pub init_alpha: f32,
+    /// Weight of the Mip-NeRF 360 distortion loss (DVGOv2's O(N) form; 0: off):
+    /// pulls each ray's weights into one compact surface, against floaters.
+    pub distortion_weight: f32,
+    /// After the coarse stage, cells whose corners all have a step opacity
+    /// below this are marked empty and skipped (occupancy pruning; 0: off).
+    pub prune_alpha: f32,
+    /// Start with an opaque grey floor at the slab's bottom (the table prior).
+    pub floor_prior: bool,
 }
 
 impl Default for GridConfig {
@@ -69,6 +80,10 @@ impl Default for GridConfig {
             above_m: 0.04,
             margin_m: 0.02,
             seed: 0,
+            init_alpha: 6e-3,
+            distortion_weight: 0.0,
+            prune_alpha: 0.0,
+            floor_prior: true,
         }
     }
 }
@@ -88,22 +103,7 @@ impl Bounds {
     /// The look-at region of the views: the point nearest every optical axis,
     /// and the footprint of the central part of each view on its plane.
     pub fn from_views(views: &[View], cfg: &GridConfig) -> Self {
-        // Least-squares intersection of the optical axes.
-        let mut a = nalgebra::Matrix3::<f64>::zeros();
-        let mut b = Vector3::zeros();
-        for v in views {
-            let (o, d) = v.ray(v.intrinsics.cx, v.intrinsics.cy);
-            let p = nalgebra::Matrix3::identity() - d * d.transpose();
-            a += p;
-            b += p * o.coords;
-        }
-        let target = a
-            .try_inverse()
-            .map(|ai| Point3::from(ai * b))
-            .unwrap_or_else(|| {
-                let (o, d) = views[0].ray(views[0].intrinsics.cx, views[0].intrinsics.cy);
-                o + d * 0.25
-            });
+        let target = super::look_at_point(views);
         let mut half = [0.05f64, 0.05];
         for v in views {
             let k = &v.intrinsics;
@@ -136,7 +136,14 @@ struct Grid {
     data: Vec<f32>,
 }
 
-const SHIFT: f32 = -4.6; // softplus(-4.6) ≈ 0.01: nearly empty at the start
+/// Density shift of models saved before it was a setting: softplus(−4.6) ≈ 0.01.
+const LEGACY_SHIFT: f32 = -4.6;
+
+/// The raw-density shift that gives a zero voxel the step opacity `alpha`.
+fn shift_for(alpha: f32, step_voxels: f32) -> f32 {
+    let sigma = -(1.0 - alpha.clamp(1e-9, 0.999)).ln() / step_voxels;
+    sigma.exp_m1().ln()
+}
 
 fn softplus(x: f32) -> f32 {
     if x > 15.0 {
@@ -256,9 +263,18 @@ pub struct GridModel {
     grid: Grid,
     bounds: Bounds,
     step_voxels: f32,
+    /// Added to raw density before the softplus.
+    shift: f32,
+    /// Cells marked empty by occupancy pruning (skipped by the march), when on.
+    empty: Option<Vec<bool>>,
+    /// The step opacity below which a cell is empty.
+    prune_alpha: f32,
 }
 
 struct Sample {
+    /// Distance along the ray and step length, as fractions of the slab crossing.
+    s: f32,
+    ds: f32,
     base: usize,
     w: [f32; 8],
     raw: [f32; 4],
@@ -276,6 +292,30 @@ fn world_step(model: &GridModel) -> f64 {
 }
 
 impl GridModel {
+    /// Occupancy pruning: marks the cells whose eight corners all have a
+    /// step opacity below `prune_alpha` (no sample inside can reach it:
+    /// trilinear raw density lies between its corners', and the activation is
+    /// monotone).
+    fn mark_empty(&mut self) {
+        if self.prune_alpha <= 0.0 {
+            self.empty = None;
+            return;
+        }
+        let g = &self.grid;
+        let off = g.corner_offsets();
+        let limit = shift_for(self.prune_alpha, self.step_voxels) - self.shift;
+        let mut empty = vec![false; g.voxels()];
+        for z in 0..g.nz - 1 {
+            for y in 0..g.ny - 1 {
+                for x in 0..g.nx - 1 {
+                    let base = (z * g.ny + y) * g.nx + x;
+                    empty[base] = off.iter().all(|o| g.data[(base + o) * 4] < limit);
+                }
+            }
+        }
+        self.empty = Some(empty);
+    }
+
     /// Marches one ray; fills `samples` (when given) for the backward pass.
     /// Returns colour, expected depth, opacity.
     fn march(
@@ -301,14 +341,20 @@ impl GridModel {
         let mut t = t_in + base_step * 0.5;
         let (mut trans, mut rgb, mut depth) = (1.0f32, [0.0f32; 3], 0.0f32);
         let mut n = 0;
+        let span = (t_out - t_in) as f32;
         while t < t_out && trans > 5e-3 && n < 1024 {
             n += 1;
             let p = o + d * t;
             let (g, stretch) = self.grid.coords(b, &p);
             let (base, f) = self.grid.cell(g);
+            let dt = base_step * stretch.min(64.0);
+            if self.empty.as_ref().is_some_and(|e| e[base]) {
+                t += dt;
+                continue;
+            }
             let w = Grid::weights(f);
             let raw = self.grid.sample(base, &w, &off);
-            let sigma = softplus(raw[0] + SHIFT);
+            let sigma = softplus(raw[0] + self.shift);
             let alpha = 1.0 - (-sigma * self.step_voxels).exp();
             let color = [sigmoid(raw[1]), sigmoid(raw[2]), sigmoid(raw[3])];
             let wgt = trans * alpha;
@@ -318,6 +364,8 @@ impl GridModel {
             depth += wgt * t as f32;
             if let Some(s) = samples.as_deref_mut() {
                 s.push(Sample {
+                    s: (t - t_in) as f32 / span,
+                    ds: dt as f32 / span,
                     base,
                     w,
                     raw,
@@ -327,7 +375,7 @@ impl GridModel {
                 });
             }
             trans *= 1.0 - alpha;
-            t += base_step * stretch.min(64.0);
+            t += dt;
         }
         (rgb, depth, 1.0 - trans)
     }
@@ -348,7 +396,7 @@ impl GridModel {
             for y in 0..g.ny {
                 for x in 0..g.nx {
                     let i = ((z * g.ny + y) * g.nx + x) * 4;
-                    let alpha = 1.0 - (-softplus(g.data[i] + SHIFT) * self.step_voxels).exp();
+                    let alpha = 1.0 - (-softplus(g.data[i] + self.shift) * self.step_voxels).exp();
                     if alpha < min_alpha {
                         continue;
                     }
@@ -440,6 +488,8 @@ impl SceneModel for GridModel {
                 serde_json::to_string(&self.bounds).unwrap(),
             ),
             ("step_voxels".to_string(), self.step_voxels.to_string()),
+            ("shift".to_string(), self.shift.to_string()),
+            ("prune_alpha".to_string(), self.prune_alpha.to_string()),
         ]);
         safetensors::serialize_to_file([("grid", view)], Some(meta), path).map_err(|e| {
             ReconError::File {
@@ -456,7 +506,9 @@ struct GradChunk {
     stamp: Vec<u32>,
     touched: Vec<u32>,
     samples: Vec<Sample>,
+    dlw: Vec<f32>,
     loss: f64,
+    distortion: f32,
 }
 
 impl GradChunk {
@@ -466,7 +518,9 @@ impl GradChunk {
             stamp: vec![0; voxels],
             touched: Vec::new(),
             samples: Vec::new(),
+            dlw: Vec::new(),
             loss: 0.0,
+            distortion: 0.0,
         }
     }
 }
@@ -493,19 +547,47 @@ fn accumulate_ray(
     let diff = [c[0] - r.rgb[0], c[1] - r.rgb[1], c[2] - r.rgb[2]];
     ch.loss += (r.weight * (diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])) as f64;
     let dl = diff.map(|x| 2.0 * r.weight * x / wsum);
-    // Backward: `rest` is the colour composited after sample i.
+    // Distortion loss λ·(Σᵢⱼ wᵢwⱼ|sᵢ − sⱼ| + ⅓ Σᵢ wᵢ² δᵢ) and its gradient in
+    // each weight wᵢ, with prefix sums (DVGOv2).
+    let lambda = ch.distortion * r.weight / wsum;
+    let mut dlw = std::mem::take(&mut ch.dlw);
+    dlw.clear();
+    if lambda > 0.0 {
+        let (wt, st): (f32, f32) = samples
+            .iter()
+            .map(|s| (s.trans * s.alpha, s.trans * s.alpha * s.s))
+            .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        let (mut wl, mut sl, mut loss) = (0f32, 0f32, 0f32);
+        for s in samples.iter() {
+            let w = s.trans * s.alpha;
+            let (wr, sr) = (wt - wl - w, st - sl - w * s.s);
+            let pair = s.s * wl - sl + sr - s.s * wr;
+            loss += w * pair + w * w * s.ds / 3.0;
+            dlw.push(lambda * (2.0 * pair + 2.0 / 3.0 * w * s.ds));
+            wl += w;
+            sl += w * s.s;
+        }
+        ch.loss += (lambda * loss * wsum) as f64;
+    }
+    // Backward: `rest` is the colour composited after sample i; `later` the
+    // distortion gradient carried by the weights after it.
     let mut rest = [0f32; 3];
-    for s in samples.iter().rev() {
+    let mut later = 0f32;
+    for (i, s) in samples.iter().enumerate().rev() {
         let wi = s.trans * s.alpha;
         let mut g = [0f32; 4];
         let mut dsigma = 0.0;
+        if let Some(&d) = dlw.get(i) {
+            dsigma += d * s.trans * (1.0 - s.alpha) - later;
+            later += d * wi;
+        }
         for c in 0..3 {
             let cc = s.color[c];
             g[c + 1] = dl[c] * wi * cc * (1.0 - cc);
             dsigma += dl[c] * (s.trans * (1.0 - s.alpha) * cc - rest[c]);
             rest[c] += wi * cc;
         }
-        g[0] = dsigma * model.step_voxels * sigmoid(s.raw[0] + SHIFT);
+        g[0] = dsigma * model.step_voxels * sigmoid(s.raw[0] + model.shift);
         for k in 0..8 {
             let vox = s.base + off[k];
             if ch.stamp[vox] != gen {
@@ -519,6 +601,7 @@ fn accumulate_ray(
         }
     }
     ch.samples = samples;
+    ch.dlw = dlw;
 }
 
 /// The grid backend.
@@ -542,7 +625,12 @@ impl GridReconstructor {
     ) -> Result<(), ReconError> {
         let cfg = &self.config;
         let nvox = model.grid.voxels();
-        let mut chunks: Vec<GradChunk> = (0..CHUNKS).map(|_| GradChunk::new(nvox)).collect();
+        let mut chunks: Vec<GradChunk> = (0..CHUNKS)
+            .map(|_| GradChunk {
+                distortion: cfg.distortion_weight,
+                ..GradChunk::new(nvox)
+            })
+            .collect();
         let mut m = vec![0f32; nvox * 4];
         let mut v = vec![0f32; nvox * 4];
         let mut stamp = vec![0u32; nvox];
@@ -691,13 +779,26 @@ impl Reconstructor for GridReconstructor {
             grid: Grid::new(coarse.0, coarse.1, coarse.2),
             bounds,
             step_voxels: cfg.step_voxels,
+            shift: shift_for(cfg.init_alpha, cfg.step_voxels),
+            empty: None,
+            prune_alpha: cfg.prune_alpha,
         };
+        if cfg.floor_prior {
+            // An opaque grey floor at the slab's bottom: rays that find no
+            // surface end on it instead of in the background.
+            let raw = shift_for(0.5, cfg.step_voxels) - model.shift;
+            let g = &mut model.grid;
+            for i in 0..g.nx * g.ny {
+                g.data[i * 4] = raw;
+            }
+        }
         if coarse_iters > 0 {
             self.train(&mut model, &rays, 0..coarse_iters, control, &mut rng)?;
             model.grid = model.grid.resampled(fine.0, fine.1, fine.2);
         } else {
             model.grid = Grid::new(fine.0, fine.1, fine.2);
         }
+        model.mark_empty();
         self.train(
             &mut model,
             &rays,
@@ -705,6 +806,8 @@ impl Reconstructor for GridReconstructor {
             control,
             &mut rng,
         )?;
+        // The saved model's mask is what `load` recomputes from the final densities.
+        model.mark_empty();
         Ok(Box::new(model))
     }
 
@@ -744,7 +847,15 @@ impl Reconstructor for GridReconstructor {
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        Ok(Box::new(GridModel {
+        let number = |key: &str, default: f32| {
+            meta.get(key)
+                .map(|v| {
+                    v.parse::<f32>()
+                        .map_err(|_| err(format!("metadata {key} = {v:?} is not a number")))
+                })
+                .unwrap_or(Ok(default))
+        };
+        let mut model = GridModel {
             grid: Grid {
                 nx: shape[2],
                 ny: shape[1],
@@ -753,7 +864,12 @@ impl Reconstructor for GridReconstructor {
             },
             bounds,
             step_voxels,
-        }))
+            shift: number("shift", LEGACY_SHIFT)?,
+            empty: None,
+            prune_alpha: number("prune_alpha", 0.0)?,
+        };
+        model.mark_empty();
+        Ok(Box::new(model))
     }
 }
 
@@ -761,8 +877,20 @@ impl Reconstructor for GridReconstructor {
 mod tests {
     use super::*;
 
-    #[test]
-    fn analytic_gradient_matches_finite_differences() {
+    /// The loss of one ray as `accumulate_ray` computes it (colour, plus the
+    /// distortion term when `distortion > 0`), and its gradient.
+    fn ray_loss(model: &GridModel, r: &TrainRay, distortion: f32) -> (f64, GradChunk) {
+        let mut ch = GradChunk {
+            distortion,
+            ..GradChunk::new(model.grid.voxels())
+        };
+        let off = model.grid.corner_offsets();
+        accumulate_ray(model, r, 1.0, &mut ch, 1, &off);
+        (ch.loss, ch)
+    }
+
+    /// Checks the gradient of one ray's loss; returns the loss.
+    fn check_gradient(distortion: f32) -> f64 {
         let bounds = Bounds {
             center: [0.0, 0.0],
             half: [0.1, 0.1],
@@ -778,6 +906,9 @@ mod tests {
             grid,
             bounds,
             step_voxels: 0.5,
+            shift: LEGACY_SHIFT,
+            empty: None,
+            prune_alpha: 0.0,
         };
         let r = TrainRay {
             o: Point3::new(0.01, -0.02, 0.3),
@@ -785,25 +916,17 @@ mod tests {
             rgb: [0.2, 0.5, 0.7],
             weight: 1.0,
         };
-        let mut ch = GradChunk::new(model.grid.voxels());
-        let off = model.grid.corner_offsets();
-        accumulate_ray(&model, &r, 1.0, &mut ch, 1, &off);
-        let loss = |m: &GridModel| {
-            let (c, _, _) = m.march(&r.o, &r.d, None);
-            (0..3)
-                .map(|i| ((c[i] - r.rgb[i]) as f64).powi(2))
-                .sum::<f64>()
-        };
-        let mut checked = 0;
+        let (loss, ch) = ray_loss(&model, &r, distortion);
+        let (mut checked, mut big) = (0, 0);
         for &vox in ch.touched.iter().take(40) {
             for c in 0..4 {
                 let i = vox as usize * 4 + c;
                 let h = 1e-2f32;
                 let orig = model.grid.data[i];
                 model.grid.data[i] = orig + h;
-                let lp = loss(&model);
+                let lp = ray_loss(&model, &r, distortion).0;
                 model.grid.data[i] = orig - h;
-                let lm = loss(&model);
+                let lm = ray_loss(&model, &r, distortion).0;
                 model.grid.data[i] = orig;
                 let numeric = (lp - lm) / (2.0 * h as f64);
                 let analytic = ch.grad[i] as f64;
@@ -812,9 +935,27 @@ mod tests {
                     "voxel {vox} channel {c}: numeric {numeric}, analytic {analytic}"
                 );
                 checked += 1;
+                big += (numeric.abs() > 1e-2) as usize;
             }
         }
-        assert!(checked > 20);
+        assert!(
+            checked > 20 && big > 5,
+            "{checked} checked, {big} non-trivial"
+        );
+        loss
+    }
+
+    #[test]
+    fn analytic_gradient_matches_finite_differences() {
+        check_gradient(0.0);
+    }
+
+    #[test]
+    fn distortion_loss_gradient_matches_finite_differences() {
+        let with = check_gradient(0.5);
+        // The term is there: the same ray costs more with it.
+        let without = check_gradient(0.0);
+        assert!(with > without + 1e-3, "{with} vs {without}");
     }
 }
 
@@ -823,50 +964,6 @@ mod job_tests {
     use super::*;
     use crate::recon::ReconJob;
     use std::sync::Arc;
-
-    /// Two views of a synthetic scene: a red/blue checker on the plane z = 0.
-    pub(crate) fn checker_views(n: usize) -> Vec<View> {
-        let k = CameraIntrinsics {
-            width: 48,
-            height: 36,
-            fx: 46.0,
-            fy: 46.0,
-            cx: 24.0,
-            cy: 18.0,
-        };
-        (0..n)
-            .map(|i| {
-                let a = i as f64 * 0.6;
-                let eye = Point3::new(0.25 * a.cos(), 0.25 * a.sin(), 0.3);
-                let z = (Point3::origin() - eye).normalize();
-                let x = z.cross(&Vector3::z()).normalize();
-                let y = z.cross(&x);
-                let rot = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
-                let pose = Isometry3::from_parts(
-                    nalgebra::Translation3::from(eye.coords),
-                    nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
-                );
-                let mut rgb = vec![0u8; 48 * 36 * 3];
-                for v in 0..36 {
-                    for u in 0..48 {
-                        let (o, d) = ray(&pose, &k, u as f64 + 0.5, v as f64 + 0.5);
-                        let p = o + d * (-o.z / d.z);
-                        let on = ((p.x / 0.03).floor() as i64 + (p.y / 0.03).floor() as i64)
-                            .rem_euclid(2)
-                            == 0;
-                        let c = if on { [200, 40, 40] } else { [40, 40, 200] };
-                        rgb[(v * 48 + u) * 3..(v * 48 + u) * 3 + 3].copy_from_slice(&c);
-                    }
-                }
-                View {
-                    rgb,
-                    mask: None,
-                    world_from_camera: pose,
-                    intrinsics: k,
-                }
-            })
-            .collect()
-    }
 
     fn small() -> GridReconstructor {
         GridReconstructor {
@@ -883,7 +980,7 @@ mod job_tests {
 
     #[test]
     fn fit_is_deterministic_and_survives_save_and_load() {
-        let views = checker_views(4);
+        let views = crate::recon::test_scenes::checker_views(4);
         let b = small();
         let m1 = b.fit(&views, &JobControl::default()).unwrap();
         let m2 = b.fit(&views, &JobControl::default()).unwrap();
@@ -915,7 +1012,7 @@ mod job_tests {
 
     #[test]
     fn occupied_voxels_export_as_ply() {
-        let views = checker_views(3);
+        let views = crate::recon::test_scenes::checker_views(3);
         let m = small().fit(&views, &JobControl::default()).unwrap();
         let m = m.as_ref() as *const dyn SceneModel as *const GridModel;
         let dir = std::env::temp_dir().join(format!("prefview-ply-{}", std::process::id()));
@@ -944,7 +1041,11 @@ mod job_tests {
         let dir = std::env::temp_dir().join(format!("prefview-job-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let b: Arc<dyn Reconstructor> = Arc::new(small());
-        let job = ReconJob::spawn(b.clone(), checker_views(3), dir.join("a.safetensors"));
+        let job = ReconJob::spawn(
+            b.clone(),
+            crate::recon::test_scenes::checker_views(3),
+            dir.join("a.safetensors"),
+        );
         let model = job.wait().unwrap();
         assert!(dir.join("a.safetensors").exists());
         assert_eq!(model.backend(), "grid");
@@ -954,7 +1055,11 @@ mod job_tests {
                 ..small().config
             },
         });
-        let job = ReconJob::spawn(slow, checker_views(3), dir.join("b.safetensors"));
+        let job = ReconJob::spawn(
+            slow,
+            crate::recon::test_scenes::checker_views(3),
+            dir.join("b.safetensors"),
+        );
         while job.progress() == 0.0 && !job.is_finished() {
             std::thread::sleep(std::time::Duration::from_millis(5));
         }
@@ -967,7 +1072,10 @@ mod job_tests {
     #[test]
     fn too_few_views_is_a_clear_error() {
         let err = small()
-            .fit(&checker_views(1), &JobControl::default())
+            .fit(
+                &crate::recon::test_scenes::checker_views(1),
+                &JobControl::default(),
+            )
             .err()
             .unwrap();
         assert!(

@@ -2,12 +2,16 @@
 //! and rendering it back at other poses.
 //!
 //! Backends implement [`Reconstructor`]: [`grid`] is the built-in CPU voxel
-//! radiance field; [`external`] runs a GPU trainer (nerfstudio, instant-ngp)
+//! radiance field; [`gaussians`] is the built-in CPU 3D Gaussian splatting;
+//! [`external`] runs a GPU trainer (nerfstudio, instant-ngp)
 //! on an exported dataset. A fit runs as a background [`ReconJob`] with
 //! progress and cancellation.
 
 pub mod external;
+pub mod gaussians;
 pub mod grid;
+#[cfg(test)]
+pub(crate) mod test_scenes;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
@@ -65,6 +69,40 @@ impl View {
     }
 }
 
+impl View {
+    /// The view at 1/`factor` of its resolution (the quick fidelity):
+    /// box-filtered colour, the mask's block mean thresholded at half, the
+    /// intrinsics scaled (pixel corners stay at integer coordinates).
+    pub fn downsampled(&self, factor: u32) -> View {
+        let k = &self.intrinsics;
+        let (w, h, f) = (k.width as usize, k.height as usize, factor.max(1) as usize);
+        View {
+            rgb: crate::imageio::downsample(&self.rgb, w, h, 3, f),
+            mask: self.mask.as_ref().map(|m| {
+                crate::imageio::downsample(m, w, h, 1, f)
+                    .into_iter()
+                    .map(|v| if v >= 128 { 255 } else { 0 })
+                    .collect()
+            }),
+            world_from_camera: self.world_from_camera,
+            intrinsics: scaled_intrinsics(k, factor),
+        }
+    }
+}
+
+/// Intrinsics of the image downsampled by `factor`.
+pub fn scaled_intrinsics(k: &CameraIntrinsics, factor: u32) -> CameraIntrinsics {
+    let f = factor.max(1) as f64;
+    CameraIntrinsics {
+        width: k.width / factor.max(1),
+        height: k.height / factor.max(1),
+        fx: k.fx / f,
+        fy: k.fy / f,
+        cx: k.cx / f,
+        cy: k.cy / f,
+    }
+}
+
 /// Origin and unit direction of the ray through image point (u, v) (pixel units, corner at 0).
 pub fn ray(
     world_from_camera: &Isometry3<f64>,
@@ -77,6 +115,24 @@ pub fn ray(
         Point3::from(world_from_camera.translation.vector),
         d.normalize(),
     )
+}
+
+/// The point nearest every view's optical axis, least squares (what the views look at).
+pub fn look_at_point(views: &[View]) -> Point3<f64> {
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = Vector3::zeros();
+    for v in views {
+        let (o, d) = v.ray(v.intrinsics.cx, v.intrinsics.cy);
+        let p = nalgebra::Matrix3::identity() - d * d.transpose();
+        a += p;
+        b += p * o.coords;
+    }
+    a.try_inverse()
+        .map(|ai| Point3::from(ai * b))
+        .unwrap_or_else(|| {
+            let (o, d) = views[0].ray(views[0].intrinsics.cx, views[0].intrinsics.cy);
+            o + d * 0.25
+        })
 }
 
 /// Turns captures into views, checking what a reconstruction needs.
@@ -208,6 +264,10 @@ pub trait Reconstructor: Send + Sync {
     fn fit(&self, views: &[View], control: &JobControl) -> Result<Box<dyn SceneModel>, ReconError>;
     /// Loads a model this backend saved.
     fn load(&self, path: &Path) -> Result<Box<dyn SceneModel>, ReconError>;
+    /// File extension of the models it saves.
+    fn model_extension(&self) -> &str {
+        "safetensors"
+    }
 }
 
 /// A reconstruction running in the background; its model is saved to `path` when done.
