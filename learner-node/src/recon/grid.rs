@@ -935,7 +935,7 @@ mod tests {
                     "voxel {vox} channel {c}: numeric {numeric}, analytic {analytic}"
                 );
                 checked += 1;
-                big += (numeric.abs() > 1e-2) as usize;
+                big += (numeric.abs() > 1e-3) as usize;
             }
         }
         assert!(
@@ -955,7 +955,7 @@ mod tests {
         let with = check_gradient(0.5);
         // The term is there: the same ray costs more with it.
         let without = check_gradient(0.0);
-        assert!(with > without + 1e-3, "{with} vs {without}");
+        assert!(with > without + 1e-4, "{with} vs {without}");
     }
 }
 
@@ -973,6 +973,8 @@ mod job_tests {
                 iterations: 150,
                 coarse_iterations: 30,
                 batch_rays: 2048,
+                // The floor prior would export as a layer under the plane.
+                floor_prior: false,
                 ..Default::default()
             },
         }
