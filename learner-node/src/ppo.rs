@@ -7,13 +7,13 @@ use std::path::Path;
 
 use anyhow::Context;
 use candle_core::{Module, Tensor, D};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{Optimizer, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::env::ReplayEnv;
-use crate::nets::{cpu, matrix, Mlp};
+use crate::nets::{cpu, init_rng, matrix, vars_named, Mlp};
 
 /// PPO knobs (config `[ppo]`); defaults from the paper's Table I.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,13 +84,17 @@ fn masked_logits(logits: &Tensor, masks: &[Vec<bool>]) -> candle_core::Result<Te
 }
 
 impl Policy {
-    /// A fresh policy.
-    pub fn new(obs_dim: usize, actions: usize, hidden: usize) -> anyhow::Result<Self> {
+    /// A fresh policy, its initial weights drawn from `seed`.
+    pub fn new(obs_dim: usize, actions: usize, hidden: usize, seed: u64) -> anyhow::Result<Self> {
         let varmap = VarMap::new();
-        let (dev, dt) = cpu();
-        let vb = VarBuilder::from_varmap(&varmap, dt, &dev);
-        let actor = Mlp::new(&[obs_dim, hidden, hidden, actions], vb.pp("actor"))?;
-        let critic = Mlp::new(&[obs_dim, hidden, hidden, 1], vb.pp("critic"))?;
+        let mut rng = init_rng(seed);
+        let actor = Mlp::new(
+            &[obs_dim, hidden, hidden, actions],
+            &varmap,
+            "actor",
+            &mut rng,
+        )?;
+        let critic = Mlp::new(&[obs_dim, hidden, hidden, 1], &varmap, "critic", &mut rng)?;
         Ok(Self {
             varmap,
             actor,
@@ -148,7 +152,7 @@ impl Policy {
         );
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut opt = candle_nn::AdamW::new(
-            self.varmap.all_vars(),
+            vars_named(&self.varmap, ""),
             candle_nn::ParamsAdamW {
                 lr: cfg.learning_rate,
                 weight_decay: 0.0,
@@ -285,7 +289,8 @@ impl Policy {
         actions: usize,
         hidden: usize,
     ) -> anyhow::Result<Self> {
-        let mut p = Self::new(obs_dim, actions, hidden)?;
+        // The initial weights are replaced by the file's.
+        let mut p = Self::new(obs_dim, actions, hidden, 0)?;
         p.varmap.load(path).with_context(|| {
             format!(
                 "policy checkpoint {} is corrupt or of another shape; refusing it",
@@ -311,7 +316,7 @@ mod tests {
             0.0,
             Box::new(|x: &[f32]| if x[0] > 0.6 { 1.0 } else { 0.0 }),
         );
-        let mut policy = Policy::new(env.observation_dim(), env.actions(), 32).unwrap();
+        let mut policy = Policy::new(env.observation_dim(), env.actions(), 32, 1).unwrap();
         let cfg = PpoConfig {
             learning_rate: 3e-3,
             n_steps: 128,

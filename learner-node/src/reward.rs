@@ -11,12 +11,12 @@ use std::path::Path;
 
 use anyhow::Context;
 use candle_core::{Module, Tensor, D};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{Optimizer, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::nets::{cpu, matrix, Mlp};
+use crate::nets::{cpu, init_rng, matrix, vars_named, Mlp};
 
 /// Reward-model knobs (config `[reward]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,16 +76,17 @@ pub struct RewardModel {
 }
 
 impl RewardModel {
-    /// A fresh ensemble for `input_dim` inputs.
-    pub fn new(input_dim: usize, cfg: &RewardConfig) -> anyhow::Result<Self> {
+    /// A fresh ensemble for `input_dim` inputs, its initial weights drawn from `seed`.
+    pub fn new(input_dim: usize, cfg: &RewardConfig, seed: u64) -> anyhow::Result<Self> {
         let varmap = VarMap::new();
-        let (dev, dt) = cpu();
-        let vb = VarBuilder::from_varmap(&varmap, dt, &dev);
+        let mut rng = init_rng(seed);
         let members = (0..cfg.ensemble)
             .map(|m| {
                 Mlp::new(
                     &[input_dim, cfg.hidden, cfg.hidden, 1],
-                    vb.pp(format!("member{m}")),
+                    &varmap,
+                    &format!("member{m}"),
+                    &mut rng,
                 )
             })
             .collect::<candle_core::Result<_>>()?;
@@ -126,17 +127,8 @@ impl RewardModel {
         let (hold, train) = order.split_at(n_hold);
         let mut losses = Vec::new();
         for (mi, member) in self.members.iter().enumerate() {
-            let vars: Vec<_> = self
-                .varmap
-                .data()
-                .lock()
-                .unwrap()
-                .iter()
-                .filter(|(k, _)| k.starts_with(&format!("member{mi}.")))
-                .map(|(_, v)| v.clone())
-                .collect();
             let mut opt = candle_nn::AdamW::new(
-                vars,
+                vars_named(&self.varmap, &format!("member{mi}.")),
                 candle_nn::ParamsAdamW {
                     lr: self.cfg.learning_rate,
                     weight_decay: 1e-4,
@@ -242,7 +234,8 @@ impl RewardModel {
 
     /// Loads weights saved by [`RewardModel::save`] into a model of the same shape; a corrupt or foreign file is refused.
     pub fn load(path: &Path, input_dim: usize, cfg: &RewardConfig) -> anyhow::Result<Self> {
-        let mut m = Self::new(input_dim, cfg)?;
+        // The initial weights are replaced by the file's.
+        let mut m = Self::new(input_dim, cfg, 0)?;
         m.varmap.load(path).with_context(|| {
             format!(
                 "reward model {} is corrupt or of another shape; refusing it",
@@ -296,7 +289,7 @@ mod tests {
             epochs: 200,
             ..Default::default()
         };
-        let mut m = RewardModel::new(6, &cfg).unwrap();
+        let mut m = RewardModel::new(6, &cfg, 1).unwrap();
         let report = m.train(&synthetic(120, 1), 7).unwrap();
         assert!(report.holdout_accuracy.unwrap() > 0.8, "{report:?}");
         // On fresh pairs too.
@@ -316,7 +309,7 @@ mod tests {
             epochs: 5,
             ..Default::default()
         };
-        let mut m = RewardModel::new(6, &cfg).unwrap();
+        let mut m = RewardModel::new(6, &cfg, 1).unwrap();
         m.train(&synthetic(20, 2), 1).unwrap();
         let dir = std::env::temp_dir().join(format!("prefview-reward-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

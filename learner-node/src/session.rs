@@ -615,8 +615,9 @@ impl<'a, T: ClientTransport> Session<'a, T> {
     ) -> anyhow::Result<RewardModel> {
         self.record_answers()?;
         let pairs = self.labelled(data)?;
-        let mut reward = RewardModel::new(data.reward_input_dim(), &self.cfg.reward)?;
-        let report = reward.train(&pairs, self.cfg.session.seed ^ round as u64)?;
+        let seed = self.cfg.session.seed ^ round as u64;
+        let mut reward = RewardModel::new(data.reward_input_dim(), &self.cfg.reward, seed)?;
+        let report = reward.train(&pairs, seed)?;
         reward.save(&self.dir.join("reward.safetensors"))?;
         let k = self.cfg.session.steps as usize;
         let returns = {
@@ -1064,7 +1065,7 @@ fn session_in<T: ClientTransport>(
     let mut policy = if checkpoint.exists() {
         Policy::load(&checkpoint, obs_dim, a, cfg.ppo.hidden)?
     } else {
-        Policy::new(obs_dim, a, cfg.ppo.hidden)?
+        Policy::new(obs_dim, a, cfg.ppo.hidden, cfg.session.seed)?
     };
     if asynchronous {
         let n = cfg.operator.min_answers_before_training.max(2) as usize;

@@ -1,0 +1,109 @@
+//! The same configuration, seeds and machine give the same report, byte for
+//! byte apart from its wall-clock fields (issue 14).
+//!
+//! Two short sessions, each against its own simulated arm in this process
+//! over the memory transport; they share nothing but the configuration.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use learner_node::config::Config;
+use protocol::app::TomlConfig;
+use protocol::{memory, serve, ControlClient, ServeOptions, Timeouts};
+
+/// A whole session in seconds: few, small segments, tiny models, and three
+/// paired evaluation starts, so the bootstrap intervals are in the report too.
+const LEARNER: &str = "\
+[session]
+trajectories = 4
+steps = 4
+seed = 3
+save_images = false
+
+[rlhf]
+initial_queries = 4
+rounds = 1
+segments_per_round = 2
+queries_per_round = 2
+
+[recon.grid]
+inner_voxels = 16
+z_voxels = 6
+iterations = 30
+coarse_iterations = 10
+batch_rays = 512
+
+[ppo]
+learning_rate = 1e-3
+n_steps = 64
+updates_per_round = 2
+
+[evaluation]
+trajectories = 3
+oracle_candidates = 2
+oracle_iterations = 10
+";
+
+const CONTROL: &str = "\
+[arm]
+sim_time_scale = 0.0
+
+[camera]
+width = 64
+height = 48
+
+[viewpoints]
+count = 20
+evaluation_count = 2
+";
+
+/// Runs one session in `dir`; returns `report.json` without its wall-clock
+/// field, and `report.md`.
+fn session(dir: &Path) -> (String, String) {
+    let cfg = Config::parse(LEARNER, Path::new("reproducible.toml")).unwrap();
+    let control =
+        control_node::config::Config::parse(CONTROL, Path::new("reproducible-control.toml"))
+            .unwrap();
+    let (client_end, server_end) = memory::pair();
+    let mut service = control_node::rig::sim_service(&control).expect("simulated arm");
+    let server = std::thread::spawn(move || {
+        let _ = serve(server_end, &mut service, &ServeOptions::default());
+    });
+    let stop = AtomicBool::new(false);
+    {
+        let mut client = ControlClient::new(client_end, Timeouts::default());
+        learner_node::session::run_session(&mut client, &cfg, dir, &stop)
+            .expect("the session runs to its report");
+    }
+    // The client is gone, so the server sees its peer leave and returns.
+    let _ = server.join();
+    let mut report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
+    assert!(report["wall_s"].as_f64().unwrap() > 0.0, "{report}");
+    report.as_object_mut().unwrap().remove("wall_s");
+    (
+        serde_json::to_string_pretty(&report).unwrap(),
+        std::fs::read_to_string(dir.join("report.md")).unwrap(),
+    )
+}
+
+#[test]
+fn same_config_and_seeds_give_byte_identical_reports() {
+    let root = std::env::temp_dir().join(format!("prefview-reproducible-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (json_a, md_a) = session(&root.join("a"));
+    let (json_b, md_b) = session(&root.join("b"));
+    // The learnt rows are the ones that used to differ: say where, not just that.
+    let (a, b): (serde_json::Value, serde_json::Value) = (
+        serde_json::from_str(&json_a).unwrap(),
+        serde_json::from_str(&json_b).unwrap(),
+    );
+    assert_eq!(a["rounds"], b["rounds"], "reward model or PPO differ");
+    assert_eq!(
+        a["policies"]["rlhf"], b["policies"]["rlhf"],
+        "the RLHF evaluation differs"
+    );
+    assert_eq!(json_a, json_b, "report.json differs");
+    assert_eq!(md_a, md_b, "report.md differs");
+    let _ = std::fs::remove_dir_all(&root);
+}
