@@ -118,7 +118,8 @@ impl Default for ReconSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvaluationSection {
-    /// Trajectories per policy (N).
+    /// Trajectories per policy (N), every policy from the same N starts; the
+    /// report's confidence intervals are over these starts (at least 2 for an interval).
     pub trajectories: u32,
     /// Oracle-greedy: candidates tried per step (each costs a quick reconstruction).
     pub oracle_candidates: u32,
@@ -129,7 +130,7 @@ pub struct EvaluationSection {
 impl Default for EvaluationSection {
     fn default() -> Self {
         Self {
-            trajectories: 4,
+            trajectories: 16,
             oracle_candidates: 5,
             oracle_iterations: 60,
         }

@@ -24,5 +24,6 @@ pub mod replay;
 pub mod report;
 pub mod reward;
 pub mod session;
+pub mod stats;
 pub mod store;
 pub mod web;

@@ -10,7 +10,8 @@ use protocol::{CameraIntrinsics, Description};
 
 use crate::cache::CaptureCache;
 use crate::recon::{JobControl, Reconstructor, View};
-use crate::session::{EvalView, MeanStd, Report};
+use crate::session::{EvalView, MeanStd, Report, VsRandom};
+use crate::stats::Estimate;
 
 static FONT: &[u8] = include_bytes!("../../control-node/assets/fonts/DejaVuSans.ttf");
 
@@ -58,7 +59,9 @@ pub fn markdown(r: &Report) -> String {
             );
         }
     }
-    s += "\nMean ± std over the evaluation trajectories; PSNR/SSIM of renders at the held-out evaluation viewpoints against their captures, whole image and inside the ROI mask. LPIPS is N/A: no LPIPS network was supplied, and it is never estimated.\n\n## Rounds\n\n| Round | Preferences | Reward accuracy (held out) | Reward accuracy (train) | Mean PPO return (last rollout) | Segment ROI PSNR |\n|---|---|---|---|---|---|\n";
+    s += "\nMean ± std over the evaluation trajectories; PSNR/SSIM of renders at the held-out evaluation viewpoints against their captures, whole image and inside the ROI mask. LPIPS is N/A: no LPIPS network was supplied, and it is never estimated.\n\n";
+    s += &paired(r);
+    s += "\n## Rounds\n\n| Round | Preferences | Reward accuracy (held out) | Reward accuracy (train) | Mean PPO return (last rollout) | Segment ROI PSNR |\n|---|---|---|---|---|---|\n";
     for x in &r.rounds {
         s += &format!(
             "| {} | {} | {} | {:.2} | {} | {} |\n",
@@ -79,6 +82,81 @@ pub fn markdown(r: &Report) -> String {
     }
     s += "\nFigures: `convergence.png`, `trajectories.png`, `roi_crops.png`.\n";
     s
+}
+
+fn signed(e: &Estimate, digits: usize) -> String {
+    format!(
+        "{:+.*} ({:+.*} to {:+.*})",
+        digits, e.mean, digits, e.ci95[0], digits, e.ci95[1]
+    )
+}
+
+fn plain(mean: f64, ci95: Option<[f64; 2]>) -> String {
+    match ci95 {
+        Some([lo, hi]) => format!("{mean:.2} ({lo:.2} to {hi:.2})"),
+        None => format!("{mean:.2} (unbounded)"),
+    }
+}
+
+/// The paired comparison with random as a table, and one line on whether RLHF beat random.
+fn paired(r: &Report) -> String {
+    let mut s = "## Paired with random
+
+"
+    .to_string();
+    let Some(v) = r.policies.get("rlhf").and_then(|p| p.vs_random.as_ref()) else {
+        let starts = r.policies.get("random").map_or(0, |p| p.trajectories.len());
+        return s
+            + &if starts < 2 {
+                format!("No confidence intervals: they need at least 2 paired evaluation starts (evaluation.trajectories = {starts}).\n")
+            } else {
+                "No confidence intervals: the paired comparison of RLHF with random could not be computed (the session log says why).\n".to_string()
+            };
+    };
+    s += &format!(
+        "Each policy against random from the same {} starts: the difference at each start (policy − random), the path lengths as a ratio of means (policy ÷ random), and the ROI gain as a share of oracle-greedy's, each with its 95 % percentile-bootstrap interval ({} resamples of the starts).\n\n",
+        v.starts,
+        crate::stats::RESAMPLES
+    );
+    s += "| Policy | ROI PSNR − random (dB) | PSNR − random (dB) | Path length ÷ random | Share of oracle's ROI gain |\n|---|---|---|---|---|\n";
+    for (key, name) in ORDER {
+        if let Some(v) = r.policies.get(key).and_then(|p| p.vs_random.as_ref()) {
+            s += &format!(
+                "| {name} | {} | {} | {} | {} |\n",
+                v.roi_psnr_diff
+                    .map(|e| signed(&e, 2))
+                    .unwrap_or_else(|| "N/A".into()),
+                signed(&v.psnr_diff, 2),
+                plain(v.path_length_ratio.mean, Some(v.path_length_ratio.ci95)),
+                match (key, v.headroom_fraction) {
+                    ("oracle", _) => "1 (by definition)".into(),
+                    (_, Some(h)) => plain(h.mean, h.ci95),
+                    (_, None) => "N/A (oracle-greedy did not beat random)".into(),
+                }
+            );
+        }
+    }
+    s + "\n" + &verdict(v) + "\n"
+}
+
+/// One sentence: did RLHF beat random on ROI PSNR, significantly?
+pub fn verdict(v: &VsRandom) -> String {
+    let Some(e) = v.roi_psnr_diff else {
+        return format!("RLHF against random: no ROI was visible at the evaluation viewpoints, so there is no ROI-PSNR comparison (PSNR {} dB over {} paired starts).", signed(&v.psnr_diff, 1), v.starts);
+    };
+    let (what, outcome) = if e.above(0.0) {
+        ("beat", "significant")
+    } else if e.below(0.0) {
+        ("fell behind", "significantly worse")
+    } else if e.mean > 0.0 {
+        ("beat", "not significant")
+    } else {
+        ("did not beat", "not significant")
+    };
+    format!(
+        "RLHF {what} random on ROI PSNR by {:+.1} dB (95 % CI {:+.1} to {:+.1} over {} paired starts): {outcome}.",
+        e.mean, e.ci95[0], e.ci95[1], v.starts
+    )
 }
 
 fn convergence(path: &Path, r: &Report) -> anyhow::Result<()> {
@@ -295,4 +373,35 @@ pub fn plots(
     trajectories(&dir.join("trajectories.png"), r, d)?;
     roi_crops(&dir.join("roi_crops.png"), r, k, cache, backend, eval)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vs(roi: Option<[f64; 3]>) -> VsRandom {
+        let e = |[mean, lo, hi]: [f64; 3]| Estimate {
+            mean,
+            ci95: [lo, hi],
+        };
+        VsRandom {
+            starts: 16,
+            roi_psnr_diff: roi.map(e),
+            psnr_diff: e([-0.4, -0.9, 0.1]),
+            path_length_ratio: e([0.8, 0.7, 0.9]),
+            headroom_fraction: None,
+        }
+    }
+
+    #[test]
+    fn the_verdict_says_significant_only_when_the_interval_is_above_zero() {
+        assert_eq!(
+            verdict(&vs(Some([1.23, 0.41, 2.04]))),
+            "RLHF beat random on ROI PSNR by +1.2 dB (95 % CI +0.4 to +2.0 over 16 paired starts): significant."
+        );
+        assert!(verdict(&vs(Some([0.3, -0.2, 0.8]))).ends_with(": not significant."));
+        assert!(verdict(&vs(Some([-0.3, -0.8, 0.2]))).starts_with("RLHF did not beat random"));
+        assert!(verdict(&vs(Some([-1.0, -1.5, -0.5]))).ends_with(": significantly worse."));
+        assert!(verdict(&vs(None)).contains("no ROI-PSNR comparison"));
+    }
 }

@@ -105,5 +105,27 @@ fn same_config_and_seeds_give_byte_identical_reports() {
     );
     assert_eq!(json_a, json_b, "report.json differs");
     assert_eq!(md_a, md_b, "report.md differs");
+    // What is reproduced includes the paired comparison with random.
+    for policy in ["coverage", "rlhf", "oracle"] {
+        let v = &a["policies"][policy]["vs_random"];
+        assert_eq!(v["starts"], 3, "{policy}: {v}");
+        for key in ["roi_psnr_diff", "psnr_diff", "path_length_ratio"] {
+            let (lo, hi) = (v[key]["ci95"][0].as_f64(), v[key]["ci95"][1].as_f64());
+            assert!(
+                v[key]["mean"].is_number() && lo.unwrap() <= hi.unwrap(),
+                "{policy}.{key}: {v}"
+            );
+        }
+    }
+    assert!(a["policies"]["random"]["vs_random"].is_null());
+    assert!(
+        md_a.contains("| Policy | ROI PSNR − random (dB) |"),
+        "{md_a}"
+    );
+    let verdict = md_a
+        .lines()
+        .find(|l| l.starts_with("RLHF ") && l.contains("over 3 paired starts"))
+        .unwrap_or_else(|| panic!("no line on RLHF against random:\n{md_a}"));
+    assert!(verdict.ends_with("significant.") || verdict.ends_with("significantly worse."));
     let _ = std::fs::remove_dir_all(&root);
 }

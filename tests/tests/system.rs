@@ -50,6 +50,15 @@ fn demo_runs_a_session_and_writes_its_directory() {
     }
     let md = std::fs::read_to_string(session.join("report.md")).unwrap();
     assert!(md.contains("| Policy | Path length (m) |"), "{md}");
+    // One evaluation start: means, but no paired intervals, and the report says why.
+    assert!(
+        report["policies"]["rlhf"]["vs_random"].is_null(),
+        "{report}"
+    );
+    assert!(
+        md.contains("No confidence intervals: they need at least 2 paired evaluation starts"),
+        "{md}"
+    );
     for f in [
         "preferences.sqlite",
         "reward.safetensors",
