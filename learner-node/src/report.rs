@@ -144,19 +144,31 @@ pub fn verdict(v: &VsRandom) -> String {
     let Some(e) = v.roi_psnr_diff else {
         return format!("RLHF against random: no ROI was visible at the evaluation viewpoints, so there is no ROI-PSNR comparison (PSNR {} dB over {} paired starts).", signed(&v.psnr_diff, 1), v.starts);
     };
-    let (what, outcome) = if e.above(0.0) {
-        ("beat", "significant")
+    let ci = format!(
+        "95 % CI {:+.1} to {:+.1} over {} paired starts",
+        e.ci95[0], e.ci95[1], v.starts
+    );
+    if e.above(0.0) {
+        format!(
+            "RLHF beat random on ROI PSNR by {:+.1} dB ({ci}): significant.",
+            e.mean
+        )
     } else if e.below(0.0) {
-        ("fell behind", "significantly worse")
+        format!(
+            "RLHF was worse than random on ROI PSNR: {:+.1} dB ({ci}), significantly.",
+            e.mean
+        )
     } else if e.mean > 0.0 {
-        ("beat", "not significant")
+        format!(
+            "RLHF beat random on ROI PSNR by {:+.1} dB ({ci}): not significant.",
+            e.mean
+        )
     } else {
-        ("did not beat", "not significant")
-    };
-    format!(
-        "RLHF {what} random on ROI PSNR by {:+.1} dB (95 % CI {:+.1} to {:+.1} over {} paired starts): {outcome}.",
-        e.mean, e.ci95[0], e.ci95[1], v.starts
-    )
+        format!(
+            "RLHF did not beat random on ROI PSNR: {:+.1} dB ({ci}), not significant.",
+            e.mean
+        )
+    }
 }
 
 fn convergence(path: &Path, r: &Report) -> anyhow::Result<()> {
@@ -399,9 +411,15 @@ mod tests {
             verdict(&vs(Some([1.23, 0.41, 2.04]))),
             "RLHF beat random on ROI PSNR by +1.2 dB (95 % CI +0.4 to +2.0 over 16 paired starts): significant."
         );
-        assert!(verdict(&vs(Some([0.3, -0.2, 0.8]))).ends_with(": not significant."));
-        assert!(verdict(&vs(Some([-0.3, -0.8, 0.2]))).starts_with("RLHF did not beat random"));
-        assert!(verdict(&vs(Some([-1.0, -1.5, -0.5]))).ends_with(": significantly worse."));
+        assert_eq!(
+            verdict(&vs(Some([0.3, -0.2, 0.8]))),
+            "RLHF beat random on ROI PSNR by +0.3 dB (95 % CI -0.2 to +0.8 over 16 paired starts): not significant."
+        );
+        assert_eq!(
+            verdict(&vs(Some([-0.17, -0.48, 0.14]))),
+            "RLHF did not beat random on ROI PSNR: -0.2 dB (95 % CI -0.5 to +0.1 over 16 paired starts), not significant."
+        );
+        assert!(verdict(&vs(Some([-1.0, -1.5, -0.5]))).ends_with("), significantly."));
         assert!(verdict(&vs(None)).contains("no ROI-PSNR comparison"));
     }
 }

@@ -126,6 +126,9 @@ fn same_config_and_seeds_give_byte_identical_reports() {
         .lines()
         .find(|l| l.starts_with("RLHF ") && l.contains("over 3 paired starts"))
         .unwrap_or_else(|| panic!("no line on RLHF against random:\n{md_a}"));
-    assert!(verdict.ends_with("significant.") || verdict.ends_with("significantly worse."));
+    assert!(
+        verdict.ends_with("significant.") || verdict.ends_with("significantly."),
+        "{verdict}"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }
