@@ -8,6 +8,7 @@
 //! pair at the page's 320×240, with and without the ROI highlight. Prints one
 //! JSON line per case: `p50_ms`, `p95_ms` (request to last byte) and the
 //! server's own `render_p50_ms`, and the first (cold, model load + ROI lift) request.
+//! `PREFVIEW_BENCH_BACKEND=gaussians` serves the Gaussian backend's models.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -59,6 +60,16 @@ fn main() {
         .port();
     let mut cfg = Config::parse(DEMO_CONFIG, std::path::Path::new("demo.toml")).unwrap();
     cfg.operator.kind = "web".into();
+    // `PREFVIEW_BENCH_BACKEND=gaussians`: the page serving the Gaussian
+    // backend's models (fitted with fewer steps than the default, to reach the
+    // questions sooner; rendering cost depends on the number of Gaussians,
+    // which the initialisation sets).
+    if let Ok(b) = std::env::var("PREFVIEW_BENCH_BACKEND") {
+        cfg.recon.backend = b;
+        cfg.recon.gaussians.iterations = 60;
+        cfg.recon.gaussians.densify_until = 0;
+    }
+    eprintln!("backend {}", cfg.recon.backend);
     cfg.ui.port = port;
     cfg.ui.token = TOKEN.into();
     let control = control_node::config::Config::parse(
@@ -137,7 +148,7 @@ fn main() {
         }
         println!(
             "{}",
-            serde_json::json!({"case": if roi {"render 320x240 with ROI"} else {"render 320x240"},
+            serde_json::json!({"backend": &cfg.recon.backend, "case": if roi {"render 320x240 with ROI"} else {"render 320x240"},
                 "requests": total.len(),
                 "p50_ms": (pct(&mut total, 0.5) * 10.0).round() / 10.0,
                 "p95_ms": (pct(&mut total, 0.95) * 10.0).round() / 10.0,

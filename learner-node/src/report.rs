@@ -150,30 +150,20 @@ pub fn verdict(v: &VsRandom) -> String {
     let Some(e) = v.roi_psnr_diff else {
         return format!("RLHF against random: no ROI was visible at the evaluation viewpoints, so there is no ROI-PSNR comparison (PSNR {} dB over {} paired starts).", signed(&v.psnr_diff, 1), v.starts);
     };
+    // Two decimals: a bound of +0.004 must not read as "+0.0 … significant".
     let ci = format!(
-        "95 % CI {:+.1} to {:+.1} over {} paired starts",
+        "95 % CI {:+.2} to {:+.2} over {} paired starts",
         e.ci95[0], e.ci95[1], v.starts
     );
+    let m = e.mean;
     if e.above(0.0) {
-        format!(
-            "RLHF beat random on ROI PSNR by {:+.1} dB ({ci}): significant.",
-            e.mean
-        )
+        format!("RLHF beat random on ROI PSNR by {m:+.2} dB ({ci}): significant.")
     } else if e.below(0.0) {
-        format!(
-            "RLHF was worse than random on ROI PSNR: {:+.1} dB ({ci}), significantly.",
-            e.mean
-        )
-    } else if e.mean > 0.0 {
-        format!(
-            "RLHF beat random on ROI PSNR by {:+.1} dB ({ci}): not significant.",
-            e.mean
-        )
+        format!("RLHF was worse than random on ROI PSNR: {m:+.2} dB ({ci}), significantly.")
+    } else if m > 0.0 {
+        format!("RLHF beat random on ROI PSNR by {m:+.2} dB ({ci}): not significant.")
     } else {
-        format!(
-            "RLHF did not beat random on ROI PSNR: {:+.1} dB ({ci}), not significant.",
-            e.mean
-        )
+        format!("RLHF did not beat random on ROI PSNR: {m:+.2} dB ({ci}), not significant.")
     }
 }
 
@@ -439,17 +429,19 @@ mod tests {
     fn the_verdict_says_significant_only_when_the_interval_is_above_zero() {
         assert_eq!(
             verdict(&vs(Some([1.23, 0.41, 2.04]))),
-            "RLHF beat random on ROI PSNR by +1.2 dB (95 % CI +0.4 to +2.0 over 16 paired starts): significant."
+            "RLHF beat random on ROI PSNR by +1.23 dB (95 % CI +0.41 to +2.04 over 16 paired starts): significant."
         );
         assert_eq!(
             verdict(&vs(Some([0.3, -0.2, 0.8]))),
-            "RLHF beat random on ROI PSNR by +0.3 dB (95 % CI -0.2 to +0.8 over 16 paired starts): not significant."
+            "RLHF beat random on ROI PSNR by +0.30 dB (95 % CI -0.20 to +0.80 over 16 paired starts): not significant."
         );
         assert_eq!(
             verdict(&vs(Some([-0.17, -0.48, 0.14]))),
-            "RLHF did not beat random on ROI PSNR: -0.2 dB (95 % CI -0.5 to +0.1 over 16 paired starts), not significant."
+            "RLHF did not beat random on ROI PSNR: -0.17 dB (95 % CI -0.48 to +0.14 over 16 paired starts), not significant."
         );
         assert!(verdict(&vs(Some([-1.0, -1.5, -0.5]))).ends_with("), significantly."));
+        // A lower bound just above zero reads as above zero.
+        assert!(verdict(&vs(Some([0.2, 0.004, 0.46]))).contains("CI +0.00 to +0.46"));
         assert!(verdict(&vs(None)).contains("no ROI-PSNR comparison"));
     }
 }

@@ -791,7 +791,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
         let holdout = rec
             .reward_holdout_accuracy
             .map_or_else(|| "none held out".to_string(), |a| format!("{a:.2}"));
-        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = rec.train_accuracy_fmt(), "reward model and policy trained");
+        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = %rec.train_accuracy_fmt(), "reward model and policy trained");
         if let Some(r) = &mut self.recorder {
             r.json(record::ROUND_TOPIC, &rec)?;
         }

@@ -39,6 +39,8 @@ pub struct GaussianConfig {
     pub init_per_view: u32,
     /// Opacity of the initial Gaussians.
     pub init_opacity: f32,
+    /// Their scale: this fraction of their block's footprint (z: 0.3 of that).
+    pub init_scale: f32,
     /// Adam learning rates: mean (times the scene extent; decays 100× over
     /// the fit), log-scale, quaternion, opacity logit, SH DC, SH degree 1.
     pub lr_mean: f32,
@@ -92,6 +94,7 @@ impl Default for GaussianConfig {
             iterations: 300,
             init_per_view: 2100,
             init_opacity: 0.8,
+            init_scale: 0.4,
             lr_mean: 4e-4,
             lr_scale: 1e-2,
             lr_rotation: 2e-3,
@@ -232,6 +235,9 @@ fn initial_gaussians(
                     iterations: 90,
                     coarse_iterations: 30,
                     batch_rays: 2048,
+                    // Measured: the floor prior pulls the damage's depth down
+                    // (ROI 28.5 dB against 34.0 without it, recon bench).
+                    floor_prior: false,
                     ..Default::default()
                 },
             }
@@ -255,7 +261,7 @@ fn initial_gaussians(
                     _ => continue,
                 };
                 let p = o + d * t;
-                let size = (t / k.fx * 0.5) as f32;
+                let size = (t / k.fx) as f32 * cfg.init_scale;
                 let mut g: Gaussian = [0.0; P];
                 for a in 0..3 {
                     g[MEAN + a] = p[a] as f32;
