@@ -712,8 +712,16 @@ mod tests {
         let idle: Vec<Std> = (0..3)
             .map(|_| Std::connect(("127.0.0.1", port)).unwrap())
             .collect();
-        std::thread::sleep(Duration::from_millis(100));
-        let r = exchange(port, b"GET /a HTTP/1.1\r\nHost: x\r\n\r\n");
+        // The server counts them once it has accepted them, which a loaded
+        // machine may take a while to do: ask until it has (or 5 s pass).
+        let until = std::time::Instant::now() + Duration::from_secs(5);
+        let r = loop {
+            let r = exchange(port, b"GET /a HTTP/1.1\r\nHost: x\r\n\r\n");
+            if r.starts_with("HTTP/1.1 503") || std::time::Instant::now() > until {
+                break r;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
         assert!(
             r.starts_with("HTTP/1.1 503") && r.contains("limit for one client"),
             "{r}"
