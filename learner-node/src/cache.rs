@@ -97,7 +97,7 @@ impl CaptureCache {
         if let Some(m) = &mask {
             put(format!("{stem}-roi.png"), w, h, 1, m)?;
         }
-        crate::session::write_json(&self.dir.join(format!("{stem}.json")), &c.meta)?;
+        crate::files::write_json(&self.dir.join(format!("{stem}.json")), &c.meta)?;
         self.entries.insert(
             c.meta.viewpoint_id,
             Cached {

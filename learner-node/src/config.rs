@@ -118,6 +118,27 @@ impl Default for ReconSection {
     }
 }
 
+impl ReconSection {
+    /// The reconstruction backend this section names.
+    pub fn backend(&self) -> std::sync::Arc<dyn crate::recon::Reconstructor> {
+        match &self.external {
+            Some(ext) if self.backend == "external" => {
+                std::sync::Arc::new(crate::recon::external::ExternalReconstructor {
+                    config: ext.clone(),
+                })
+            }
+            _ if self.backend == "gaussians" => {
+                std::sync::Arc::new(crate::recon::gaussians::GaussianReconstructor {
+                    config: self.gaussians.clone(),
+                })
+            }
+            _ => std::sync::Arc::new(crate::recon::grid::GridReconstructor {
+                config: self.grid.clone(),
+            }),
+        }
+    }
+}
+
 /// `[evaluation]`
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

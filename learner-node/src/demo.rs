@@ -13,7 +13,8 @@ use std::sync::{Arc, Mutex};
 use protocol::{ClientTransport, ControlClient, ControlError, Timeouts};
 
 use crate::config::Config;
-use crate::session::{run_session, Report};
+use crate::results::Report;
+use crate::session::run_session;
 
 /// The learner config of the main job when none is given.
 pub const DEMO_CONFIG: &str = include_str!("../assets/demo.toml");

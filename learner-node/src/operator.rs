@@ -178,7 +178,7 @@ impl Operator for FileOperator {
             .with_context(|| format!("cannot create {}", dir.display()))?;
         let question = dir.join("question.json");
         if !question.exists() {
-            crate::session::write_json(&question, q)?;
+            crate::files::write_json(&question, q)?;
             eprintln!("question {}: compare the images named in {} and write {{\"choice\": \"a\"|\"b\"|\"equal\"}} to {}", q.pair, question.display(), dir.join("answer.json").display());
         }
         let answer = dir.join("answer.json");

@@ -49,3 +49,27 @@ pub fn look_at(eye: Point3<f64>, target: Point3<f64>) -> Isometry3<f64> {
         UnitQuaternion::from_rotation_matrix(&Rotation3::from_basis_unchecked(&[x, y, z])),
     )
 }
+
+/// The point nearest every optical axis (camera z) of `poses`, least
+/// squares; `None` when the axes are all parallel.
+pub fn axes_meeting_point(poses: impl IntoIterator<Item = Isometry3<f64>>) -> Option<Point3<f64>> {
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = Vector3::zeros();
+    for pose in poses {
+        let dir = pose.rotation * Vector3::z();
+        let p = nalgebra::Matrix3::identity() - dir * dir.transpose();
+        a += p;
+        b += p * pose.translation.vector;
+    }
+    a.try_inverse().map(|ai| Point3::from(ai * b))
+}
+
+/// The point the candidate cameras of a description look at.
+pub fn look_at_target(d: &protocol::Description) -> Point3<f64> {
+    axes_meeting_point(
+        d.candidates
+            .iter()
+            .filter_map(|v| from_wire(&v.world_from_camera).ok()),
+    )
+    .unwrap_or_else(Point3::origin)
+}

@@ -25,7 +25,8 @@ use crate::config::Config;
 use crate::record::{
     self, ActionRecord, PreferenceRecord, ReconstructionRecord, Recording, SessionRecord,
 };
-use crate::session::{run_session_in, Mode, Report, RoundRecord};
+use crate::results::{Report, RoundRecord};
+use crate::session::{run_session_in, Mode};
 use crate::store::{Segment, Store};
 
 /// Everything a recording holds, decoded.

@@ -10,7 +10,7 @@ use protocol::{CameraIntrinsics, Description};
 
 use crate::cache::CaptureCache;
 use crate::recon::{JobControl, Reconstructor, View};
-use crate::session::{EvalView, MeanStd, Report, VsRandom};
+use crate::results::{EvalView, MeanStd, Report, VsRandom};
 use crate::stats::Estimate;
 
 static FONT: &[u8] = include_bytes!("../../control-node/assets/fonts/DejaVuSans.ttf");

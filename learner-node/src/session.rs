@@ -11,8 +11,7 @@
 //! what the directory already holds, so a session killed at any point resumes
 //! by running it again with the same `--session-dir`.
 
-use std::fs::{self, File};
-use std::io::{BufWriter, Write};
+use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -24,21 +23,23 @@ use protocol::{CameraIntrinsics, ClientTransport, ControlClient, ControlError, D
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 use crate::cache::CaptureCache;
 use crate::config::{Config, QuerySelection};
 use crate::coverage::Coverage;
 use crate::env::{EnvData, ReplayEnv};
 use crate::features::{FeatureExtractor, PooledFeatures};
+pub use crate::files::write_json;
 use crate::metrics::{score, Scores};
 use crate::operator::{FileOperator, Operator, Query, Side, SyntheticOperator, WebOperator};
 use crate::ppo::Policy;
 use crate::recon::grid::{GridConfig, GridReconstructor};
 use crate::recon::{JobControl, ReconJob, Reconstructor, SceneModel, View};
 use crate::record::{self, Recorder};
+pub use crate::results::{
+    EvalView, Fidelity, Headroom, MeanStd, PerStart, PolicyResult, Report, RoundRecord, VsRandom,
+};
 use crate::reward::{LabelledPair, RewardModel};
-use crate::stats::{self, Estimate, StatsError};
 use crate::store::{now, Preference, Question, Segment, Store};
 
 /// A new session directory name under `root`: `<root>/<UTC time>-<pid>`.
@@ -47,205 +48,6 @@ pub fn new_session_dir(root: &Path) -> PathBuf {
         .to_string()
         .replace(':', "-");
     root.join(format!("{stamp}-{}", std::process::id()))
-}
-
-/// Writes pretty JSON atomically (temp file + rename), so a crash never leaves half a file.
-pub fn write_json<T: Serialize + ?Sized>(path: &Path, value: &T) -> anyhow::Result<()> {
-    let tmp = path.with_extension("json.tmp");
-    let mut f = BufWriter::new(
-        File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?,
-    );
-    serde_json::to_writer_pretty(&mut f, value)?;
-    f.write_all(b"\n")?;
-    f.into_inner()
-        .map_err(|e| e.into_error())?
-        .sync_all()
-        .with_context(|| format!("cannot write {} (disk full?)", tmp.display()))?;
-    fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
-}
-
-/// `{mean, std}` of a metric.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct MeanStd {
-    pub mean: f64,
-    pub std: f64,
-}
-
-impl MeanStd {
-    /// Of the values (population std); `None` for none.
-    pub fn of(v: &[f64]) -> Option<Self> {
-        if v.is_empty() {
-            return None;
-        }
-        let mean = v.iter().sum::<f64>() / v.len() as f64;
-        Some(Self {
-            mean,
-            std: (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt(),
-        })
-    }
-}
-
-/// One policy's row of the paper's Table II.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PolicyResult {
-    pub path_length_m: MeanStd,
-    pub psnr: MeanStd,
-    pub ssim: MeanStd,
-    pub roi_psnr: Option<MeanStd>,
-    pub roi_ssim: Option<MeanStd>,
-    /// Not available without user-supplied LPIPS weights: never estimated.
-    pub lpips: Option<MeanStd>,
-    /// The trajectories evaluated (viewpoint ids).
-    pub trajectories: Vec<Vec<u32>>,
-    /// The values behind the means, one per evaluation start.
-    #[serde(default)]
-    pub per_start: PerStart,
-    /// Paired with random at the same starts (none for random itself, or with fewer than 2 starts).
-    #[serde(default)]
-    pub vs_random: Option<VsRandom>,
-}
-
-/// One policy's values at each evaluation start, in the order of the starts.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct PerStart {
-    pub path_length_m: Vec<f64>,
-    pub psnr: Vec<f64>,
-    /// None when a trajectory's reconstruction saw no ROI at the evaluation viewpoints.
-    pub roi_psnr: Option<Vec<f64>>,
-}
-
-/// A policy against random from the same starts: differences are this
-/// policy's value minus random's at each start; every interval is a 95 %
-/// percentile bootstrap over the starts ([`crate::stats::RESAMPLES`] resamples).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct VsRandom {
-    /// Paired starts.
-    pub starts: usize,
-    /// ROI PSNR difference, dB.
-    pub roi_psnr_diff: Option<Estimate>,
-    /// Whole-image PSNR difference, dB.
-    pub psnr_diff: Estimate,
-    /// Ratio of the mean path lengths (this policy's over random's), the
-    /// pairs resampled together; below 1 is shorter.
-    pub path_length_ratio: Estimate,
-    /// The ROI-PSNR gain as a share of oracle-greedy's: (this − random) / (oracle − random).
-    pub headroom_fraction: Option<Headroom>,
-}
-
-/// The share of oracle-greedy's ROI-PSNR gain over random that a policy reached.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Headroom {
-    /// Mean gain over oracle-greedy's mean gain.
-    pub mean: f64,
-    /// None when oracle-greedy's gain is not positive in every resample (the ratio is then unbounded).
-    pub ci95: Option<[f64; 2]>,
-}
-
-impl PerStart {
-    fn of(paths: Vec<f64>, scores: &[Scores]) -> Self {
-        Self {
-            path_length_m: paths,
-            psnr: scores.iter().map(|s| s.psnr).collect(),
-            roi_psnr: scores.iter().map(|s| s.roi_psnr).collect(),
-        }
-    }
-}
-
-impl VsRandom {
-    /// `this` against `random` from the same starts; `oracle` gives the
-    /// headroom (none for the oracle itself). `seed` fixes the resamples.
-    pub fn of(
-        this: &PerStart,
-        random: &PerStart,
-        oracle: Option<&PerStart>,
-        seed: u64,
-    ) -> Result<Self, StatsError> {
-        let diff = |a: &[f64], b: &[f64]| -> Result<Estimate, StatsError> {
-            stats::bootstrap_mean(&stats::paired_differences(a, b)?, stats::RESAMPLES, seed)
-        };
-        let roi = this.roi_psnr.as_deref().zip(random.roi_psnr.as_deref());
-        let headroom = match (roi, oracle.and_then(|o| o.roi_psnr.as_deref())) {
-            (Some((t, r)), Some(o)) => {
-                let gain = stats::paired_differences(t, r)?;
-                let oracle_gain = stats::paired_differences(o, r)?;
-                let of_oracle = oracle_gain.iter().sum::<f64>();
-                (of_oracle > 0.0).then(|| Headroom {
-                    mean: gain.iter().sum::<f64>() / of_oracle,
-                    ci95: stats::bootstrap_ratio_of_means(
-                        &gain,
-                        &oracle_gain,
-                        stats::RESAMPLES,
-                        seed,
-                    )
-                    .ok()
-                    .map(|e| e.ci95),
-                })
-            }
-            _ => None,
-        };
-        Ok(Self {
-            starts: this.psnr.len(),
-            roi_psnr_diff: roi.map(|(t, r)| diff(t, r)).transpose()?,
-            psnr_diff: diff(&this.psnr, &random.psnr)?,
-            path_length_ratio: stats::bootstrap_ratio_of_means(
-                &this.path_length_m,
-                &random.path_length_m,
-                stats::RESAMPLES,
-                seed,
-            )?,
-            headroom_fraction: headroom,
-        })
-    }
-}
-
-/// What one round of learning did.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RoundRecord {
-    pub round: u32,
-    pub preferences: usize,
-    pub reward_holdout_accuracy: Option<f64>,
-    pub reward_train_accuracy: f64,
-    /// Mean episode return of each PPO rollout in this round.
-    pub ppo_returns: Vec<f64>,
-    /// Mean ROI-PSNR of this round's segments.
-    pub segment_roi_psnr: Option<f64>,
-}
-
-/// `report.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Report {
-    pub scene: String,
-    pub backend: String,
-    pub preference_queries: usize,
-    pub reward_model_accuracy: Option<f64>,
-    pub motion_cost_lambda: f64,
-    pub steps_per_trajectory: u32,
-    /// Which fidelity was used where.
-    #[serde(default)]
-    pub fidelity: Option<Fidelity>,
-    pub policies: std::collections::BTreeMap<String, PolicyResult>,
-    pub rounds: Vec<RoundRecord>,
-    pub wall_s: f64,
-}
-
-/// The two fidelities of a session: full for the reconstructions the
-/// operator compares and every reported score; quick for oracle-greedy's
-/// candidate search.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Fidelity {
-    /// Capture, reconstruction and scoring size, [width, height].
-    pub full: [u32; 2],
-    /// Oracle-greedy's quick reconstructions: size and grid iterations.
-    pub quick: [u32; 2],
-    pub quick_iterations: u32,
-}
-
-/// Ground truth at one held-out evaluation viewpoint.
-pub struct EvalView {
-    pub pose: Isometry3<f64>,
-    pub rgb: Vec<u8>,
-    pub mask: Option<Vec<u8>>,
 }
 
 /// Everything a running session holds.
@@ -525,7 +327,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
 
     fn env_data(&self) -> EnvData {
         let fx = &self.features;
-        let target = look_at_target(&self.description);
+        let target = crate::pose::look_at_target(&self.description);
         let mut data = EnvData {
             features: vec![],
             directions: vec![],
@@ -791,7 +593,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
         let holdout = rec
             .reward_holdout_accuracy
             .map_or_else(|| "none held out".to_string(), |a| format!("{a:.2}"));
-        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = %rec.train_accuracy_fmt(), "reward model and policy trained");
+        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = %format!("{:.2}", rec.reward_train_accuracy), "reward model and policy trained");
         if let Some(r) = &mut self.recorder {
             r.json(record::ROUND_TOPIC, &rec)?;
         }
@@ -866,7 +668,13 @@ impl<'a, T: ClientTransport> Session<'a, T> {
             .iter()
             .map(|v| crate::pose::from_wire(&v.world_from_camera).expect("pose"))
             .collect();
-        let coverage = Coverage::new(&poses, &self.k, look_at_target(&self.description), 0.12, 40);
+        let coverage = Coverage::new(
+            &poses,
+            &self.k,
+            crate::pose::look_at_target(&self.description),
+            0.12,
+            40,
+        );
         let cost = |i: usize, j: usize| data.cost(i, j);
         let ids = |v: Vec<usize>| {
             v.into_iter()
@@ -970,12 +778,6 @@ impl<'a, T: ClientTransport> Session<'a, T> {
     }
 }
 
-impl RoundRecord {
-    fn train_accuracy_fmt(&self) -> String {
-        format!("{:.2}", self.reward_train_accuracy)
-    }
-}
-
 /// The session was stopped by Ctrl-C / SIGTERM.
 #[derive(Debug)]
 pub struct Interrupted;
@@ -990,22 +792,6 @@ impl std::error::Error for Interrupted {}
 
 fn pair_key(a: i64, b: i64) -> String {
     format!("seg{}-seg{}", a.min(b), a.max(b))
-}
-
-/// The point the candidate cameras look at (nearest to all their optical axes).
-pub fn look_at_target(d: &Description) -> Point3<f64> {
-    let mut a = nalgebra::Matrix3::<f64>::zeros();
-    let mut b = Vector3::zeros();
-    for v in &d.candidates {
-        let pose = crate::pose::from_wire(&v.world_from_camera).expect("pose");
-        let dir = pose.rotation * Vector3::z();
-        let p = nalgebra::Matrix3::identity() - dir * dir.transpose();
-        a += p;
-        b += p * pose.translation.vector;
-    }
-    a.try_inverse()
-        .map(|ai| Point3::from(ai * b))
-        .unwrap_or_else(Point3::origin)
 }
 
 fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
@@ -1029,25 +815,6 @@ impl Drop for StopOnDrop {
         if let Some(ui) = self.0.take() {
             ui.stop();
         }
-    }
-}
-
-/// The reconstruction backend a configuration names.
-pub fn backend_for(cfg: &Config) -> Arc<dyn Reconstructor> {
-    match &cfg.recon.external {
-        Some(ext) if cfg.recon.backend == "external" => {
-            Arc::new(crate::recon::external::ExternalReconstructor {
-                config: ext.clone(),
-            })
-        }
-        _ if cfg.recon.backend == "gaussians" => {
-            Arc::new(crate::recon::gaussians::GaussianReconstructor {
-                config: cfg.recon.gaussians.clone(),
-            })
-        }
-        _ => Arc::new(GridReconstructor {
-            config: cfg.recon.grid.clone(),
-        }),
     }
 }
 
@@ -1142,7 +909,7 @@ fn session_in<T: ClientTransport>(
         k,
         cache,
         store,
-        backend: backend_for(cfg),
+        backend: cfg.recon.backend(),
         eval: vec![],
         rounds,
         lpips: match &cfg.models.lpips_onnx {
@@ -1324,63 +1091,4 @@ fn session_in<T: ClientTransport>(
         &s.eval,
     )?;
     Ok(report)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn per_start(roi: &[f64], psnr: &[f64], path: &[f64]) -> PerStart {
-        PerStart {
-            path_length_m: path.to_vec(),
-            psnr: psnr.to_vec(),
-            roi_psnr: Some(roi.to_vec()),
-        }
-    }
-
-    #[test]
-    fn the_comparison_with_random_is_paired_by_start() {
-        // Random varies a lot between starts; the policy is exactly 1 dB better at each.
-        let random = per_start(
-            &[18.0, 22.0, 20.0, 25.0],
-            &[15.0, 19.0, 17.0, 21.0],
-            &[2.0; 4],
-        );
-        let this = per_start(
-            &[19.0, 23.0, 21.0, 26.0],
-            &[14.5, 18.5, 16.5, 20.5],
-            &[1.0; 4],
-        );
-        let oracle = per_start(
-            &[20.0, 24.0, 22.0, 27.0],
-            &[15.0, 19.0, 17.0, 21.0],
-            &[2.5; 4],
-        );
-        let v = VsRandom::of(&this, &random, Some(&oracle), 1).unwrap();
-        assert_eq!(v.starts, 4);
-        let roi = v.roi_psnr_diff.unwrap();
-        assert!((roi.mean - 1.0).abs() < 1e-12 && roi.above(0.99) && roi.below(1.01));
-        assert!((v.psnr_diff.mean + 0.5).abs() < 1e-12 && v.psnr_diff.below(0.0));
-        assert!((v.path_length_ratio.mean - 0.5).abs() < 1e-12);
-        let h = v.headroom_fraction.unwrap();
-        assert!((h.mean - 0.5).abs() < 1e-12, "{h:?}");
-        assert!(h.ci95.is_some());
-        // The oracle has no headroom of its own; without a ROI there is no ROI comparison.
-        assert!(VsRandom::of(&oracle, &random, None, 1)
-            .unwrap()
-            .headroom_fraction
-            .is_none());
-        let no_roi = PerStart {
-            roi_psnr: None,
-            ..this.clone()
-        };
-        let v = VsRandom::of(&no_roi, &random, Some(&oracle), 1).unwrap();
-        assert!(v.roi_psnr_diff.is_none() && v.headroom_fraction.is_none());
-        // Starts that do not pair up are refused.
-        let short = per_start(&[1.0, 2.0], &[1.0, 2.0], &[1.0, 1.0]);
-        assert!(matches!(
-            VsRandom::of(&short, &random, None, 1),
-            Err(StatsError::LengthMismatch { left: 2, right: 4 })
-        ));
-    }
 }

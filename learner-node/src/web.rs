@@ -373,7 +373,7 @@ impl App {
         // Opened once in full (integrity and schema checks); the pool's connections after it.
         let path = dir.join("preferences.sqlite");
         let store = Store::open(&path)?;
-        let target = crate::session::look_at_target(&description);
+        let target = crate::pose::look_at_target(&description);
         let first = description
             .candidates
             .first()
@@ -406,7 +406,7 @@ impl App {
                 path,
                 idle: Mutex::new(vec![store]),
             },
-            backend: crate::session::backend_for(&config),
+            backend: config.recon.backend(),
             description,
             models: Mutex::new(vec![]),
             token,

@@ -119,20 +119,12 @@ pub fn ray(
 
 /// The point nearest every view's optical axis, least squares (what the views look at).
 pub fn look_at_point(views: &[View]) -> Point3<f64> {
-    let mut a = nalgebra::Matrix3::<f64>::zeros();
-    let mut b = Vector3::zeros();
-    for v in views {
-        let (o, d) = v.ray(v.intrinsics.cx, v.intrinsics.cy);
-        let p = nalgebra::Matrix3::identity() - d * d.transpose();
-        a += p;
-        b += p * o.coords;
-    }
-    a.try_inverse()
-        .map(|ai| Point3::from(ai * b))
-        .unwrap_or_else(|| {
+    crate::pose::axes_meeting_point(views.iter().map(|v| v.world_from_camera)).unwrap_or_else(
+        || {
             let (o, d) = views[0].ray(views[0].intrinsics.cx, views[0].intrinsics.cy);
             o + d * 0.25
-        })
+        },
+    )
 }
 
 /// Turns captures into views, checking what a reconstruction needs.
