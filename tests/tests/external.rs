@@ -9,7 +9,7 @@ use learner_node::recon::external::{
     export_dataset, import_poses, ExternalConfig, ExternalReconstructor,
 };
 use learner_node::recon::{ray, JobControl, ReconError, Reconstructor, View};
-use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3};
 use protocol::CameraIntrinsics;
 use tests::bin;
 
@@ -22,14 +22,9 @@ const K: CameraIntrinsics = CameraIntrinsics {
     cy: 24.0,
 };
 
+/// A camera at `eye` looking at the origin (the project's own `look_at`).
 fn look(eye: Point3<f64>) -> Isometry3<f64> {
-    let z = (Point3::new(0.0, 0.0, 0.0) - eye).normalize();
-    let x = z.cross(&Vector3::z()).normalize();
-    let y = z.cross(&x);
-    Isometry3::from_parts(
-        Translation3::from(eye.coords),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_basis_unchecked(&[x, y, z])),
-    )
+    control_node::viewpoints::look_at(eye, Point3::origin())
 }
 
 /// A checkerboard with a distinct corner mark on the plane z = 0, seen from `pose`.

@@ -21,7 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{ray, JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
+use super::{ray, sigmoid, JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
 
 /// Knobs of the grid backend (config `[recon.grid]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -151,9 +151,6 @@ fn softplus(x: f32) -> f32 {
     } else {
         x.exp().ln_1p()
     }
-}
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }
 
 fn contract(u: f64) -> f64 {

@@ -127,6 +127,11 @@ pub fn look_at_point(views: &[View]) -> Point3<f64> {
     )
 }
 
+/// The logistic function (colour and opacity activations of the backends).
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
 /// Turns captures into views, checking what a reconstruction needs.
 pub fn views_from_captures(
     captures: &[Capture],

@@ -1,6 +1,7 @@
 //! Small synthetic scenes the backends' tests fit (test builds only).
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use control_node::viewpoints::look_at;
+use nalgebra::Point3;
 use protocol::CameraIntrinsics;
 
 use super::{ray, View};
@@ -18,7 +19,10 @@ fn plane_views(
     (0..n)
         .map(|i| {
             let a = i as f64 * step;
-            let pose = looking_at_origin(Point3::new(0.25 * a.cos(), 0.25 * a.sin(), 0.3));
+            let pose = look_at(
+                Point3::new(0.25 * a.cos(), 0.25 * a.sin(), 0.3),
+                Point3::origin(),
+            );
             let mut rgb = vec![0u8; w * h * 3];
             for v in 0..h {
                 for u in 0..w {
@@ -76,17 +80,4 @@ pub fn textured_plane_views(n: usize) -> Vec<View> {
         ]
         .map(|c| (c * 255.0).round() as u8)
     })
-}
-
-/// A camera at `eye` with its optical axis through the origin (image x to
-/// the right of the axis, y down).
-pub fn looking_at_origin(eye: Point3<f64>) -> Isometry3<f64> {
-    let z = (Point3::origin() - eye).normalize();
-    let x = z.cross(&Vector3::z()).normalize();
-    let y = z.cross(&x);
-    let rot = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
-    Isometry3::from_parts(
-        nalgebra::Translation3::from(eye.coords),
-        nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
-    )
 }

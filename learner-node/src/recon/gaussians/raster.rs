@@ -41,9 +41,7 @@ pub const SH: usize = 11;
 /// One Gaussian's parameters, as the optimiser sees them (before activation).
 pub type Gaussian = [f32; P];
 
-pub fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
+pub use crate::recon::sigmoid;
 
 /// A pinhole camera: camera_from_world, intrinsics, image size.
 #[derive(Debug, Clone, Copy)]
@@ -134,7 +132,7 @@ struct Projection {
     qnorm: f32,
 }
 
-fn project_one(g: &Gaussian, cam: &Camera) -> Option<(Projection, [f32; 2], Matrix2<f32>)> {
+fn project_one(g: &Gaussian, cam: &Camera) -> Option<(Projection, [f32; 2])> {
     let mu = Vector3::new(g[MEAN], g[MEAN + 1], g[MEAN + 2]);
     let t = cam.rot * mu + cam.trans;
     if t.z < NEAR {
@@ -188,7 +186,6 @@ fn project_one(g: &Gaussian, cam: &Camera) -> Option<(Projection, [f32; 2], Matr
             qnorm,
         },
         xy,
-        cov2,
     ))
 }
 
@@ -222,9 +219,10 @@ pub fn project(gaussians: &[Gaussian], opacity_scale: Option<&[f32]>, cam: &Came
             if s == 0.0 {
                 return Splat::default();
             }
-            let Some((p, xy, cov2)) = project_one(g, cam) else {
+            let Some((p, xy)) = project_one(g, cam) else {
                 return Splat::default();
             };
+            let cov2 = p.cov2;
             let det = cov2.determinant();
             if det <= 0.0 {
                 return Splat::default();
@@ -544,7 +542,7 @@ pub fn backward_project(
         }
         let g = &gaussians[i];
         let sg = &sgrads[i];
-        let Some((p, _, _)) = project_one(g, cam) else {
+        let Some((p, _)) = project_one(g, cam) else {
             return;
         };
         // Opacity.
@@ -574,7 +572,6 @@ pub fn backward_project(
             sg.conic[2],
         );
         let h = -(x * gm * x);
-        let _ = p.cov2;
         // 2D covariance → 3D covariance and the projection Jacobian.
         let tm = p.j * cam.rot;
         let g3 = tm.transpose() * h * tm;
@@ -666,9 +663,9 @@ pub fn backward_project(
     });
 }
 
-/// The projected mean of a Gaussian, for the densification statistic (pixels).
+/// The norm of a splat's screen-position gradient in normalised device
+/// coordinates (the densification statistic, as the reference measures it).
 pub fn screen_grad_norm(sg: &SplatGrad, cam: &Camera) -> f32 {
-    // In normalised device coordinates, as the reference implementation measures it.
     Vector2::new(
         sg.xy[0] * 0.5 * cam.width as f32,
         sg.xy[1] * 0.5 * cam.height as f32,
