@@ -28,7 +28,8 @@ pub struct Config {
     pub hand_eye: HandEyeSection,
     /// Box the tool and camera must stay inside.
     pub workspace: crate::collision::Workspace,
-    /// The simulated scene: a scene file, or the shipped `tiles-3x3` when empty.
+    /// The simulated scene: a scene file, the name of a shipped one
+    /// (`tiles-3x3`, `tiles-2x4`, `tiles-4x4-sparse`), or `tiles-3x3` when empty.
     pub scene: Option<PathBuf>,
 }
 

@@ -33,7 +33,7 @@ struct CellArgs {
     /// TOML config; embedded defaults when absent.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Scene file (overrides the config's `scene`).
+    /// Scene file, or a shipped scene by name (overrides the config's `scene`).
     #[arg(long)]
     scene: Option<PathBuf>,
 }

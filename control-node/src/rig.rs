@@ -32,9 +32,20 @@ pub fn intrinsics(cfg: &Config) -> CameraIntrinsics {
     }
 }
 
-/// The scene of `cfg` (its file, or the shipped default).
+/// The scene of `cfg`: its file, a shipped scene by name, or the shipped default.
 pub fn scene(cfg: &Config) -> anyhow::Result<Scene> {
     Ok(match &cfg.scene {
+        Some(path) if !path.exists() => match crate::scene::SHIPPED
+            .iter()
+            .find(|(name, _)| path.as_os_str() == *name)
+        {
+            Some((name, text)) => SceneFile::parse(text, &format!("{name}.toml"))?.build(),
+            None => anyhow::bail!(
+                "scene {} is neither a file nor a shipped scene ({}); give a scene file's path or one of those names",
+                path.display(),
+                crate::scene::SHIPPED.map(|s| s.0).join(", ")
+            ),
+        },
         Some(path) => SceneFile::load(path)?.build(),
         None => SceneFile::default_scene().build(),
     })

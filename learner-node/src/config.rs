@@ -250,6 +250,18 @@ impl Config {
                 self.operator.mistake_rate
             );
         }
+        if !(0.0..=1.0).contains(&self.operator.whole_image_weight) {
+            bail!(
+                "operator.whole_image_weight must be within [0, 1] (got {}): 0 judges the ROI alone, 1 the whole image",
+                self.operator.whole_image_weight
+            );
+        }
+        if self.reward.folds > 20 {
+            bail!(
+                "reward.folds must be 0 or 1 (no cross-validation) or within 2..=20 (got {})",
+                self.reward.folds
+            );
+        }
         if !["synthetic", "file", "web"].contains(&self.operator.kind.as_str()) {
             bail!(
                 "operator.kind must be \"synthetic\", \"file\" or \"web\" (got {:?})",

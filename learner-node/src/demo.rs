@@ -10,6 +10,7 @@ use anyhow::{bail, Context};
 use protocol::shm::{ShmClient, ShmConfig};
 use std::sync::{Arc, Mutex};
 
+use protocol::app::TomlConfig;
 use protocol::{ClientTransport, ControlClient, ControlError, Timeouts};
 
 use crate::config::Config;
@@ -18,6 +19,11 @@ use crate::session::run_session;
 
 /// The learner config of the main job when none is given.
 pub const DEMO_CONFIG: &str = include_str!("../assets/demo.toml");
+/// [`DEMO_CONFIG`], parsed.
+pub fn demo_config() -> anyhow::Result<Config> {
+    Config::parse(DEMO_CONFIG, Path::new("learner-node/assets/demo.toml"))
+}
+
 /// The control-node config of the main job when none is given.
 pub const DEMO_CONTROL_CONFIG: &str = include_str!("../assets/demo-control.toml");
 

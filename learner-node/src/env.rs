@@ -3,8 +3,21 @@
 //! mask beside it. Observations come from the cached captures — each
 //! viewpoint was captured once by the arm; nothing is re-rendered here.
 
+use anyhow::Context;
+use nalgebra::{Point3, Vector3};
+use protocol::Description;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+use crate::cache::CaptureCache;
+use crate::features::FeatureExtractor;
+use crate::reward::RewardInputs;
+
+/// A capture "sees the ROI" when at least this share of its pixels are in the mask.
+pub const ROI_SEEN: f32 = 0.002;
+
+/// Geometric values r̂ sees of each step (after the features with `RewardInputs::Features`).
+pub const GEOMETRY_INPUTS: usize = 10;
 
 /// What the environment knows about the candidate viewpoints.
 #[derive(Debug, Clone)]
@@ -17,9 +30,56 @@ pub struct EnvData {
     pub positions: Vec<[f32; 3]>,
     /// Row-major A×A end-effector path length of the planned move i → j, metres.
     pub path_cost_m: Vec<f64>,
+    /// Share of each candidate's capture inside the ROI mask (0 without a mask).
+    pub roi_fraction: Vec<f32>,
+    /// What r̂ sees of each step.
+    pub inputs: RewardInputs,
 }
 
 impl EnvData {
+    /// From the capture of every candidate: features through `fx`, camera
+    /// direction and position (relative to the look-at target, /0.3 m), the
+    /// ROI share of each capture's mask.
+    pub fn from_captures(
+        d: &Description,
+        cache: &CaptureCache,
+        fx: &dyn FeatureExtractor,
+        inputs: RewardInputs,
+    ) -> anyhow::Result<Self> {
+        let target = crate::pose::look_at_target(d);
+        let mut data = EnvData {
+            features: vec![],
+            directions: vec![],
+            positions: vec![],
+            path_cost_m: d.path_cost_m.clone(),
+            roi_fraction: vec![],
+            inputs,
+        };
+        for v in &d.candidates {
+            let c = cache.get(v.id).with_context(|| {
+                format!(
+                    "viewpoint {} has no capture; every candidate is captured before learning",
+                    v.id
+                )
+            })?;
+            data.features
+                .push(fx.extract(&c.rgb, c.width as usize, c.height as usize));
+            let pose = crate::pose::from_wire(&v.world_from_camera)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("viewpoint {} has an invalid pose", v.id))?;
+            let dir = pose.rotation * Vector3::z();
+            data.directions
+                .push([dir.x as f32, dir.y as f32, dir.z as f32]);
+            let p = Point3::from(pose.translation.vector) - target;
+            data.positions
+                .push([(p.x / 0.3) as f32, (p.y / 0.3) as f32, (p.z / 0.3) as f32]);
+            data.roi_fraction.push(c.mask.as_ref().map_or(0.0, |m| {
+                m.iter().filter(|&&x| x > 127).count() as f32 / m.len().max(1) as f32
+            }));
+        }
+        Ok(data)
+    }
+
     /// Number of candidates A.
     pub fn actions(&self) -> usize {
         self.features.len()
@@ -32,28 +92,54 @@ impl EnvData {
 
     /// Width of [`EnvData::reward_input`].
     pub fn reward_input_dim(&self) -> usize {
-        self.features[0].len() + 8
+        match self.inputs {
+            RewardInputs::Geometry => GEOMETRY_INPUTS,
+            RewardInputs::Features => self.features[0].len() + GEOMETRY_INPUTS,
+        }
     }
 
-    /// r̂'s input for taking viewpoint `a` after having visited `visited` in a segment of `k`:
-    /// the capture's features, where the camera is and looks, how new its view
-    /// direction is (smallest angle to a visited one, /π) and how far into the segment.
-    pub fn reward_input(&self, visited: &[usize], a: usize, k: usize) -> Vec<f32> {
-        let mut x = self.features[a].clone();
-        x.extend_from_slice(&self.directions[a]);
-        x.extend_from_slice(&self.positions[a]);
+    /// Smallest angle between `a`'s viewing direction and those of `among`, /π (1 when empty).
+    fn novelty(&self, among: impl Iterator<Item = usize>, a: usize) -> f32 {
         let d = self.directions[a];
-        let novelty = visited
-            .iter()
-            .map(|&v| {
+        among
+            .map(|v| {
                 let e = self.directions[v];
                 (d[0] * e[0] + d[1] * e[1] + d[2] * e[2])
                     .clamp(-1.0, 1.0)
                     .acos()
                     / std::f32::consts::PI
             })
-            .fold(1.0f32, f32::min);
-        x.push(novelty * 4.0 - 1.0);
+            .fold(1.0f32, f32::min)
+    }
+
+    /// r̂'s input for taking viewpoint `a` after having visited `visited` in a
+    /// segment of `k`: (the capture's features,) where the camera is and
+    /// looks, how new its view direction is (smallest angle to a visited one,
+    /// /π), how much of the ROI the capture shows (√share), how new its
+    /// direction is among the visited views that see the ROI (0 when it sees
+    /// none), and how far into the segment.
+    pub fn reward_input(&self, visited: &[usize], a: usize, k: usize) -> Vec<f32> {
+        let mut x = match self.inputs {
+            RewardInputs::Features => self.features[a].clone(),
+            RewardInputs::Geometry => Vec::with_capacity(GEOMETRY_INPUTS),
+        };
+        x.extend_from_slice(&self.directions[a]);
+        x.extend_from_slice(&self.positions[a]);
+        x.push(self.novelty(visited.iter().copied(), a) * 4.0 - 1.0);
+        let roi = self.roi_fraction[a];
+        x.push(roi.sqrt() * 2.0 - 1.0);
+        let roi_novelty = if roi >= ROI_SEEN {
+            self.novelty(
+                visited
+                    .iter()
+                    .copied()
+                    .filter(|&v| self.roi_fraction[v] >= ROI_SEEN),
+                a,
+            )
+        } else {
+            0.0
+        };
+        x.push(roi_novelty * 4.0 - 1.0);
         x.push(visited.len() as f32 / k as f32 * 2.0 - 1.0);
         x
     }
@@ -213,6 +299,8 @@ pub(crate) mod tests {
             path_cost_m: (0..a * a)
                 .map(|k| ((k / a) as f64 - (k % a) as f64).abs() * 0.1)
                 .collect(),
+            roi_fraction: (0..a).map(|i| if i % 2 == 0 { 0.1 } else { 0.0 }).collect(),
+            inputs: RewardInputs::Features,
         }
     }
 
@@ -239,5 +327,24 @@ pub(crate) mod tests {
         let near = data.reward_input(&[2], 1, 4);
         let n = data.features[0].len() + 6;
         assert!(fresh[n] > near[n]);
+    }
+
+    #[test]
+    fn roi_novelty_counts_only_views_that_see_the_roi() {
+        let mut data = toy(6);
+        data.inputs = RewardInputs::Geometry;
+        assert_eq!(data.reward_input(&[], 0, 4).len(), data.reward_input_dim());
+        // Viewpoint 2 sees the ROI; 1 and 3 (its neighbours in direction) do not.
+        let alone = data.reward_input(&[1, 3], 2, 4);
+        let beside = data.reward_input(&[0, 1], 2, 4);
+        let (roi, novelty) = (7, 8);
+        assert!(alone[roi] > -1.0, "{alone:?}");
+        assert_eq!(
+            alone[novelty], 3.0,
+            "no visited view sees the ROI: {alone:?}"
+        );
+        assert!(beside[novelty] < alone[novelty], "{beside:?}");
+        // A view without ROI gets the floor value, however new it is.
+        assert_eq!(data.reward_input(&[], 1, 4)[novelty], -1.0);
     }
 }

@@ -28,4 +28,5 @@ pub mod reward;
 pub mod session;
 pub mod stats;
 pub mod store;
+pub mod table;
 pub mod web;

@@ -92,6 +92,39 @@ enum Command {
         #[arg(long)]
         port: Option<u16>,
     },
+    /// The paper's Table II over scenes × seeds × backends, with confidence
+    /// intervals, and RLHF's gain against the number of preference queries.
+    /// Each run is a whole demo; run it again to resume.
+    Table {
+        /// Learner TOML config every run starts from; the demo's when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Control-node TOML config every run starts from (its `scene` is set per run); the demo's when absent.
+        #[arg(long)]
+        control_config: Option<PathBuf>,
+        /// The control-node executable (default: next to this one).
+        #[arg(long)]
+        control_bin: Option<PathBuf>,
+        /// Shipped scene names or scene files.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "tiles-3x3,tiles-2x4,tiles-4x4-sparse"
+        )]
+        scenes: Vec<String>,
+        /// Session seeds.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+        seeds: Vec<u64>,
+        /// Reconstruction backends, a table each.
+        #[arg(long, value_delimiter = ',', default_value = "grid")]
+        backends: Vec<String>,
+        /// Query budgets of the curve (first backend and seed, every scene); empty for none.
+        #[arg(long, value_delimiter = ',', default_value = "24,48,96,200")]
+        queries: Vec<u32>,
+        /// Where the runs and the table go.
+        #[arg(long, default_value = "table")]
+        out: PathBuf,
+    },
     /// Inspect the configuration.
     Config {
         #[command(subcommand)]
@@ -198,6 +231,41 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             print!("{}", learner_node::report::markdown(&report));
             println!("replayed session directory: {}", out.display());
         }
+        Command::Table {
+            config,
+            control_config,
+            control_bin,
+            scenes,
+            seeds,
+            backends,
+            queries,
+            out,
+        } => {
+            let config = match config {
+                Some(p) => Config::load(Some(&p))?,
+                None => learner_node::demo::demo_config()?,
+            };
+            let control_config = match control_config {
+                Some(p) => std::fs::read_to_string(&p)
+                    .with_context(|| format!("cannot read {}", p.display()))?,
+                None => learner_node::demo::DEMO_CONTROL_CONFIG.to_string(),
+            };
+            let table = learner_node::table::run_table(
+                &learner_node::table::TableOptions {
+                    out: out.clone(),
+                    config: config.clone(),
+                    control_config,
+                    control_bin,
+                    scenes,
+                    seeds,
+                    backends,
+                    queries,
+                },
+                stop,
+            )?;
+            print!("{}", learner_node::table::markdown(&table, &config));
+            println!("table directory: {}", out.display());
+        }
         Command::Demo {
             config,
             control_config,
@@ -206,10 +274,7 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
         } => {
             let config = match config {
                 Some(p) => Config::load(Some(&p))?,
-                None => Config::parse(
-                    learner_node::demo::DEMO_CONFIG,
-                    std::path::Path::new("learner-node/assets/demo.toml"),
-                )?,
+                None => learner_node::demo::demo_config()?,
             };
             let session_dir =
                 session_dir.unwrap_or_else(|| new_session_dir(default_session_root()));

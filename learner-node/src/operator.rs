@@ -53,6 +53,10 @@ pub struct OperatorConfig {
     pub mistake_rate: f64,
     /// Differences below this many dB are answered "can't tell".
     pub indifference_db: f64,
+    /// How much the whole image counts beside the ROI, w in
+    /// score = (1 − w)·ROI PSNR + w·PSNR: an inspector also wants the
+    /// context around the damage (0: the ROI alone, as the paper's operator).
+    pub whole_image_weight: f64,
     /// File operator: how long to wait for an answer, seconds.
     pub answer_timeout_s: f64,
     /// Seed of the synthetic operator's noise.
@@ -69,6 +73,7 @@ impl Default for OperatorConfig {
             temperature_db: 0.3,
             mistake_rate: 0.05,
             indifference_db: 0.05,
+            whole_image_weight: 0.0,
             answer_timeout_s: 600.0,
             seed: 5,
             min_answers_before_training: 4,
@@ -120,9 +125,14 @@ impl SyntheticOperator {
         }
     }
 
-    /// What it judges: ROI-PSNR at the evaluation viewpoints (whole-image PSNR where no ROI is visible).
-    pub fn score(s: &Scores) -> f64 {
-        s.roi_psnr.unwrap_or(s.psnr)
+    /// What it judges at the evaluation viewpoints: ROI PSNR mixed with
+    /// `whole_image_weight` of the whole image's PSNR (the whole image alone
+    /// where no ROI is visible).
+    pub fn score(s: &Scores, whole_image_weight: f64) -> f64 {
+        match s.roi_psnr {
+            Some(roi) => (1.0 - whole_image_weight) * roi + whole_image_weight * s.psnr,
+            None => s.psnr,
+        }
     }
 }
 
@@ -132,7 +142,8 @@ impl Operator for SyntheticOperator {
     }
 
     fn answer(&mut self, q: &Query) -> anyhow::Result<f64> {
-        let d = Self::score(&q.a.scores) - Self::score(&q.b.scores);
+        let w = self.cfg.whole_image_weight;
+        let d = Self::score(&q.a.scores, w) - Self::score(&q.b.scores, w);
         if d.abs() < self.cfg.indifference_db {
             return Ok(0.5);
         }
@@ -256,6 +267,32 @@ mod tests {
             b: side(2, 25.01),
         };
         assert_eq!(op.answer(&tie).unwrap(), 0.5);
+    }
+
+    #[test]
+    fn the_whole_image_weight_lets_context_outweigh_a_small_roi_gain() {
+        // a: ROI 1 dB better, whole image 6 dB worse.
+        let mut a = side(1, 25.0);
+        a.scores.psnr = 16.0;
+        let q = Query {
+            pair: "w".into(),
+            a,
+            b: side(2, 24.0),
+        };
+        let answer = |w: f64| {
+            SyntheticOperator::new(&OperatorConfig {
+                mistake_rate: 0.0,
+                temperature_db: 0.01,
+                whole_image_weight: w,
+                ..Default::default()
+            })
+            .answer(&q)
+            .unwrap()
+        };
+        assert_eq!(answer(0.0), 1.0, "the ROI alone prefers a");
+        // 0.75·25 + 0.25·16 = 22.75 against 0.75·24 + 0.25·20 = 23.
+        assert_eq!(answer(0.25), 0.0, "with context, b");
+        assert_eq!(SyntheticOperator::score(&q.a.scores, 1.0), 16.0);
     }
 
     #[test]

@@ -15,21 +15,21 @@ use crate::stats::Estimate;
 
 static FONT: &[u8] = include_bytes!("../../control-node/assets/fonts/DejaVuSans.ttf");
 
-fn register_font() {
+pub(crate) fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     });
 }
 
-const ORDER: [(&str, &str); 4] = [
+pub(crate) const ORDER: [(&str, &str); 4] = [
     ("random", "Random"),
     ("coverage", "Coverage NBV"),
     ("rlhf", "RLHF (ours)"),
     ("oracle", "Oracle-greedy"),
 ];
 
-fn cell(m: Option<&MeanStd>, digits: usize) -> String {
+pub(crate) fn cell(m: Option<&MeanStd>, digits: usize) -> String {
     m.map(|m| format!("{:.*} ± {:.*}", digits, m.mean, digits, m.std))
         .unwrap_or_else(|| "N/A".into())
 }
@@ -67,15 +67,20 @@ pub fn markdown(r: &Report) -> String {
     }
     s += "\nMean ± std over the evaluation trajectories; PSNR/SSIM of renders at the held-out evaluation viewpoints against their captures, whole image and inside the ROI mask. LPIPS is N/A: no LPIPS network was supplied, and it is never estimated.\n\n";
     s += &paired(r);
-    s += "\n## Rounds\n\n| Round | Preferences | Reward accuracy (held out) | Reward accuracy (train) | Mean PPO return (last rollout) | Segment ROI PSNR |\n|---|---|---|---|---|---|\n";
+    s += "\n## Rounds\n\n| Round | Preferences | Reward accuracy, cross-validated (95 % CI) | Reward accuracy (train) | Mean PPO return (last rollout) | Segment ROI PSNR |\n|---|---|---|---|---|---|\n";
     for x in &r.rounds {
         s += &format!(
             "| {} | {} | {} | {:.2} | {} | {} |\n",
             x.round,
             x.preferences,
-            x.reward_holdout_accuracy
-                .map(|a| format!("{a:.2}"))
-                .unwrap_or_else(|| "N/A".into()),
+            match (x.reward_holdout_accuracy, x.reward_holdout_ci95) {
+                (Some(a), Some([lo, hi])) => format!(
+                    "{a:.2} ({lo:.2} to {hi:.2}, {} answers)",
+                    x.reward_holdout_pairs
+                ),
+                (Some(a), None) => format!("{a:.2}"),
+                _ => "N/A".into(),
+            },
             x.reward_train_accuracy,
             x.ppo_returns
                 .last()
@@ -90,14 +95,14 @@ pub fn markdown(r: &Report) -> String {
     s
 }
 
-fn signed(e: &Estimate, digits: usize) -> String {
+pub(crate) fn signed(e: &Estimate, digits: usize) -> String {
     format!(
         "{:+.*} ({:+.*} to {:+.*})",
         digits, e.mean, digits, e.ci95[0], digits, e.ci95[1]
     )
 }
 
-fn plain(mean: f64, ci95: Option<[f64; 2]>) -> String {
+pub(crate) fn plain(mean: f64, ci95: Option<[f64; 2]>) -> String {
     match ci95 {
         Some([lo, hi]) => format!("{mean:.2} ({lo:.2} to {hi:.2})"),
         None => format!("{mean:.2} (unbounded)"),

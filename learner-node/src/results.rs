@@ -57,6 +57,10 @@ pub struct PerStart {
     pub psnr: Vec<f64>,
     /// None when a trajectory's reconstruction saw no ROI at the evaluation viewpoints.
     pub roi_psnr: Option<Vec<f64>>,
+    #[serde(default)]
+    pub ssim: Vec<f64>,
+    #[serde(default)]
+    pub roi_ssim: Option<Vec<f64>>,
 }
 
 /// A policy against random from the same starts: differences are this
@@ -92,6 +96,8 @@ impl PerStart {
             path_length_m: paths,
             psnr: scores.iter().map(|s| s.psnr).collect(),
             roi_psnr: scores.iter().map(|s| s.roi_psnr).collect(),
+            ssim: scores.iter().map(|s| s.ssim).collect(),
+            roi_ssim: scores.iter().map(|s| s.roi_ssim).collect(),
         }
     }
 }
@@ -148,7 +154,16 @@ impl VsRandom {
 pub struct RoundRecord {
     pub round: u32,
     pub preferences: usize,
+    /// Cross-validated accuracy (`reward.folds`): each decisive answer judged
+    /// by a reward model trained without it.
     pub reward_holdout_accuracy: Option<f64>,
+    /// Its 95 % Wilson interval.
+    #[serde(default)]
+    pub reward_holdout_ci95: Option<[f64; 2]>,
+    /// Decisive answers it counts.
+    #[serde(default)]
+    pub reward_holdout_pairs: usize,
+    /// The session's model (trained on every answer) on those answers.
     pub reward_train_accuracy: f64,
     /// Mean episode return of each PPO rollout in this round.
     pub ppo_returns: Vec<f64>,
@@ -201,6 +216,8 @@ mod tests {
             path_length_m: path.to_vec(),
             psnr: psnr.to_vec(),
             roi_psnr: Some(roi.to_vec()),
+            ssim: vec![0.5; psnr.len()],
+            roi_ssim: None,
         }
     }
 

@@ -41,6 +41,25 @@ impl Estimate {
     }
 }
 
+/// An accuracy of `right` out of `n` with its 95 % Wilson score interval
+/// (`None` for `n` = 0). Unlike the normal approximation it stays inside
+/// [0, 1] and is honest for the few dozen pairs a reward model is judged on.
+pub fn wilson(right: usize, n: usize) -> Option<Estimate> {
+    if n == 0 {
+        return None;
+    }
+    let (k, n) = (right as f64, n as f64);
+    let z = 1.959_963_984_540_054;
+    let p = k / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    Some(Estimate {
+        mean: p,
+        ci95: [(centre - half).max(0.0), (centre + half).min(1.0)],
+    })
+}
+
 /// Why no interval could be computed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[non_exhaustive]
@@ -173,6 +192,22 @@ pub fn bootstrap_ratio_of_means(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wilson_interval_matches_hand_worked_values() {
+        // 40 of 48: p = 0.833, Wilson 95 % [0.7042, 0.9130] (worked by hand in Python).
+        let e = wilson(40, 48).unwrap();
+        assert!((e.mean - 40.0 / 48.0).abs() < 1e-12);
+        assert!((e.ci95[0] - 0.7042).abs() < 1e-3, "{e:?}");
+        assert!((e.ci95[1] - 0.9130).abs() < 1e-3, "{e:?}");
+        // All right: the interval still leaves room below 1 and ends at 1.
+        let all = wilson(10, 10).unwrap();
+        assert!(
+            (all.ci95[0] - 0.7225).abs() < 1e-3 && all.ci95[1] > 0.9999,
+            "{all:?}"
+        );
+        assert!(wilson(0, 0).is_none());
+    }
 
     /// `n` draws of `shift` + uniform noise in [−1, 1].
     fn shifted(n: usize, shift: f64, seed: u64) -> Vec<f64> {

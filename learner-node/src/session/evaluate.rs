@@ -1,0 +1,227 @@
+//! Evaluation: every policy (random, coverage NBV, RLHF, oracle-greedy) runs
+//! from the same starts; each trajectory is reconstructed and scored at the
+//! held-out viewpoints, and each policy is compared with random, paired by
+//! start (bootstrap CIs, the fraction of oracle-greedy's headroom).
+
+use nalgebra::Isometry3;
+use protocol::ClientTransport;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{progress, Session};
+use crate::coverage::Coverage;
+use crate::env::EnvData;
+use crate::metrics::{score, Scores};
+use crate::operator::SyntheticOperator;
+use crate::ppo::Policy;
+use crate::recon::grid::{GridConfig, GridReconstructor};
+use crate::recon::{JobControl, Reconstructor, SceneModel, View};
+use crate::results::{MeanStd, PerStart, PolicyResult, VsRandom};
+
+impl<T: ClientTransport> Session<'_, T> {
+    pub(super) fn score_model(&self, model: &dyn SceneModel) -> Scores {
+        self.score_model_at(model, 1)
+    }
+
+    /// Scores at 1/`downsample` of the camera's resolution (the quick fidelity at > 1).
+    pub(super) fn score_model_at(&self, model: &dyn SceneModel, downsample: u32) -> Scores {
+        let k = crate::recon::scaled_intrinsics(&self.k, downsample);
+        let per: Vec<Scores> = self
+            .eval
+            .iter()
+            .map(|e| {
+                let r = model.render(&e.pose, &k);
+                let (truth, mask) = if downsample > 1 {
+                    let v = View {
+                        rgb: e.rgb.clone(),
+                        mask: e.mask.clone(),
+                        world_from_camera: e.pose,
+                        intrinsics: self.k,
+                    }
+                    .downsampled(downsample);
+                    (v.rgb, v.mask)
+                } else {
+                    (e.rgb.clone(), e.mask.clone())
+                };
+                let mut s = score(
+                    &r.rgb,
+                    &truth,
+                    k.width as usize,
+                    k.height as usize,
+                    mask.as_deref(),
+                );
+                s.lpips = self
+                    .lpips
+                    .as_ref()
+                    .filter(|_| downsample == 1)
+                    .and_then(|l| {
+                        l.distance(&r.rgb, &e.rgb)
+                            .map_err(|e| tracing::error!(error = %e, "LPIPS failed"))
+                            .ok()
+                    });
+                s
+            })
+            .collect();
+        let mean = |f: &dyn Fn(&Scores) -> Option<f64>| {
+            let v: Vec<f64> = per.iter().filter_map(f).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        Scores {
+            psnr: mean(&|s| Some(s.psnr)).unwrap_or(0.0),
+            ssim: mean(&|s| Some(s.ssim)).unwrap_or(0.0),
+            roi_psnr: mean(&|s| s.roi_psnr),
+            roi_ssim: mean(&|s| s.roi_ssim),
+            lpips: mean(&|s| s.lpips),
+        }
+    }
+
+    pub(super) fn quick_score(&self, ids: &[u32], iterations: u32) -> anyhow::Result<f64> {
+        let quick = GridReconstructor {
+            config: GridConfig {
+                iterations,
+                coarse_iterations: iterations / 3,
+                ..self.cfg.recon.grid.clone()
+            },
+        };
+        let f = self.cfg.evaluation.quick_downsample.max(1);
+        let views: Vec<View> = self.views(ids).iter().map(|v| v.downsampled(f)).collect();
+        let m = quick.fit(&views, &JobControl::default())?;
+        Ok(SyntheticOperator::score(
+            &self.score_model_at(m.as_ref(), f),
+            self.cfg.operator.whole_image_weight,
+        ))
+    }
+
+    pub(super) fn evaluate(
+        &mut self,
+        policy: &Policy,
+        data: &EnvData,
+    ) -> anyhow::Result<std::collections::BTreeMap<String, PolicyResult>> {
+        let n = self.cfg.evaluation.trajectories as usize;
+        let k = self.cfg.session.steps as usize;
+        let a = data.actions();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.session.seed ^ 0xe7a1);
+        // Distinct starts while there are enough candidates: a repeated start
+        // would pair a deterministic policy's trajectory with itself.
+        let mut starts: Vec<usize> = Vec::with_capacity(n);
+        while starts.len() < n {
+            let mut all: Vec<usize> = (0..a).collect();
+            all.shuffle(&mut rng);
+            starts.extend(all.into_iter().take(n - starts.len()));
+        }
+        let poses: Vec<Isometry3<f64>> = self
+            .description
+            .candidates
+            .iter()
+            .map(|v| crate::pose::from_wire(&v.world_from_camera).expect("pose"))
+            .collect();
+        let coverage = Coverage::new(
+            &poses,
+            &self.k,
+            crate::pose::look_at_target(&self.description),
+            0.12,
+            40,
+        );
+        let cost = |i: usize, j: usize| data.cost(i, j);
+        let ids = |v: Vec<usize>| {
+            v.into_iter()
+                .map(|i| self.description.candidates[i].id)
+                .collect::<Vec<u32>>()
+        };
+        let mut out = std::collections::BTreeMap::new();
+        let bar = progress((4 * n) as u64, "evaluation");
+        for name in ["random", "coverage", "rlhf", "oracle"] {
+            let mut trajs = Vec::new();
+            for &s in &starts {
+                self.stopped()?;
+                let t: Vec<u32> = match name {
+                    "random" => {
+                        let mut rest: Vec<usize> = (0..a).filter(|&i| i != s).collect();
+                        rest.shuffle(&mut rng);
+                        ids(std::iter::once(s)
+                            .chain(rest.into_iter().take(k - 1))
+                            .collect())
+                    }
+                    "coverage" => ids(coverage.greedy(s, k, &cost)),
+                    "rlhf" => self.policy_trajectory(policy, data, s, true, &mut rng)?,
+                    _ => {
+                        // Greedy on the synthetic operator's own score, over a few candidates a step.
+                        let mut visited = vec![self.description.candidates[s].id];
+                        while visited.len() < k {
+                            let mut cands: Vec<u32> = self
+                                .description
+                                .candidates
+                                .iter()
+                                .map(|v| v.id)
+                                .filter(|v| !visited.contains(v))
+                                .collect();
+                            cands.shuffle(&mut rng);
+                            let mut best = (f64::NEG_INFINITY, cands[0]);
+                            for &c in cands
+                                .iter()
+                                .take(self.cfg.evaluation.oracle_candidates as usize)
+                            {
+                                let mut trial = visited.clone();
+                                trial.push(c);
+                                let sc = self
+                                    .quick_score(&trial, self.cfg.evaluation.oracle_iterations)?;
+                                if sc > best.0 {
+                                    best = (sc, c);
+                                }
+                            }
+                            visited.push(best.1);
+                        }
+                        visited
+                    }
+                };
+                trajs.push(t);
+                bar.inc(1);
+            }
+            let mut scores = Vec::new();
+            for t in &trajs {
+                let m = self.backend.fit(&self.views(t), &JobControl::default())?;
+                scores.push(self.score_model(m.as_ref()));
+            }
+            let col = |f: &dyn Fn(&Scores) -> Option<f64>| {
+                MeanStd::of(&scores.iter().filter_map(f).collect::<Vec<_>>())
+            };
+            let paths: Vec<f64> = trajs.iter().map(|t| self.path_length(t)).collect();
+            out.insert(
+                name.to_string(),
+                PolicyResult {
+                    path_length_m: MeanStd::of(&paths).unwrap(),
+                    psnr: col(&|s| Some(s.psnr)).unwrap(),
+                    ssim: col(&|s| Some(s.ssim)).unwrap(),
+                    roi_psnr: col(&|s| s.roi_psnr),
+                    roi_ssim: col(&|s| s.roi_ssim),
+                    lpips: col(&|s| s.lpips),
+                    trajectories: trajs,
+                    per_start: PerStart::of(paths, &scores),
+                    vs_random: None,
+                },
+            );
+        }
+        bar.finish_and_clear();
+        if n < 2 {
+            tracing::info!(
+                starts = n,
+                "no confidence intervals: they need at least 2 evaluation starts (evaluation.trajectories)"
+            );
+            return Ok(out);
+        }
+        let random = out["random"].per_start.clone();
+        let oracle = out["oracle"].per_start.clone();
+        for (name, p) in out.iter_mut().filter(|(name, _)| *name != "random") {
+            let headroom = (name != "oracle").then_some(&oracle);
+            // The evaluation's results stand without it: a bad sample costs the intervals, not the session.
+            match VsRandom::of(&p.per_start, &random, headroom, self.cfg.session.seed) {
+                Ok(v) => p.vs_random = Some(v),
+                Err(e) => {
+                    tracing::warn!(policy = %name, error = %e, "the report has no paired comparison with random for this policy")
+                }
+            }
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,176 @@
+//! Step 1 of the paper: robotic exploration. The arm moves to each viewpoint
+//! of a trajectory and captures; each segment of `session.steps` captures is
+//! reconstructed in a background job while the arm moves on, then scored at
+//! the held-out evaluation viewpoints. The captures' features are the
+//! observations the policy and the reward model see.
+
+use anyhow::{bail, Context};
+use protocol::{ClientTransport, ControlError};
+use std::time::{Duration, Instant};
+
+use super::{progress, Session};
+use crate::env::EnvData;
+use crate::recon::ReconJob;
+use crate::record;
+use crate::store::Segment;
+
+impl<T: ClientTransport> Session<'_, T> {
+    /// Moves and captures, pausing while the control node is gone and carrying on when it is back.
+    pub(super) fn capture(&mut self, id: u32) -> anyhow::Result<f64> {
+        let mut paused_since: Option<Instant> = None;
+        loop {
+            self.stopped()?;
+            match self.client.move_and_capture(id) {
+                Ok(c) => {
+                    if paused_since.is_some() {
+                        tracing::info!("control node is back; the session continues");
+                    }
+                    let path = c.meta.path_length_m;
+                    // Recorded before it is cached: a capture the cache holds (and so
+                    // is never taken again) is always in the recording too.
+                    if let Some(r) = &mut self.recorder {
+                        let names: Vec<String> = self
+                            .description
+                            .joints
+                            .iter()
+                            .map(|j| j.name.clone())
+                            .collect();
+                        r.capture(&c, self.round, &names, &self.k)?;
+                    }
+                    self.cache.insert(&c)?;
+                    return Ok(path);
+                }
+                Err(ControlError::PeerGone { reason })
+                | Err(ControlError::Timeout { what: reason, .. }) => {
+                    let since = *paused_since.get_or_insert_with(|| {
+                        tracing::warn!(%reason, "control node unavailable: the session is paused until it is back (Ctrl-C to stop)");
+                        Instant::now()
+                    });
+                    if since.elapsed() > Duration::from_secs_f64(self.cfg.link.reconnect_timeout_s)
+                    {
+                        bail!("the control node has been gone for {:.0} s (link.reconnect_timeout_s); the session directory keeps everything so far — run again with the same --session-dir to resume", since.elapsed().as_secs_f64());
+                    }
+                    std::thread::sleep(Duration::from_millis(500));
+                }
+                Err(e) => {
+                    return Err(anyhow::Error::new(e)
+                        .context(format!("move_and_capture at viewpoint {id}")))
+                }
+            }
+        }
+    }
+
+    /// Finishes a segment's reconstruction job: scores it and records it.
+    pub(super) fn finish(&mut self, seg: i64, job: ReconJob) -> anyhow::Result<()> {
+        let path = job.path.clone();
+        let model = job
+            .wait()
+            .with_context(|| format!("reconstruction of segment {seg}"))?;
+        let scores = self.score_model(model.as_ref());
+        if self.cfg.session.save_images {
+            if let Some(e) = self.eval.first() {
+                let r = model.render(&e.pose, &self.k);
+                crate::imageio::write_raw_png(
+                    &path.with_extension("png"),
+                    r.width,
+                    r.height,
+                    3,
+                    &r.rgb,
+                )?;
+            }
+        }
+        self.store
+            .set_reconstruction(seg, &path.display().to_string(), &scores)?;
+        if let Some(r) = &mut self.recorder {
+            r.json(
+                record::RECONSTRUCTION_TOPIC,
+                &record::ReconstructionRecord {
+                    segment: seg,
+                    backend: self.backend.name().to_string(),
+                    model_path: path.display().to_string(),
+                    scores,
+                },
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Executes trajectories on the arm, reconstructing each segment in the
+    /// background while the arm moves on to the next.
+    pub(super) fn run_segments(
+        &mut self,
+        round: u32,
+        trajectories: Vec<Vec<u32>>,
+    ) -> anyhow::Result<()> {
+        let mut pending: Option<(i64, ReconJob)> = None;
+        let bar = progress(
+            trajectories.len() as u64,
+            &format!("round {round}: segments"),
+        );
+        self.round = round;
+        for ids in trajectories {
+            for &id in &ids {
+                self.capture(id)?;
+            }
+            let length = self.path_length(&ids);
+            let seg = self.store.add_segment(round, &ids, length)?;
+            if let Some(r) = &mut self.recorder {
+                r.json(
+                    record::SEGMENT_TOPIC,
+                    &Segment {
+                        id: seg,
+                        round,
+                        viewpoints: ids.clone(),
+                        path_length_m: length,
+                        model_path: None,
+                        scores: None,
+                    },
+                )?;
+            }
+            if let Some((s, job)) = pending.take() {
+                self.finish(s, job)?;
+            }
+            let job = ReconJob::spawn(
+                self.backend.clone(),
+                self.views(&ids),
+                self.dir
+                    .join("recon")
+                    .join(format!("segment-{seg}.{}", self.backend.model_extension())),
+            );
+            pending = Some((seg, job));
+            bar.inc(1);
+        }
+        if let Some((s, job)) = pending.take() {
+            self.finish(s, job)?;
+        }
+        // Segments an earlier, killed run left without a reconstruction.
+        for s in self
+            .store
+            .segments()?
+            .into_iter()
+            .filter(|s| s.scores.is_none())
+        {
+            let job = ReconJob::spawn(
+                self.backend.clone(),
+                self.views(&s.viewpoints),
+                self.dir.join("recon").join(format!(
+                    "segment-{}.{}",
+                    s.id,
+                    self.backend.model_extension()
+                )),
+            );
+            self.finish(s.id, job)?;
+        }
+        bar.finish_and_clear();
+        Ok(())
+    }
+
+    pub(super) fn env_data(&self) -> anyhow::Result<EnvData> {
+        EnvData::from_captures(
+            &self.description,
+            &self.cache,
+            self.features.as_ref(),
+            self.cfg.reward.inputs,
+        )
+    }
+}

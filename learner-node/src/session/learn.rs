@@ -1,0 +1,108 @@
+//! Steps 3 and 4 of the paper: the reward model r̂ is fitted to every stored
+//! answer (Bradley–Terry), then PPO optimises the policy on the replay
+//! environment rewarded by r̂ − λ·path length. Both are saved in the session.
+
+use protocol::ClientTransport;
+
+use super::{index_of, Session};
+use crate::env::{EnvData, ReplayEnv};
+use crate::files::write_json;
+use crate::ppo::Policy;
+use crate::record;
+use crate::results::{MeanStd, RoundRecord};
+use crate::reward::{LabelledPair, RewardModel};
+use crate::store::Segment;
+
+impl<T: ClientTransport> Session<'_, T> {
+    pub(super) fn labelled(&self, data: &EnvData) -> anyhow::Result<Vec<LabelledPair>> {
+        let segs: std::collections::HashMap<i64, Segment> = self
+            .store
+            .segments()?
+            .into_iter()
+            .map(|s| (s.id, s))
+            .collect();
+        let inputs = |id: i64| {
+            data.segment_inputs(
+                &segs[&id]
+                    .viewpoints
+                    .iter()
+                    .map(|v| index_of(&self.description, *v))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        Ok(self
+            .store
+            .preferences()?
+            .iter()
+            .map(|p| LabelledPair {
+                a: inputs(p.segment_a),
+                b: inputs(p.segment_b),
+                mu: p.mu as f32,
+            })
+            .collect())
+    }
+
+    /// Trains the reward model on every stored answer and PPO on top; saves both.
+    pub(super) fn learn(
+        &mut self,
+        round: u32,
+        data: &EnvData,
+        policy: &mut Policy,
+    ) -> anyhow::Result<RewardModel> {
+        self.record_answers()?;
+        let pairs = self.labelled(data)?;
+        let seed = self.cfg.session.seed ^ round as u64;
+        let mut reward = RewardModel::new(data.reward_input_dim(), &self.cfg.reward, seed)?;
+        let report = reward.train(&pairs, seed)?;
+        reward.save(&self.dir.join("reward.safetensors"))?;
+        let k = self.cfg.session.steps as usize;
+        let returns = {
+            let r = &reward;
+            let mut env = ReplayEnv::new(
+                data,
+                k,
+                self.cfg.ppo.motion_cost,
+                Box::new(move |x: &[f32]| r.reward(&[x.to_vec()]).map(|v| v[0]).unwrap_or(0.0)),
+            );
+            policy.train(
+                &mut env,
+                &self.cfg.ppo,
+                self.cfg.session.seed.wrapping_add(round as u64 * 7919),
+            )?
+        };
+        policy.save(&self.dir.join("policy.safetensors"))?;
+        let segs = self.store.segments()?;
+        let roi: Vec<f64> = segs
+            .iter()
+            .filter(|s| s.round == round)
+            .filter_map(|s| s.scores.and_then(|x| x.roi_psnr))
+            .collect();
+        let rec = RoundRecord {
+            round,
+            preferences: pairs.len(),
+            reward_holdout_accuracy: report.holdout.map(|h| h.mean),
+            reward_holdout_ci95: report.holdout.map(|h| h.ci95),
+            reward_holdout_pairs: report.holdout_pairs,
+            reward_train_accuracy: report.train_accuracy,
+            ppo_returns: returns,
+            segment_roi_psnr: MeanStd::of(&roi).map(|m| m.mean),
+        };
+        let holdout = report.holdout.map_or_else(
+            || "none held out".to_string(),
+            |h| {
+                format!(
+                    "{:.2} (95 % CI {:.2} to {:.2}, {} answers)",
+                    h.mean, h.ci95[0], h.ci95[1], report.holdout_pairs
+                )
+            },
+        );
+        tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = %format!("{:.2}", rec.reward_train_accuracy), "reward model and policy trained");
+        if let Some(r) = &mut self.recorder {
+            r.json(record::ROUND_TOPIC, &rec)?;
+        }
+        self.rounds.retain(|r| r.round != round);
+        self.rounds.push(rec);
+        write_json(&self.dir.join("rounds.json"), &self.rounds)?;
+        Ok(reward)
+    }
+}
