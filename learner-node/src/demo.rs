@@ -19,6 +19,14 @@ use crate::session::run_session;
 
 /// The learner config of the main job when none is given.
 pub const DEMO_CONFIG: &str = include_str!("../assets/demo.toml");
+/// The learner config of `learner-node table` when none is given.
+pub const TABLE_CONFIG: &str = include_str!("../assets/table.toml");
+
+/// [`TABLE_CONFIG`], parsed.
+pub fn table_config() -> anyhow::Result<Config> {
+    Config::parse(TABLE_CONFIG, Path::new("learner-node/assets/table.toml"))
+}
+
 /// [`DEMO_CONFIG`], parsed.
 pub fn demo_config() -> anyhow::Result<Config> {
     Config::parse(DEMO_CONFIG, Path::new("learner-node/assets/demo.toml"))
@@ -225,6 +233,7 @@ fn connect(
     stop: &AtomicBool,
 ) -> anyhow::Result<ShmClient> {
     let until = Instant::now() + Duration::from_secs_f64(timeout_s);
+    tracing::info!(%prefix, "waiting for the control node to serve (up to {timeout_s:.0} s)");
     loop {
         if let Some(status) = child.exited() {
             bail!(

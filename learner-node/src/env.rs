@@ -11,7 +11,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::cache::CaptureCache;
 use crate::features::FeatureExtractor;
-use crate::reward::RewardInputs;
+use crate::reward::{LabelledPair, RewardInputs};
+use crate::store::{Preference, Segment};
 
 /// A capture "sees the ROI" when at least this share of its pixels are in the mask.
 pub const ROI_SEEN: f32 = 0.002;
@@ -142,6 +143,43 @@ impl EnvData {
         x.push(roi_novelty * 4.0 - 1.0);
         x.push(visited.len() as f32 / k as f32 * 2.0 - 1.0);
         x
+    }
+
+    /// The operator's answers as labelled pairs of r̂ inputs (segments' viewpoint ids mapped to candidates of `d`).
+    pub fn labelled(
+        &self,
+        d: &Description,
+        segments: &[Segment],
+        answers: &[Preference],
+    ) -> anyhow::Result<Vec<LabelledPair>> {
+        let inputs = |id: i64| -> anyhow::Result<Vec<Vec<f32>>> {
+            let s = segments.iter().find(|s| s.id == id).with_context(|| {
+                format!("an answer names segment {id}, which the store does not hold")
+            })?;
+            let idx = s
+                .viewpoints
+                .iter()
+                .map(|v| {
+                    d.candidates
+                        .iter()
+                        .position(|c| c.id == *v)
+                        .with_context(|| {
+                            format!("segment {id} visits viewpoint {v}, which is not a candidate")
+                        })
+                })
+                .collect::<anyhow::Result<Vec<usize>>>()?;
+            Ok(self.segment_inputs(&idx))
+        };
+        answers
+            .iter()
+            .map(|p| {
+                Ok(LabelledPair {
+                    a: inputs(p.segment_a)?,
+                    b: inputs(p.segment_b)?,
+                    mu: p.mu as f32,
+                })
+            })
+            .collect()
     }
 
     /// r̂ inputs of every step of a segment (its first viewpoint included).

@@ -96,7 +96,7 @@ enum Command {
     /// intervals, and RLHF's gain against the number of preference queries.
     /// Each run is a whole demo; run it again to resume.
     Table {
-        /// Learner TOML config every run starts from; the demo's when absent.
+        /// Learner TOML config every run starts from; `learner-node/assets/table.toml` (the demo's with 8 evaluation starts) when absent.
         #[arg(long)]
         config: Option<PathBuf>,
         /// Control-node TOML config every run starts from (its `scene` is set per run); the demo's when absent.
@@ -243,7 +243,7 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
         } => {
             let config = match config {
                 Some(p) => Config::load(Some(&p))?,
-                None => learner_node::demo::demo_config()?,
+                None => learner_node::demo::table_config()?,
             };
             let control_config = match control_config {
                 Some(p) => std::fs::read_to_string(&p)

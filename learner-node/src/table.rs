@@ -240,6 +240,11 @@ pub fn run_control_config(base: &str, scene: &str) -> anyhow::Result<String> {
     Ok(toml::to_string(&t)?)
 }
 
+/// "1 scene", "3 scenes".
+fn count(n: usize, what: &str) -> String {
+    format!("{n} {what}{}", if n == 1 { "" } else { "s" })
+}
+
 fn duration(s: f64) -> String {
     if s >= 90.0 {
         format!("{} min {:02} s", (s / 60.0) as u64, (s % 60.0) as u64)
@@ -263,11 +268,16 @@ pub fn run_table(opts: &TableOptions, stop: &AtomicBool) -> anyhow::Result<Table
     tracing::info!(
         runs = keys.len(),
         out = %opts.out.display(),
-        "the table: {} runs ({} scenes × {} seeds × {} backends, and the query curve); finished runs are read back",
-        keys.len(),
-        opts.scenes.len(),
-        opts.seeds.len(),
-        opts.backends.len()
+        "the table: {} ({} × {} × {}{}); finished runs are read back",
+        count(keys.len(), "run"),
+        count(opts.scenes.len(), "scene"),
+        count(opts.seeds.len(), "seed"),
+        count(opts.backends.len(), "backend"),
+        if keys.len() > opts.scenes.len() * opts.seeds.len() * opts.backends.len() {
+            ", and the query curve"
+        } else {
+            ""
+        }
     );
     let started = Instant::now();
     let mut ran = 0usize;
@@ -299,7 +309,7 @@ pub fn run_table(opts: &TableOptions, stop: &AtomicBool) -> anyhow::Result<Table
             )
             .with_context(|| format!("cannot write {}", control.display()))?;
             let t = Instant::now();
-            let r = run_demo(
+            run_demo(
                 &DemoOptions {
                     control_bin: opts.control_bin.clone(),
                     control_config: Some(control),
@@ -325,7 +335,8 @@ pub fn run_table(opts: &TableOptions, stop: &AtomicBool) -> anyhow::Result<Table
                 duration(t.elapsed().as_secs_f64()),
                 duration(per * left as f64)
             );
-            r
+            // Read back like a finished run's, so a resumed table pools the very same numbers.
+            read_report(&report_path)?
         };
         reports.push((key.clone(), dir, report));
     }
@@ -542,16 +553,18 @@ fn ci_or_na(e: Option<&Estimate>) -> String {
 /// `table.md`: Table II per backend, the per-scene gains, the targets, the curve.
 pub fn markdown(t: &Table, base: &Config) -> String {
     let mut s = format!(
-        "# PrefView: Table II over scenes, seeds and backends\n\nScenes {}; seeds {}; {} viewpoints per trajectory; {} evaluation starts per policy and run, the same for every policy.\n\n",
+        "# PrefView: Table II over scenes, seeds and backends\n\n{} {}; {} {}; {} viewpoints per trajectory; {} evaluation starts per policy and run, the same for every policy.\n\n",
+        if t.scenes.len() == 1 { "Scene" } else { "Scenes" },
         t.scenes.iter().map(|x| format!("`{x}`")).collect::<Vec<_>>().join(", "),
+        if t.seeds.len() == 1 { "seed" } else { "seeds" },
         t.seeds.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", "),
         base.session.steps,
         base.evaluation.trajectories,
     );
     for (backend, b) in &t.backends {
         s += &format!(
-            "## Backend `{backend}`\n\n{} runs, {} paired starts in all, {} preference queries a run. Mean ± std over every start of every run.\n\n",
-            b.runs, b.starts, b.preference_queries
+            "## Backend `{backend}`\n\n{}, {} paired starts in all, {} preference queries a run. Mean ± std over every start of every run.\n\n",
+            count(b.runs, "run"), b.starts, b.preference_queries
         );
         s += "| Policy | Path length (m) | PSNR ↑ | SSIM ↑ | ROI PSNR ↑ | ROI SSIM ↑ |\n|---|---|---|---|---|---|\n";
         for (key, name) in ORDER {

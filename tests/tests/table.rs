@@ -119,7 +119,7 @@ fn the_table_pools_every_run_with_intervals_and_reads_finished_runs_back() {
     );
 
     // Again: every run is read back, and the numbers are the same, byte for byte.
-    let before = std::fs::read(out.join("table.json")).unwrap();
+    let before = std::fs::read_to_string(out.join("table.json")).unwrap();
     let (status, log) = Proc::spawn(table_command(&out, &learner, &control, "tiles-2x4"))
         .finish(Duration::from_secs(60));
     assert!(status.success(), "{log}");
@@ -127,7 +127,10 @@ fn the_table_pools_every_run_with_intervals_and_reads_finished_runs_back() {
         !log.contains("run 1 of 3:"),
         "a finished run was run again:\n{log}"
     );
-    assert_eq!(before, std::fs::read(out.join("table.json")).unwrap());
+    assert_eq!(
+        before,
+        std::fs::read_to_string(out.join("table.json")).unwrap()
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -4,42 +4,21 @@
 
 use protocol::ClientTransport;
 
-use super::{index_of, Session};
+use super::Session;
 use crate::env::{EnvData, ReplayEnv};
 use crate::files::write_json;
 use crate::ppo::Policy;
 use crate::record;
 use crate::results::{MeanStd, RoundRecord};
 use crate::reward::{LabelledPair, RewardModel};
-use crate::store::Segment;
 
 impl<T: ClientTransport> Session<'_, T> {
     pub(super) fn labelled(&self, data: &EnvData) -> anyhow::Result<Vec<LabelledPair>> {
-        let segs: std::collections::HashMap<i64, Segment> = self
-            .store
-            .segments()?
-            .into_iter()
-            .map(|s| (s.id, s))
-            .collect();
-        let inputs = |id: i64| {
-            data.segment_inputs(
-                &segs[&id]
-                    .viewpoints
-                    .iter()
-                    .map(|v| index_of(&self.description, *v))
-                    .collect::<Vec<_>>(),
-            )
-        };
-        Ok(self
-            .store
-            .preferences()?
-            .iter()
-            .map(|p| LabelledPair {
-                a: inputs(p.segment_a),
-                b: inputs(p.segment_b),
-                mu: p.mu as f32,
-            })
-            .collect())
+        data.labelled(
+            &self.description,
+            &self.store.segments()?,
+            &self.store.preferences()?,
+        )
     }
 
     /// Trains the reward model on every stored answer and PPO on top; saves both.

@@ -619,7 +619,8 @@ impl ShmClient {
                     after_ms: wait.as_millis() as u64,
                 });
             }
-            if !said {
+            // A caller polling with short waits says it itself, once.
+            if !said && wait >= Duration::from_secs(1) {
                 tracing::info!(prefix = %services.prefix, "waiting for a control node (up to {:.0} s)", wait.as_secs_f64());
                 said = true;
             }
