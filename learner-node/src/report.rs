@@ -129,9 +129,15 @@ fn paired(r: &Report) -> String {
         v.starts,
         crate::stats::RESAMPLES
     );
-    s += "| Policy | ROI PSNR − random (dB) | PSNR − random (dB) | Path length ÷ random | Share of oracle's ROI gain |\n|---|---|---|---|---|\n";
+    s += &paired_rows(|key| r.policies.get(key).and_then(|p| p.vs_random.as_ref()));
+    s + "\n" + &verdict(v) + "\n"
+}
+
+/// The paired comparison with random as table rows, one per policy `of` has one for.
+pub(crate) fn paired_rows<'a>(of: impl Fn(&str) -> Option<&'a VsRandom>) -> String {
+    let mut s = "| Policy | ROI PSNR − random (dB) | PSNR − random (dB) | Path length ÷ random | Share of oracle's ROI gain |\n|---|---|---|---|---|\n".to_string();
     for (key, name) in ORDER {
-        if let Some(v) = r.policies.get(key).and_then(|p| p.vs_random.as_ref()) {
+        if let Some(v) = of(key) {
             s += &format!(
                 "| {name} | {} | {} | {} | {} |\n",
                 v.roi_psnr_diff
@@ -147,7 +153,7 @@ fn paired(r: &Report) -> String {
             );
         }
     }
-    s + "\n" + &verdict(v) + "\n"
+    s
 }
 
 /// One sentence: did RLHF beat random on ROI PSNR, significantly?

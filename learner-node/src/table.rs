@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::demo::{run_demo, DemoOptions};
 use crate::files::write_json;
-use crate::report::{cell, plain, register_font, signed, verdict, ORDER};
+use crate::report::{cell, paired_rows, plain, register_font, signed, verdict, ORDER};
 use crate::results::{MeanStd, PerStart, Report, VsRandom};
 use crate::stats::{wilson, Estimate};
 
@@ -579,22 +579,8 @@ pub fn markdown(t: &Table, base: &Config) -> String {
                 );
             }
         }
-        s += "\nPaired with random at the same starts, 95 % percentile-bootstrap intervals over the pooled starts:\n\n| Policy | ROI PSNR − random (dB) | PSNR − random (dB) | Path length ÷ random | Share of oracle's ROI gain |\n|---|---|---|---|---|\n";
-        for (key, name) in ORDER {
-            if let Some(v) = b.policies.get(key).and_then(|p| p.vs_random.as_ref()) {
-                s += &format!(
-                    "| {name} | {} | {} | {} | {} |\n",
-                    ci_or_na(v.roi_psnr_diff.as_ref()),
-                    signed(&v.psnr_diff, 2),
-                    plain(v.path_length_ratio.mean, Some(v.path_length_ratio.ci95)),
-                    match (key, v.headroom_fraction) {
-                        ("oracle", _) => "1 (by definition)".into(),
-                        (_, Some(h)) => plain(h.mean, h.ci95),
-                        (_, None) => "N/A (oracle-greedy did not beat random)".into(),
-                    }
-                );
-            }
-        }
+        s += "\nPaired with random at the same starts, 95 % percentile-bootstrap intervals over the pooled starts:\n\n";
+        s += &paired_rows(|key| b.policies.get(key).and_then(|p| p.vs_random.as_ref()));
         if let Some(v) = b.policies.get("rlhf").and_then(|p| p.vs_random.as_ref()) {
             s += &format!("\n{}\n", verdict(v));
         }

@@ -76,15 +76,19 @@ impl<T: ClientTransport> Session<'_, T> {
         }
     }
 
+    /// The synthetic operator's score of a quick grid fit of `ids` (the quick
+    /// fidelity: 1/f of the camera's size, and 1/f² of the batch of rays, so
+    /// each step sees the same share of the views' pixels as a full fit).
     pub(super) fn quick_score(&self, ids: &[u32], iterations: u32) -> anyhow::Result<f64> {
+        let f = self.cfg.evaluation.quick_downsample.max(1);
         let quick = GridReconstructor {
             config: GridConfig {
                 iterations,
                 coarse_iterations: iterations / 3,
+                batch_rays: (self.cfg.recon.grid.batch_rays / (f * f)).max(512),
                 ..self.cfg.recon.grid.clone()
             },
         };
-        let f = self.cfg.evaluation.quick_downsample.max(1);
         let views: Vec<View> = self.views(ids).iter().map(|v| v.downsampled(f)).collect();
         let m = quick.fit(&views, &JobControl::default())?;
         Ok(SyntheticOperator::score(
