@@ -109,12 +109,7 @@ fn main() {
                 // The model trained on every answer, on the pairs nobody asked about:
                 // does it order them as their true scores do?
                 let ret = |s: &learner_node::store::Segment| {
-                    let idx: Vec<usize> = s
-                        .viewpoints
-                        .iter()
-                        .map(|v| d.candidates.iter().position(|c| c.id == *v).unwrap())
-                        .collect();
-                    m.segment_return(&data.segment_inputs(&idx)).unwrap()
+                    m.segment_return(&data.inputs_of(&d, s).unwrap()).unwrap()
                 };
                 let returns: Vec<f32> = segments.iter().map(ret).collect();
                 for i in 0..segments.len() {

@@ -74,8 +74,9 @@ impl EnvData {
             let p = Point3::from(pose.translation.vector) - target;
             data.positions
                 .push([(p.x / 0.3) as f32, (p.y / 0.3) as f32, (p.z / 0.3) as f32]);
+            // Inside the ROI as the metrics count it: a non-zero mask pixel.
             data.roi_fraction.push(c.mask.as_ref().map_or(0.0, |m| {
-                m.iter().filter(|&&x| x > 127).count() as f32 / m.len().max(1) as f32
+                m.iter().filter(|&&x| x != 0).count() as f32 / m.len().max(1) as f32
             }));
         }
         Ok(data)
@@ -145,7 +146,27 @@ impl EnvData {
         x
     }
 
-    /// The operator's answers as labelled pairs of r̂ inputs (segments' viewpoint ids mapped to candidates of `d`).
+    /// r̂ inputs of every step of a stored segment, its viewpoint ids mapped to candidates of `d`.
+    pub fn inputs_of(&self, d: &Description, s: &Segment) -> anyhow::Result<Vec<Vec<f32>>> {
+        let idx = s
+            .viewpoints
+            .iter()
+            .map(|v| {
+                d.candidates
+                    .iter()
+                    .position(|c| c.id == *v)
+                    .with_context(|| {
+                        format!(
+                            "segment {} visits viewpoint {v}, which is not a candidate",
+                            s.id
+                        )
+                    })
+            })
+            .collect::<anyhow::Result<Vec<usize>>>()?;
+        Ok(self.segment_inputs(&idx))
+    }
+
+    /// The operator's answers as labelled pairs of r̂ inputs.
     pub fn labelled(
         &self,
         d: &Description,
@@ -156,19 +177,7 @@ impl EnvData {
             let s = segments.iter().find(|s| s.id == id).with_context(|| {
                 format!("an answer names segment {id}, which the store does not hold")
             })?;
-            let idx = s
-                .viewpoints
-                .iter()
-                .map(|v| {
-                    d.candidates
-                        .iter()
-                        .position(|c| c.id == *v)
-                        .with_context(|| {
-                            format!("segment {id} visits viewpoint {v}, which is not a candidate")
-                        })
-                })
-                .collect::<anyhow::Result<Vec<usize>>>()?;
-            Ok(self.segment_inputs(&idx))
+            self.inputs_of(d, s)
         };
         answers
             .iter()

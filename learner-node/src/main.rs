@@ -118,8 +118,9 @@ enum Command {
         /// Reconstruction backends, a table each.
         #[arg(long, value_delimiter = ',', default_value = "grid")]
         backends: Vec<String>,
-        /// Query budgets of the curve (first backend and seed, every scene); empty for none.
-        #[arg(long, value_delimiter = ',', default_value = "24,48,96,200")]
+        /// Query budgets of the curve (first backend and seed, every scene);
+        /// `--queries` with no value for no curve.
+        #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "24,48,96,200")]
         queries: Vec<u32>,
         /// Where the runs and the table go.
         #[arg(long, default_value = "table")]

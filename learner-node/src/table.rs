@@ -485,11 +485,14 @@ pub fn aggregate(
             b.clone(),
             BackendTable {
                 runs: all.len(),
-                starts: policies.get("random").map_or(0, |_| {
-                    all.iter()
-                        .map(|r| r.policies["random"].per_start.psnr.len())
-                        .sum()
-                }),
+                starts: all
+                    .iter()
+                    .map(|r| {
+                        r.policies
+                            .get("random")
+                            .map_or(0, |p| p.per_start.psnr.len())
+                    })
+                    .sum(),
                 policies,
                 scenes,
                 reward_holdout,

@@ -11,7 +11,7 @@ use protocol::ClientTransport;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-use super::{index_of, pair_key, Session};
+use super::{pair_key, Session};
 use crate::config::QuerySelection;
 use crate::env::EnvData;
 use crate::operator::{Operator, Query, Side};
@@ -64,15 +64,8 @@ impl<T: ClientTransport> Session<'_, T> {
             (QuerySelection::Disagreement, Some(m)) => {
                 let inputs: Vec<Vec<Vec<f32>>> = segs
                     .iter()
-                    .map(|s| {
-                        data.segment_inputs(
-                            &s.viewpoints
-                                .iter()
-                                .map(|id| index_of(&self.description, *id))
-                                .collect::<Vec<_>>(),
-                        )
-                    })
-                    .collect();
+                    .map(|s| data.inputs_of(&self.description, s))
+                    .collect::<anyhow::Result<_>>()?;
                 let mut scored: Vec<((usize, usize), f32)> = candidates
                     .iter()
                     .take(400)
