@@ -266,6 +266,22 @@ fn to_srgb8(c: f64) -> f64 {
     255.0 * c.clamp(0.0, 1.0).powf(1.0 / 2.2)
 }
 
+/// The scene's true depth at each pixel centre, metres along the ray (0 where
+/// the ray meets nothing): the reference the learner's depth is measured against.
+pub fn true_depth(scene: &Scene, k: &CameraIntrinsics, world_from_camera: &Isometry3<f64>) -> Vec<f32> {
+    let (w, h) = (k.width as usize, k.height as usize);
+    let o = Point3::from(world_from_camera.translation.vector);
+    (0..w * h)
+        .map(|i| {
+            let (u, v) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+            let d = (world_from_camera.rotation
+                * Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0))
+            .normalize();
+            trace(scene, &o, &d).map_or(0.0, |hit| hit.t as f32)
+        })
+        .collect()
+}
+
 /// Renders into `image` (rgb8, tightly packed) and `mask` (mono8: 255 inside the ROI).
 pub fn render(
     scene: &Scene,

@@ -16,13 +16,20 @@ pub struct Cached {
     pub width: u32,
     pub height: u32,
     pub rgb: Vec<u8>,
+    /// The ROI mask every step uses: the camera's (`roi.source = "scene"`) or
+    /// the one projected from the inspector's marks (`"operator"`).
     pub mask: Option<Vec<u8>>,
+    /// The camera's own mask where it sent one (the scene's ground truth),
+    /// kept as the reference when the masks come from the inspector.
+    pub reference: Option<Vec<u8>>,
 }
 
 /// The cache directory `<session>/captures`.
 pub struct CaptureCache {
     dir: PathBuf,
     entries: BTreeMap<u32, Cached>,
+    /// Where the inspector's projected masks are (`roi.source = "operator"`).
+    operator_masks: Option<PathBuf>,
 }
 
 impl CaptureCache {
@@ -62,6 +69,7 @@ impl CaptureCache {
                     width: w,
                     height: h,
                     rgb,
+                    reference: mask.clone(),
                     mask,
                 },
             );
@@ -69,7 +77,51 @@ impl CaptureCache {
         Ok(Self {
             dir: dir.into(),
             entries,
+            operator_masks: None,
         })
+    }
+
+    /// From now on the masks come from the inspector's marks: each capture's
+    /// mask is `<dir>/vp<id>.png` where one has been projected, none before;
+    /// the camera's stays the reference.
+    pub fn use_operator_masks(&mut self, dir: &Path) {
+        self.operator_masks = Some(dir.into());
+        let ids: Vec<u32> = self.entries.keys().copied().collect();
+        for id in ids {
+            self.reload_mask(id);
+        }
+    }
+
+    fn reload_mask(&mut self, id: u32) {
+        let Some(dir) = &self.operator_masks else {
+            return;
+        };
+        let e = self.entries.get_mut(&id).expect("cached");
+        e.mask = read_png(&dir.join(format!("vp{id}.png")))
+            .ok()
+            .filter(|m| m.2 == 1 && m.0 == e.width && m.1 == e.height)
+            .map(|m| m.3);
+    }
+
+    /// Sets a capture's operator mask (written to the operator masks' directory first).
+    pub fn set_operator_mask(&mut self, id: u32, mask: &[u8]) -> anyhow::Result<()> {
+        let dir = self
+            .operator_masks
+            .clone()
+            .context("set_operator_mask needs use_operator_masks first")?;
+        let e = self.entries.get_mut(&id).context("set_operator_mask: not captured")?;
+        anyhow::ensure!(mask.len() == (e.width * e.height) as usize, "mask size");
+        std::fs::create_dir_all(&dir)?;
+        let tmp = dir.join(format!(".vp{id}.png.tmp"));
+        write_raw_png(&tmp, e.width, e.height, 1, mask)?;
+        std::fs::rename(&tmp, dir.join(format!("vp{id}.png")))?;
+        e.mask = Some(mask.to_vec());
+        Ok(())
+    }
+
+    /// Viewpoint ids of every capture.
+    pub fn ids(&self) -> Vec<u32> {
+        self.entries.keys().copied().collect()
     }
 
     /// Stores a capture (images first, the record last, each by rename: a kill leaves no half entry).
@@ -105,9 +157,11 @@ impl CaptureCache {
                 width: w,
                 height: h,
                 rgb,
+                reference: mask.clone(),
                 mask,
             },
         );
+        self.reload_mask(c.meta.viewpoint_id);
         Ok(&self.entries[&c.meta.viewpoint_id])
     }
 

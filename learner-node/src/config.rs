@@ -30,6 +30,8 @@ pub struct Config {
     pub models: ModelsSection,
     /// The operator's web page (`operator.kind = "web"`, `learner-node serve-ui`).
     pub ui: crate::web::UiConfig,
+    /// Regions of interest: the scene's ground truth or the inspector's marks.
+    pub roi: crate::roi::RoiConfig,
 }
 
 /// `[models]`: user-supplied ONNX files (nothing is downloaded).
@@ -42,6 +44,14 @@ pub struct ModelsSection {
     pub features_onnx: Option<std::path::PathBuf>,
     /// Input size the backbone is run at, [width, height].
     pub features_input: [u32; 2],
+    /// SAM / MobileSAM image encoder: one input (e.g. `images`) [1, 3, 1024, 1024], output
+    /// `image_embeddings` [1, 256, 64, 64] (see `roi::sam`); needs `sam_decoder_onnx`
+    /// too; the built-in click segmenter without it.
+    pub sam_encoder_onnx: Option<std::path::PathBuf>,
+    /// SAM / MobileSAM prompt decoder as exported by segment-anything's
+    /// `scripts/export_onnx_model.py` (see `roi::sam`); needs `sam_encoder_onnx`
+    /// too; the built-in click segmenter without it.
+    pub sam_decoder_onnx: Option<std::path::PathBuf>,
 }
 
 impl Default for ModelsSection {
@@ -50,6 +60,8 @@ impl Default for ModelsSection {
             lpips_onnx: None,
             features_onnx: None,
             features_input: [320, 256],
+            sam_encoder_onnx: None,
+            sam_decoder_onnx: None,
         }
     }
 }
@@ -282,6 +294,25 @@ impl Config {
         }
         if !(self.ppo.learning_rate > 0.0 && self.reward.learning_rate > 0.0) {
             bail!("ppo.learning_rate and reward.learning_rate must be positive");
+        }
+        if self.models.sam_encoder_onnx.is_some() != self.models.sam_decoder_onnx.is_some() {
+            bail!(
+                "models.sam_encoder_onnx and models.sam_decoder_onnx must be given together (SAM needs both files) or both left out (the built-in click segmenter)"
+            );
+        }
+        if self.roi.images < 1 || self.roi.images > self.session.steps {
+            bail!(
+                "roi.images must be within 1..=session.steps ({}): the inspector marks that many of the first exploration segment's captures (got {})",
+                self.session.steps,
+                self.roi.images
+            );
+        }
+        if !(self.roi.lift.cell_m > 0.0 && self.roi.lift.visible_tolerance_m > 0.0) {
+            bail!("roi.lift.cell_m and roi.lift.visible_tolerance_m must be positive metres");
+        }
+        if !(self.roi.marker.click_error_px >= 0.0 && self.roi.marker.max_clicks_per_region >= 1)
+        {
+            bail!("roi.marker.click_error_px must be ≥ 0 and roi.marker.max_clicks_per_region ≥ 1");
         }
         for (key, v) in [
             ("link.connect_timeout_s", self.link.connect_timeout_s),

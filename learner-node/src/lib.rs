@@ -25,6 +25,7 @@ pub mod replay;
 pub mod report;
 pub mod results;
 pub mod reward;
+pub mod roi;
 pub mod session;
 pub mod stats;
 pub mod store;

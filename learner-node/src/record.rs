@@ -41,6 +41,20 @@ pub const RECONSTRUCTION_TOPIC: &str = "/prefview/reconstruction";
 pub const PREFERENCE_TOPIC: &str = "/prefview/preference";
 pub const ROUND_TOPIC: &str = "/prefview/round";
 pub const REPORT_TOPIC: &str = "/prefview/report";
+/// The inspector's mask of one marked image, `sensor_msgs/Image` mono8.
+pub const ROI_MARKS_TOPIC: &str = "/prefview/roi/marks";
+/// The clicks behind it, JSON (`prefview.RoiClicks`).
+pub const ROI_CLICKS_TOPIC: &str = "/prefview/roi/clicks";
+
+/// `/prefview/roi/clicks`: one image's marks.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RoiClicksRecord {
+    pub viewpoint: u32,
+    pub clicks: Vec<crate::roi::Click>,
+    /// Who marked (`synthetic`, `file`, `web`) and which segmenter made the mask.
+    pub operator: String,
+    pub segmenter: String,
+}
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 
@@ -198,6 +212,19 @@ fn json_channels() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             ),
         ),
         (
+            ROI_CLICKS_TOPIC,
+            "prefview.RoiClicks",
+            json_schema(
+                "prefview.RoiClicks",
+                &[
+                    ("viewpoint", "integer"),
+                    ("clicks", "array"),
+                    ("operator", "string"),
+                    ("segmenter", "string"),
+                ],
+            ),
+        ),
+        (
             REPORT_TOPIC,
             "prefview.Report",
             json_schema(
@@ -217,6 +244,11 @@ fn ros_channels() -> Vec<(&'static str, &'static str, String)> {
         ),
         (
             ros::ROI_MASK_TOPIC,
+            ros::RosImage::NAME,
+            ros::RosImage::definition(),
+        ),
+        (
+            ROI_MARKS_TOPIC,
             ros::RosImage::NAME,
             ros::RosImage::definition(),
         ),
@@ -467,6 +499,31 @@ impl Recorder {
         self.json(PREFERENCE_TOPIC, &PreferenceRecord { preference, poses })?;
         self.answers.insert(pair);
         Ok(())
+    }
+
+    /// Records one marked image: the mask (mono8, in the capture's optical
+    /// frame, stamped with the capture's time) and the clicks behind it.
+    pub fn roi_marks(
+        &mut self,
+        clicks: &RoiClicksRecord,
+        mask: &[u8],
+        width: u32,
+        height: u32,
+        stamp_ns: u64,
+    ) -> Result<(), RecordError> {
+        let image = protocol::Image::new(
+            protocol::ImageLayout::packed(width, height, protocol::Encoding::Mono8),
+            mask.to_vec(),
+        )
+        .expect("a packed mask");
+        let header = ros::Header {
+            stamp: ros::Time::from_ns(stamp_ns),
+            frame_id: ros::CAMERA_FRAME.into(),
+        };
+        let t = unix_ns();
+        self.put(ROI_MARKS_TOPIC, clicks.viewpoint, t, &ros::image_to_cdr(&image, header))?;
+        self.json(ROI_CLICKS_TOPIC, clicks)?;
+        self.flush()
     }
 
     /// Records a capture: image, mask, camera info, joint states, tf, camera pose and the action.

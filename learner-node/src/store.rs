@@ -123,7 +123,11 @@ impl Store {
                  segment_b INTEGER NOT NULL REFERENCES segments(id), poses TEXT NOT NULL,
                  model_ids TEXT NOT NULL, created REAL NOT NULL);
              CREATE TABLE IF NOT EXISTS answer_keys (
-                 key TEXT PRIMARY KEY, pair TEXT NOT NULL, mu REAL NOT NULL);",
+                 key TEXT PRIMARY KEY, pair TEXT NOT NULL, mu REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS mark_images (viewpoint INTEGER PRIMARY KEY, created REAL NOT NULL);
+             CREATE TABLE IF NOT EXISTS marks (
+                 viewpoint INTEGER PRIMARY KEY REFERENCES mark_images(viewpoint), clicks TEXT NOT NULL,
+                 operator TEXT NOT NULL, key TEXT NOT NULL UNIQUE, time REAL NOT NULL);",
         )
         .map_err(sq)?;
         Ok(Self {
@@ -451,6 +455,165 @@ impl Store {
         .map_err(&sq)?;
         tx.commit().map_err(&sq)?;
         Ok(AnswerOutcome::Stored)
+    }
+}
+
+/// One image's marks as stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredMark {
+    pub viewpoint: u32,
+    pub clicks: Vec<crate::roi::Click>,
+    /// Who marked (`synthetic`, `file`, `web`).
+    pub operator: String,
+    /// Unix seconds.
+    pub time: f64,
+}
+
+/// What committing an image's marks did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MarkOutcome {
+    /// Stored (replacing the image's earlier marks, if any).
+    Stored,
+    /// The same key with the same clicks: already stored, nothing changed.
+    Repeat,
+    /// The key was used for other marks.
+    KeyUsedOtherwise,
+    /// The session did not ask for this image to be marked.
+    UnknownImage,
+}
+
+impl Store {
+    /// The images the session asks the inspector to mark (idempotent).
+    pub fn post_mark_images(&self, viewpoints: &[u32]) -> Result<(), StoreError> {
+        for v in viewpoints {
+            self.conn
+                .execute(
+                    "INSERT OR IGNORE INTO mark_images (viewpoint, created) VALUES (?1, ?2)",
+                    params![v, now()],
+                )
+                .map_err(self.sq())?;
+        }
+        Ok(())
+    }
+
+    /// The images to mark, in viewpoint order.
+    pub fn mark_images(&self) -> Result<Vec<u32>, StoreError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT viewpoint FROM mark_images ORDER BY viewpoint")
+            .map_err(self.sq())?;
+        let rows = st.query_map([], |r| r.get(0)).map_err(self.sq())?;
+        rows.collect::<Result<_, _>>().map_err(self.sq())
+    }
+
+    /// Commits one image's clicks under an idempotency key, in one transaction
+    /// on disk (synchronous=FULL) before it returns; later marks of an image replace earlier ones.
+    pub fn put_mark(
+        &mut self,
+        viewpoint: u32,
+        clicks: &[crate::roi::Click],
+        operator: &str,
+        key: &str,
+    ) -> Result<MarkOutcome, StoreError> {
+        let path = self.path.clone();
+        let sq = move |source| StoreError::Sqlite {
+            path: path.clone(),
+            source,
+        };
+        let text = serde_json::to_string(clicks).expect("clicks are JSON");
+        let tx = self
+            .conn
+            .transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)
+            .map_err(&sq)?;
+        let asked: bool = tx
+            .query_row(
+                "SELECT COUNT(*) FROM mark_images WHERE viewpoint = ?1",
+                [viewpoint],
+                |r| r.get::<_, i64>(0),
+            )
+            .map_err(&sq)?
+            > 0;
+        if !asked {
+            return Ok(MarkOutcome::UnknownImage);
+        }
+        let seen: Option<(u32, String)> = tx
+            .query_row(
+                "SELECT viewpoint, clicks FROM marks WHERE key = ?1",
+                [key],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()
+            .map_err(&sq)?;
+        if let Some((v, c)) = seen {
+            return Ok(if v == viewpoint && c == text {
+                MarkOutcome::Repeat
+            } else {
+                MarkOutcome::KeyUsedOtherwise
+            });
+        }
+        tx.execute(
+            "INSERT OR REPLACE INTO marks (viewpoint, clicks, operator, key, time) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![viewpoint, text, operator, key, now()],
+        )
+        .map_err(&sq)?;
+        tx.commit().map_err(&sq)?;
+        Ok(MarkOutcome::Stored)
+    }
+
+    /// Every image's current marks, in viewpoint order.
+    pub fn marks(&self) -> Result<Vec<StoredMark>, StoreError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT viewpoint, clicks, operator, time FROM marks ORDER BY viewpoint")
+            .map_err(self.sq())?;
+        let rows = st
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, u32>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                    r.get::<_, f64>(3)?,
+                ))
+            })
+            .map_err(self.sq())?;
+        let mut out = Vec::new();
+        for row in rows {
+            let (viewpoint, clicks, operator, time) = row.map_err(self.sq())?;
+            let clicks = serde_json::from_str(&clicks).map_err(|e| StoreError::Corrupt {
+                path: self.path.clone(),
+                reason: format!("the marks of viewpoint {viewpoint} are not click JSON: {e}"),
+            })?;
+            out.push(StoredMark {
+                viewpoint,
+                clicks,
+                operator,
+                time,
+            });
+        }
+        Ok(out)
+    }
+
+    /// The inspector has finished marking (or reopened marking: `false`).
+    pub fn set_marks_done(&self, done: bool) -> Result<(), StoreError> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES ('marks_done', ?1)",
+                [done as i64],
+            )
+            .map_err(self.sq())?;
+        Ok(())
+    }
+
+    /// Whether the inspector has said marking is finished.
+    pub fn marks_done(&self) -> Result<bool, StoreError> {
+        let v: Option<i64> = self
+            .conn
+            .query_row("SELECT value FROM meta WHERE key = 'marks_done'", [], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(self.sq())?;
+        Ok(v == Some(1))
     }
 }
 

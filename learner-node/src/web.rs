@@ -22,6 +22,7 @@
 //! CSP without inline scripts that forbids framing. The HTTP limits (body and
 //! header caps, timeouts, connection limits) are in [`server`].
 
+mod marks;
 pub mod server;
 
 use std::collections::HashSet;
@@ -187,6 +188,8 @@ pub struct App {
     k: CameraIntrinsics,
     target: Point3<f64>,
     initial: (f64, f64, f64),
+    /// Turns the inspector's clicks into masks (the session's own segmenter).
+    segmenter: Box<dyn crate::roi::segment::Segmenter>,
 }
 
 #[derive(Debug, Serialize)]
@@ -414,6 +417,7 @@ impl App {
             k,
             target,
             initial,
+            segmenter: config.roi.segmenter(&config.models)?,
         })
     }
 
@@ -454,9 +458,9 @@ impl App {
             };
             let pose = crate::pose::from_wire(&v.world_from_camera).map_err(anyhow::Error::msg)?;
             path_points.push(Point3::from(pose.translation.vector));
-            let Ok((mw, mh, 1, mask)) = crate::imageio::read_png(
-                &self.dir.join("captures").join(format!("vp{vp}-roi.png")),
-            ) else {
+            let Ok((mw, mh, 1, mask)) =
+                crate::imageio::read_png(&crate::roi::mask_file(&self.dir, *vp))
+            else {
                 continue;
             };
             let kk = self.description.intrinsics;
@@ -469,7 +473,7 @@ impl App {
                     let j = y * mw as usize + x;
                     if mask[j] > 127 && r.opacity[j] > 0.5 {
                         let (o, d) = crate::recon::ray(&pose, &kk, x as f64 + 0.5, y as f64 + 0.5);
-                        roi.insert(cell(&(o + d * r.depth[j] as f64)));
+                        roi.insert(cell(&(o + d * (r.depth[j] / r.opacity[j]) as f64)));
                     }
                 }
             }
@@ -503,7 +507,8 @@ impl App {
                         continue;
                     }
                     let (o, d) = crate::recon::ray(&pose, k, x as f64 + 0.5, y as f64 + 0.5);
-                    let (cx, cy, cz) = cell(&(o + d * r.depth[j] as f64));
+                    // Σ weight·t over the opacity: the surface, not a point pulled towards the camera.
+                    let (cx, cy, cz) = cell(&(o + d * (r.depth[j] / r.opacity[j]) as f64));
                     // One cell of slack: two models' surfaces differ by millimetres.
                     let near = (-1..=1).any(|i| {
                         (-1..=1)
@@ -636,7 +641,11 @@ impl App {
             }
             ("GET", "/app.js") => Response::new(200, "text/javascript; charset=utf-8", SCRIPT),
             ("GET", "/app.css") => Response::new(200, "text/css; charset=utf-8", STYLE),
-            (_, "/api/state" | "/api/render" | "/api/answer") if !authorised => error(
+            (
+                _,
+                "/api/state" | "/api/render" | "/api/answer" | "/api/marks" | "/api/marks/image"
+                | "/api/marks/preview" | "/api/marks/done",
+            ) if !authorised => error(
                 403,
                 "missing or wrong token: open the address with the token that the learner showed on its terminal (…/#token=…), or the ui.token of its config",
             ),
@@ -686,6 +695,15 @@ impl App {
                 }
             }
             ("POST", "/api/answer") => self.answer(req, host),
+            ("GET", "/api/marks") => self.marks_state(),
+            ("GET", "/api/marks/image") => self.mark_image(get("vp")),
+            ("POST", "/api/marks/preview") => self.mark_preview(req, host),
+            ("POST", "/api/marks") => self.mark_commit(req, host),
+            ("POST", "/api/marks/done") => self.marks_finished(req, host),
+            (_, "/api/marks" | "/api/marks/preview" | "/api/marks/done") => {
+                error(405, "marks are POSTs (GET /api/marks reads them)").with_header("Allow", "GET, POST")
+            }
+            (_, "/api/marks/image") => error(405, "use GET").with_header("Allow", "GET"),
             (_, "/" | "/index.html" | "/app.js" | "/app.css" | "/api/state" | "/api/render") => {
                 error(405, "use GET").with_header("Allow", "GET")
             }
@@ -961,6 +979,7 @@ mod tests {
             k,
             target: Point3::new(0.3, 0.0, 0.0),
             initial: (0.0, 60.0, 0.5),
+            segmenter: Box::new(crate::roi::segment::ClickSegmenter::default()),
         }
     }
 

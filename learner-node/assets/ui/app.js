@@ -81,7 +81,124 @@ function describe(side, info) {
     `path length ${info.path_length_m.toFixed(3)} m · ${info.viewpoints.length} viewpoints: ${info.viewpoints.join(" → ")}`;
 }
 
+
+// The marking step: the first step's captures, clicked on by the inspector.
+// Each click is previewed at once (the server segments, the page shows the
+// overlay); "Save image" commits the image's clicks under an idempotency key
+// (a new key whenever the clicks change, the same one when a retry resends them).
+const marking = { images: [], at: 0, clicks: new Map(), keys: new Map(), saved: new Map(), negative: false, shown: null, inflight: false, again: false };
+stats.markLatencies = []; stats.marksSaved = [];
+function markImage() { return marking.images[marking.at]; }
+function markClicks(vp) { if (!marking.clicks.has(vp)) marking.clicks.set(vp, []); return marking.clicks.get(vp); }
+async function showMark() {
+  const img = markImage();
+  if (!img) return;
+  const vp = img.viewpoint, clicks = markClicks(vp);
+  const saved = marking.saved.get(vp) === JSON.stringify(clicks);
+  $("#mark-which").textContent = `— image ${marking.at + 1} of ${marking.images.length} (viewpoint ${vp}) · ${clicks.length} clicks${saved ? " · saved ✓" : ""}`;
+  if (marking.inflight) { marking.again = true; return; }
+  marking.inflight = true;
+  const t0 = performance.now();
+  try {
+    const r = await fetch("/api/marks/preview", {
+      method: "POST", headers: { ...auth, "Content-Type": "application/json" },
+      body: JSON.stringify({ viewpoint: vp, clicks }),
+    });
+    if (!r.ok) throw new Error(await errorOf(r));
+    const url = URL.createObjectURL(await r.blob());
+    const el = $("#mark-img");
+    await new Promise((ok) => { el.onload = ok; el.onerror = ok; el.src = url; });
+    if (marking.shown) URL.revokeObjectURL(marking.shown);
+    marking.shown = url;
+    stats.markLatencies.push(performance.now() - t0);
+  } catch (e) { stats.errors.push(String(e)); setStatus("the mask could not be shown: " + e.message, "error"); }
+  marking.inflight = false;
+  if (marking.again) { marking.again = false; showMark(); }
+}
+function addClick(e) {
+  const img = markImage();
+  if (!img) return;
+  const rect = $("#mark-img").getBoundingClientRect();
+  const [w, h] = marking.size;
+  const x = (e.clientX - rect.left) / rect.width * w, y = (e.clientY - rect.top) / rect.height * h;
+  if (!(x >= 0 && y >= 0 && x < w && y < h)) return;
+  const positive = !(e.shiftKey || e.button === 2 || marking.negative);
+  markClicks(img.viewpoint).push({ x, y, positive });
+  showMark();
+}
+function undoClick() { const img = markImage(); if (img && markClicks(img.viewpoint).pop()) showMark(); }
+async function saveMarks() {
+  const img = markImage();
+  if (!img) return true;
+  const vp = img.viewpoint, clicks = markClicks(vp), text = JSON.stringify(clicks);
+  if (marking.saved.get(vp) === text) return true;
+  const k = marking.keys.get(vp);
+  const key = k && k.text === text ? k.key : newKey();
+  marking.keys.set(vp, { text, key });
+  setStatus("saving the marks…");
+  try {
+    const r = await fetch("/api/marks", {
+      method: "POST", headers: { ...auth, "Content-Type": "application/json" },
+      body: JSON.stringify({ viewpoint: vp, clicks, key }),
+    });
+    let body = {};
+    try { body = await r.json(); } catch (_) { /* handled by status */ }
+    if (!r.ok) { setStatus("marks NOT saved: " + (body.error || r.status) + " — save again to retry", "error"); return false; }
+    marking.saved.set(vp, text);
+    stats.marksSaved.push({ viewpoint: vp, clicks: clicks.length });
+    setStatus(`marks saved ✓ (${body.marked} of ${body.total} images)${body.repeat ? "; they had been stored before" : ""}`, "saved");
+    showMark();
+    return true;
+  } catch (e) {
+    setStatus("marks NOT saved, or no reply (no connection): " + e.message + " — save again to retry", "error");
+    return false;
+  }
+}
+async function moveMark(step) {
+  if (!(await saveMarks())) return;
+  marking.at = Math.min(marking.images.length - 1, Math.max(0, marking.at + step));
+  showMark();
+}
+async function finishMarking() {
+  if (!(await saveMarks())) return;
+  const r = await fetch("/api/marks/done", { method: "POST", headers: { ...auth, "Content-Type": "application/json" }, body: JSON.stringify({ done: true }) });
+  if (!r.ok) { setStatus(await errorOf(r), "error"); return; }
+  setStatus("marking done ✓ — the session finds the regions in every view", "saved");
+  refresh();
+}
+/// Whether the page is in the marking step (then it shows it and nothing else).
+async function refreshMarking() {
+  let r;
+  try { r = await fetch("/api/marks", { headers: auth }); } catch (_) { return false; }
+  if (!r.ok) return false;
+  const m = await r.json();
+  if (m.done || m.images.length === 0) { $("#marking").hidden = true; return false; }
+  const first = marking.images.length === 0;
+  marking.images = m.images; marking.size = m.size;
+  for (const img of m.images) {
+    if (img.marked && !marking.clicks.has(img.viewpoint)) {
+      marking.clicks.set(img.viewpoint, img.clicks);
+      marking.saved.set(img.viewpoint, JSON.stringify(img.clicks));
+    }
+  }
+  $("#marking").hidden = false; $("#pair").style.display = "none"; $("#empty").style.display = "none";
+  setButtons(false);
+  $("#progress").textContent = `${m.images.filter((i) => i.marked).length} of ${m.images.length} images marked`;
+  if (first) showMark();
+  return true;
+}
+const markView = document.querySelector(".mark-view");
+markView.addEventListener("pointerdown", (e) => { e.preventDefault(); addClick(e); });
+markView.addEventListener("contextmenu", (e) => e.preventDefault());
+$("#mark-undo").onclick = undoClick;
+$("#mark-save").onclick = () => saveMarks();
+$("#mark-prev").onclick = () => moveMark(-1);
+$("#mark-next").onclick = () => moveMark(1);
+$("#mark-done").onclick = finishMarking;
+$("#mark-negative").onclick = () => { marking.negative = !marking.negative; $("#mark-negative").setAttribute("aria-pressed", String(marking.negative)); };
+
 async function refresh() {
+  if (await refreshMarking()) { setTimeout(refresh, 2000); return; }
   let r;
   try { r = await fetch("/api/state", { headers: auth }); } catch (e) {
     setStatus("no connection to the learner: " + e.message + " — trying again", "error");
@@ -198,6 +315,15 @@ $("#reset").onclick = () => { if (state) { view = initialView(); renderBoth(); }
 document.addEventListener("keydown", (e) => {
   if (e.repeat || e.ctrlKey || e.metaKey || e.altKey) return;
   const k = e.key;
+  if (!$("#marking").hidden) {
+    if (k === "ArrowLeft") { e.preventDefault(); moveMark(-1); }
+    else if (k === "ArrowRight") { e.preventDefault(); moveMark(1); }
+    else if (k === "u" || k === "U" || k === "Backspace") { e.preventDefault(); undoClick(); }
+    else if (k === "n" || k === "N") $("#mark-negative").click();
+    else if (k === "Enter") { e.preventDefault(); saveMarks(); }
+    else if (k === "d" || k === "D") finishMarking();
+    return;
+  }
   if (k === "ArrowLeft" || k === "1") { e.preventDefault(); answer("left"); }
   else if (k === "ArrowRight" || k === "2") { e.preventDefault(); answer("right"); }
   else if (k === "ArrowDown" || k === "0") { e.preventDefault(); answer("equal"); }

@@ -204,7 +204,8 @@ pub fn views_from_captures(
     Ok(views)
 }
 
-/// A render: rgb8 plus expected depth (metres along the ray) and opacity.
+/// A render: rgb8 plus expected depth (Σ weight·t, metres along the ray, not
+/// normalised: divide by the opacity for the surface's) and opacity.
 #[derive(Debug, Clone)]
 pub struct Rendered {
     pub width: u32,

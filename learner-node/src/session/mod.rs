@@ -21,6 +21,7 @@ mod ask;
 mod evaluate;
 mod explore;
 mod learn;
+mod mark;
 mod online;
 
 use std::fs;
@@ -225,7 +226,11 @@ fn session_in<T: ClientTransport>(
         }
         _ => None,
     };
-    let cache = CaptureCache::open(&dir.join("captures"))?;
+    let mut cache = CaptureCache::open(&dir.join("captures"))?;
+    if cfg.roi.source == crate::roi::RoiSource::Operator {
+        // The camera's masks are the reference only: every step waits for the inspector's.
+        cache.use_operator_masks(&dir.join(crate::roi::MASKS_DIR));
+    }
     let rounds: Vec<RoundRecord> = fs::read_to_string(dir.join("rounds.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -325,6 +330,10 @@ fn session_in<T: ClientTransport>(
         if !s.cache.contains(id) {
             s.capture(id)?;
         }
+    }
+    // Step 1½: the inspector's regions of interest, where they come from marks.
+    if cfg.roi.source == crate::roi::RoiSource::Operator {
+        s.mark_rois(mode)?;
     }
     let data = s.env_data()?;
     let mut operator: Box<dyn Operator> = match cfg.operator.kind.as_str() {
