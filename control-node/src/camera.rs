@@ -268,7 +268,11 @@ fn to_srgb8(c: f64) -> f64 {
 
 /// The scene's true depth at each pixel centre, metres along the ray (0 where
 /// the ray meets nothing): the reference the learner's depth is measured against.
-pub fn true_depth(scene: &Scene, k: &CameraIntrinsics, world_from_camera: &Isometry3<f64>) -> Vec<f32> {
+pub fn true_depth(
+    scene: &Scene,
+    k: &CameraIntrinsics,
+    world_from_camera: &Isometry3<f64>,
+) -> Vec<f32> {
     let (w, h) = (k.width as usize, k.height as usize);
     let o = Point3::from(world_from_camera.translation.vector);
     (0..w * h)

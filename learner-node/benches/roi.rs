@@ -99,8 +99,10 @@ fn main() {
             );
             (rgb, mask)
         };
-        let cand: Vec<Isometry3<f64>> = set.candidates.iter().map(|c| c.world_from_camera).collect();
-        let eval: Vec<Isometry3<f64>> = set.evaluation.iter().map(|c| c.world_from_camera).collect();
+        let cand: Vec<Isometry3<f64>> =
+            set.candidates.iter().map(|c| c.world_from_camera).collect();
+        let eval: Vec<Isometry3<f64>> =
+            set.evaluation.iter().map(|c| c.world_from_camera).collect();
         let shots: Vec<(Vec<u8>, Vec<u8>)> = cand.iter().chain(&eval).map(shoot).collect();
         let poses: Vec<Isometry3<f64>> = cand.iter().chain(&eval).copied().collect();
         // The first step: a random segment of k = 10 candidates, as a session draws it.
@@ -131,7 +133,11 @@ fn main() {
                 // PREFVIEW_ROI_TRUE_DEPTH=1: the scene's depth instead of the model's (the method alone).
                 if std::env::var("PREFVIEW_ROI_TRUE_DEPTH").is_ok() {
                     r.depth = control_node::camera::true_depth(&scene, &k, p);
-                    r.opacity = r.depth.iter().map(|d| if *d > 0.0 { 1.0 } else { 0.0 }).collect();
+                    r.opacity = r
+                        .depth
+                        .iter()
+                        .map(|d| if *d > 0.0 { 1.0 } else { 0.0 })
+                        .collect();
                 }
                 DepthView::new(*p, k, &r, rgb)
             })
@@ -153,7 +159,15 @@ fn main() {
                 seg_iou.push(v);
             }
             if let Ok(dir) = std::env::var("PREFVIEW_ROI_DUMP") {
-                dump(&dir, &format!("{name}-marked-{id}"), rgb, truth, &m.mask, w, h);
+                dump(
+                    &dir,
+                    &format!("{name}-marked-{id}"),
+                    rgb,
+                    truth,
+                    &m.mask,
+                    w,
+                    h,
+                );
             }
             // PREFVIEW_ROI_TRUTH_MARKS=1: the ground truth as the marks (the lifting alone).
             let mask = if std::env::var("PREFVIEW_ROI_TRUTH_MARKS").is_ok() {
@@ -179,7 +193,15 @@ fn main() {
             let got = roi_set.project(&depth[i], &roi.lift);
             if let Ok(dir) = std::env::var("PREFVIEW_ROI_DUMP") {
                 if i % 7 == 0 {
-                    dump(&dir, &format!("{name}-projected-{i}"), &shots[i].0, &shots[i].1, &got, w, h);
+                    dump(
+                        &dir,
+                        &format!("{name}-projected-{i}"),
+                        &shots[i].0,
+                        &shots[i].1,
+                        &got,
+                        w,
+                        h,
+                    );
                 }
             }
             if let Some(v) = iou(&got, &shots[i].1) {

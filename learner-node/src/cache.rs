@@ -109,7 +109,10 @@ impl CaptureCache {
             .operator_masks
             .clone()
             .context("set_operator_mask needs use_operator_masks first")?;
-        let e = self.entries.get_mut(&id).context("set_operator_mask: not captured")?;
+        let e = self
+            .entries
+            .get_mut(&id)
+            .context("set_operator_mask: not captured")?;
         anyhow::ensure!(mask.len() == (e.width * e.height) as usize, "mask size");
         std::fs::create_dir_all(&dir)?;
         let tmp = dir.join(format!(".vp{id}.png.tmp"));

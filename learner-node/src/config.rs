@@ -310,8 +310,7 @@ impl Config {
         if !(self.roi.lift.cell_m > 0.0 && self.roi.lift.visible_tolerance_m > 0.0) {
             bail!("roi.lift.cell_m and roi.lift.visible_tolerance_m must be positive metres");
         }
-        if !(self.roi.marker.click_error_px >= 0.0 && self.roi.marker.max_clicks_per_region >= 1)
-        {
+        if !(self.roi.marker.click_error_px >= 0.0 && self.roi.marker.max_clicks_per_region >= 1) {
             bail!("roi.marker.click_error_px must be ≥ 0 and roi.marker.max_clicks_per_region ≥ 1");
         }
         for (key, v) in [

@@ -521,7 +521,12 @@ impl Recorder {
             frame_id: ros::CAMERA_FRAME.into(),
         };
         let t = unix_ns();
-        self.put(ROI_MARKS_TOPIC, clicks.viewpoint, t, &ros::image_to_cdr(&image, header))?;
+        self.put(
+            ROI_MARKS_TOPIC,
+            clicks.viewpoint,
+            t,
+            &ros::image_to_cdr(&image, header),
+        )?;
         self.json(ROI_CLICKS_TOPIC, clicks)?;
         self.flush()
     }

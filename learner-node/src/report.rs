@@ -51,6 +51,24 @@ pub fn markdown(r: &Report) -> String {
             f.full[0], f.full[1], f.quick_iterations, f.quick[0], f.quick[1]
         );
     }
+    match &r.roi {
+        Some(roi) => {
+            let iou = |v: &Option<[f64; 2]>| match v {
+                Some([mean, min]) => format!("IoU {mean:.2} on average, {min:.2} at worst"),
+                None => "not known (the camera sent no masks)".into(),
+            };
+            s += &format!(
+                "Regions of interest: marked by the inspector ({}) on {} images of the first step with {} clicks, segmented by the `{}` segmenter, lifted to `base_link` and projected into every view. Against the camera's ground-truth masks: candidate views {}, evaluation views {}.\n\n",
+                roi.operator,
+                roi.marked_images,
+                roi.clicks,
+                roi.segmenter,
+                iou(&roi.candidates_iou),
+                iou(&roi.evaluation_iou)
+            );
+        }
+        None => s += "Regions of interest: the camera's masks (the scene's ground truth).\n\n",
+    }
     s += "| Policy | Path length (m) | PSNR ↑ | SSIM ↑ | LPIPS ↓ | ROI PSNR ↑ | ROI SSIM ↑ |\n|---|---|---|---|---|---|---|\n";
     for (key, name) in ORDER {
         if let Some(p) = r.policies.get(key) {

@@ -183,6 +183,9 @@ pub struct Report {
     /// Which fidelity was used where.
     #[serde(default)]
     pub fidelity: Option<Fidelity>,
+    /// Where the ROI masks came from (none: the camera's, the scene's ground truth).
+    #[serde(default)]
+    pub roi: Option<RoiSummary>,
     pub policies: std::collections::BTreeMap<String, PolicyResult>,
     pub rounds: Vec<RoundRecord>,
     pub wall_s: f64,
@@ -198,6 +201,22 @@ pub struct Fidelity {
     /// Oracle-greedy's quick reconstructions: size and grid iterations.
     pub quick: [u32; 2],
     pub quick_iterations: u32,
+}
+
+/// The ROI of a session whose masks came from the inspector's marks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoiSummary {
+    /// `operator`.
+    pub source: String,
+    /// Who marked and which segmenter made the masks.
+    pub operator: String,
+    pub segmenter: String,
+    pub marked_images: usize,
+    pub clicks: usize,
+    /// IoU of the projected masks against the camera's, where it sent them:
+    /// [mean, min] over candidate views and over evaluation views.
+    pub candidates_iou: Option<[f64; 2]>,
+    pub evaluation_iou: Option<[f64; 2]>,
 }
 
 /// Ground truth at one held-out evaluation viewpoint.

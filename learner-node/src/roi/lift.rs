@@ -202,7 +202,10 @@ fn fit_plane(points: &[Point3<f64>], tolerance: f64) -> Option<(Vector3<f64>, f6
         let c = n.dot(&mean);
         plane = Some((n, c));
         // The residuals' median sets the next round's cut (never tighter than the tolerance).
-        let mut r: Vec<f64> = points.iter().map(|p| (n.dot(&p.coords) - c).abs()).collect();
+        let mut r: Vec<f64> = points
+            .iter()
+            .map(|p| (n.dot(&p.coords) - c).abs())
+            .collect();
         r.sort_by(f64::total_cmp);
         let cut = (3.0 * r[r.len() / 2]).max(tolerance);
         inliers = points
@@ -283,7 +286,11 @@ impl RoiSet {
         };
         if others.len() < 2 {
             if std::env::var("PREFVIEW_ROI_DEBUG").is_ok() {
-                eprintln!("region of {} px: {} views to match", region.len(), others.len());
+                eprintln!(
+                    "region of {} px: {} views to match",
+                    region.len(),
+                    others.len()
+                );
             }
             return cut(&n0, c0).into_iter().flatten().collect();
         }
@@ -313,7 +320,9 @@ impl RoiSet {
                         }
                     }
                     // A view that sees less than most of the region does not judge it.
-                    (a.len() * 5 >= reference.len() * 4).then(|| ncc(&a, &b)).flatten()
+                    (a.len() * 5 >= reference.len() * 4)
+                        .then(|| ncc(&a, &b))
+                        .flatten()
                 })
                 .collect();
             if scores.len() < 2 {
@@ -331,7 +340,13 @@ impl RoiSet {
                 (score(&n0, c), c)
             })
             .reduce(|| (-2.0, c0), |a, b| if b.0 > a.0 { b } else { a });
-        let e1 = n0.cross(&if n0.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() }).normalize();
+        let e1 = n0
+            .cross(&if n0.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::y()
+            })
+            .normalize();
         let e2 = n0.cross(&e1);
         let tilts: Vec<(f64, f64, i64)> = [-8.0f64, -4.0, 0.0, 4.0, 8.0]
             .iter()
@@ -350,10 +365,7 @@ impl RoiSet {
                 let c = n.dot(&centre.coords) + s as f64 * cfg.search_step_m;
                 (score(&n, c), n, c)
             })
-            .reduce(
-                || (-2.0, n0, best_c),
-                |a, b| if b.0 > a.0 { b } else { a },
-            );
+            .reduce(|| (-2.0, n0, best_c), |a, b| if b.0 > a.0 { b } else { a });
         if std::env::var("PREFVIEW_ROI_DEBUG").is_ok() {
             eprintln!(
                 "region of {} px: {} views, best NCC {best:.2}, plane moved {:.1} mm, tilted {:.1}°",
@@ -458,7 +470,10 @@ impl RoiSet {
             }
         }
         let closed = crate::roi::segment::close(&hit, w, h, 1);
-        closed.into_iter().map(|m| if m { 255 } else { 0 }).collect()
+        closed
+            .into_iter()
+            .map(|m| if m { 255 } else { 0 })
+            .collect()
     }
 }
 
@@ -560,7 +575,12 @@ mod tests {
         let got = set.project(target, &cfg);
         let want = disk_mask(target, c, 0.02);
         let alone = RoiSet::build(&marked, &[], &cfg).project(target, &cfg);
-        eprintln!("stereo {} model {} cells {}", iou(&got, &want), iou(&alone, &want), set.len());
+        eprintln!(
+            "stereo {} model {} cells {}",
+            iou(&got, &want),
+            iou(&alone, &want),
+            set.len()
+        );
         assert!(iou(&got, &want) > 0.8, "IoU {}", iou(&got, &want));
         // The model's depth alone (no stereo views): the disk lands elsewhere.
         let alone = RoiSet::build(&marked, &[], &cfg).project(target, &cfg);

@@ -127,7 +127,9 @@ pub fn mask_file(session: &std::path::Path, viewpoint: u32) -> std::path::PathBu
     if session.join(SET_FILE).exists() {
         session.join(MASKS_DIR).join(format!("vp{viewpoint}.png"))
     } else {
-        session.join("captures").join(format!("vp{viewpoint}-roi.png"))
+        session
+            .join("captures")
+            .join(format!("vp{viewpoint}-roi.png"))
     }
 }
 

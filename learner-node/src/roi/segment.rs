@@ -359,7 +359,8 @@ impl Segmenter for ClickSegmenter {
                     *m |= g;
                 }
             } else {
-                let region = dilate_disk(&region, w, h, 1.0);
+                // With the margin a positive region would have had, and a pixel more.
+                let region = dilate_disk(&region, w, h, self.config.margin * w as f64 + 1.0);
                 for (m, g) in mask.iter_mut().zip(region) {
                     *m &= !g;
                 }
@@ -418,7 +419,9 @@ mod tests {
     fn one_click_on_a_pit_finds_it_with_its_margin() {
         let rgb = grainy(|x, y| ((x - 60.0).powi(2) + (y - 50.0).powi(2) <= 100.0).then_some(40));
         let s = ClickSegmenter::default();
-        let mask = s.segment(&rgb, 160, 120, &[click(61.0, 49.0, true)]).unwrap();
+        let mask = s
+            .segment(&rgb, 160, 120, &[click(61.0, 49.0, true)])
+            .unwrap();
         // The pit (radius 10) with the margin (0.6 % of the width, about a pixel).
         let want = disk(60.0, 50.0, 11.0);
         let got = iou(&mask, &want).unwrap();
@@ -429,11 +432,15 @@ mod tests {
     fn a_click_on_plain_surface_is_a_small_stroke_and_no_positive_click_is_empty() {
         let rgb = grainy(|_, _| None);
         let s = ClickSegmenter::default();
-        let mask = s.segment(&rgb, 160, 120, &[click(80.0, 60.0, true)]).unwrap();
+        let mask = s
+            .segment(&rgb, 160, 120, &[click(80.0, 60.0, true)])
+            .unwrap();
         let area = mask.iter().filter(|m| **m > 0).count();
         // A brush disk of 1.2 % of the width (≈ 1.9 px) with its margin, not the whole tile.
         assert!(area > 3 && area < 80, "{area} pixels");
-        let none = s.segment(&rgb, 160, 120, &[click(80.0, 60.0, false)]).unwrap();
+        let none = s
+            .segment(&rgb, 160, 120, &[click(80.0, 60.0, false)])
+            .unwrap();
         assert!(none.iter().all(|m| *m == 0));
     }
 
@@ -450,7 +457,9 @@ mod tests {
             }
         });
         let s = ClickSegmenter::default();
-        let mask = s.segment(&rgb, 160, 120, &[click(70.0, 50.0, true)]).unwrap();
+        let mask = s
+            .segment(&rgb, 160, 120, &[click(70.0, 50.0, true)])
+            .unwrap();
         let gap: usize = (0..160 * 120)
             .filter(|i| mask[*i] > 0 && (i % 160) >= 92)
             .count();
@@ -459,19 +468,37 @@ mod tests {
         assert!(on_crack >= 20, "only {on_crack} of the crack's rows found");
         // A click on the gap grows into it; a negative click there takes it away again.
         let spilled = s
-            .segment(&rgb, 160, 120, &[click(70.0, 50.0, true), click(97.0, 50.0, true)])
+            .segment(
+                &rgb,
+                160,
+                120,
+                &[click(70.0, 50.0, true), click(97.0, 50.0, true)],
+            )
             .unwrap();
         let cut = s
             .segment(
                 &rgb,
                 160,
                 120,
-                &[click(70.0, 50.0, true), click(97.0, 50.0, true), click(97.0, 60.0, false)],
+                &[
+                    click(70.0, 50.0, true),
+                    click(97.0, 50.0, true),
+                    click(96.0, 52.0, false),
+                ],
             )
             .unwrap();
-        let in_gap = |m: &[u8]| (0..160 * 120).filter(|i| m[*i] > 0 && (i % 160) >= 92).count();
+        let in_gap = |m: &[u8]| {
+            (0..160 * 120)
+                .filter(|i| m[*i] > 0 && (i % 160) >= 92)
+                .count()
+        };
         assert!(in_gap(&spilled) > 50, "{}", in_gap(&spilled));
-        assert!(in_gap(&cut) < in_gap(&spilled) / 10, "{}", in_gap(&cut));
+        assert!(
+            in_gap(&cut) < in_gap(&spilled) / 10,
+            "{} of {}",
+            in_gap(&cut),
+            in_gap(&spilled)
+        );
     }
 
     #[test]
@@ -482,7 +509,11 @@ mod tests {
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
         let m = crate::roi::marker::mark(&s, &rgb, &truth, 160, 120, &Default::default(), &mut rng)
             .unwrap();
-        assert!(!m.clicks.is_empty() && m.clicks.len() <= 3, "{:?}", m.clicks);
+        assert!(
+            !m.clicks.is_empty() && m.clicks.len() <= 3,
+            "{:?}",
+            m.clicks
+        );
         assert!(m.clicks[0].positive);
         let got = iou(&m.mask, &truth).unwrap();
         assert!(got > 0.75, "IoU {got}");

@@ -20,10 +20,14 @@ use crate::imageio::write_raw_png;
 use crate::recon::grid::GridReconstructor;
 use crate::recon::{JobControl, Reconstructor};
 use crate::record::RoiClicksRecord;
+use crate::results::RoiSummary;
 use crate::roi::lift::{DepthView, MarkedView, RoiSet};
 use crate::roi::segment::iou;
 use crate::roi::{self, Click};
 use crate::store::MarkOutcome;
+
+/// What the marking step made, relative to the session directory.
+pub(super) const SUMMARY_FILE: &str = "roi/summary.json";
 
 /// How the projected masks agree with the camera's ground truth, where it has one.
 #[derive(Debug, Clone, Serialize)]
@@ -42,7 +46,9 @@ impl<T: ClientTransport> Session<'_, T> {
         self.cache.use_operator_masks(&masks_dir);
         let all = self.cache.ids();
         if self.dir.join(roi::SET_FILE).exists()
-            && all.iter().all(|id| masks_dir.join(format!("vp{id}.png")).exists())
+            && all
+                .iter()
+                .all(|id| masks_dir.join(format!("vp{id}.png")).exists())
         {
             tracing::info!("ROI masks from the inspector's marks of an earlier run");
             return self.rescore_segments();
@@ -140,7 +146,10 @@ impl<T: ClientTransport> Session<'_, T> {
                 1,
                 &mask,
             )?;
-            let i = all.iter().position(|id| *id == m.viewpoint).expect("cached");
+            let i = all
+                .iter()
+                .position(|id| *id == m.viewpoint)
+                .expect("cached");
             marked.push(MarkedView {
                 view: depth[i].clone(),
                 mask,
@@ -176,9 +185,21 @@ impl<T: ClientTransport> Session<'_, T> {
             })
         };
         let (cand, eval) = (agreement(&cand), agreement(&eval));
+        let pair = |a: &Option<Agreement>| a.as_ref().map(|a| [a.mean_iou, a.min_iou]);
         crate::files::write_json(
-            &self.dir.join("roi/agreement.json"),
-            &serde_json::json!({"candidates": cand, "evaluation": eval}),
+            &self.dir.join(SUMMARY_FILE),
+            &RoiSummary {
+                source: "operator".into(),
+                operator: marks
+                    .first()
+                    .map(|m| m.operator.clone())
+                    .unwrap_or_default(),
+                segmenter: segmenter.name().into(),
+                marked_images: marks.len(),
+                clicks: marks.iter().map(|m| m.clicks.len()).sum(),
+                candidates_iou: pair(&cand),
+                evaluation_iou: pair(&eval),
+            },
         )?;
         let said = |a: &Option<Agreement>| match a {
             Some(a) => format!(
@@ -255,11 +276,12 @@ impl<T: ClientTransport> Session<'_, T> {
             return Ok(());
         };
         let c = self.cache.get(viewpoint).expect("captured");
-        let mask = self
-            .cfg
-            .roi
-            .segmenter(&self.cfg.models)?
-            .segment(&c.rgb, c.width as usize, c.height as usize, clicks)?;
+        let mask = self.cfg.roi.segmenter(&self.cfg.models)?.segment(
+            &c.rgb,
+            c.width as usize,
+            c.height as usize,
+            clicks,
+        )?;
         r.roi_marks(
             &RoiClicksRecord {
                 viewpoint,

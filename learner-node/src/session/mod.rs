@@ -395,6 +395,10 @@ fn session_in<T: ClientTransport>(
             },
             quick_iterations: cfg.evaluation.oracle_iterations,
         }),
+        roi: std::fs::read_to_string(dir.join(mark::SUMMARY_FILE))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .filter(|_| cfg.roi.source == crate::roi::RoiSource::Operator),
         policies,
         rounds: s.rounds.clone(),
         wall_s: started.elapsed().as_secs_f64(),

@@ -37,8 +37,8 @@ impl App {
     }
 
     fn body<T: serde::de::DeserializeOwned>(req: &Request, shape: &str) -> Result<T, Response> {
-        let text = std::str::from_utf8(&req.body)
-            .map_err(|_| error(400, "the body is not UTF-8 text"))?;
+        let text =
+            std::str::from_utf8(&req.body).map_err(|_| error(400, "the body is not UTF-8 text"))?;
         serde_json::from_str(text)
             .map_err(|e| error(400, format!("the body must be JSON {shape}: {e}")))
     }
@@ -58,7 +58,10 @@ impl App {
         let path = self.dir.join("captures").join(format!("vp{viewpoint}.png"));
         match crate::imageio::read_png(&path) {
             Ok((w, h, 3, rgb)) => Ok((w, h, rgb)),
-            Ok(_) => Err(error(500, format!("{} is not an rgb8 capture", path.display()))),
+            Ok(_) => Err(error(
+                500,
+                format!("{} is not an rgb8 capture", path.display()),
+            )),
             Err(e) => Err(error(500, format!("the capture could not be read: {e:#}"))),
         }
     }
@@ -261,12 +264,20 @@ fn overlay(rgb: &[u8], mask: &[u8], clicks: &[Click], w: usize, h: usize) -> Vec
         }
     }
     for c in clicks {
-        let colour = if c.positive { [0, 230, 0] } else { [255, 40, 40] };
+        let colour = if c.positive {
+            [0, 230, 0]
+        } else {
+            [255, 40, 40]
+        };
         let (cx, cy) = (c.x as isize, c.y as isize);
         for dy in -2isize..=2 {
             for dx in -2isize..=2 {
                 let (x, y) = (cx + dx, cy + dy);
-                if dx * dx + dy * dy <= 5 && x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h
+                if dx * dx + dy * dy <= 5
+                    && x >= 0
+                    && y >= 0
+                    && (x as usize) < w
+                    && (y as usize) < h
                 {
                     out[(y as usize * w + x as usize) * 3..][..3].copy_from_slice(&colour);
                 }

@@ -1,0 +1,207 @@
+//! Regions of interest from the inspector's marks (issue 18), with both
+//! nodes as processes: the synthetic inspector clicks on the first step's
+//! captures of the simulated cell, the marks are committed to the store and
+//! the recording, lifted into `base_link` and projected into every view, and
+//! the session scores in those masks; and the UR backend against `sim-arm`
+//! with no ROI from any scene file, marked from a marks file a person (here
+//! the test, from the cell it knows) wrote.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use protocol::app::TomlConfig;
+use tests::{bin, demo_command, small_learner_config, tempdir, unique_prefix, Proc};
+
+/// The small session with the inspector's ROI (`roi.images` of its 4-capture segments).
+fn operator_config(dir: &Path, extra: &str) -> PathBuf {
+    let p = small_learner_config(dir, 4);
+    let mut t = std::fs::read_to_string(&p).unwrap();
+    t.push_str(&format!(
+        "\n[roi]\nsource = \"operator\"\nimages = 4\n{extra}"
+    ));
+    std::fs::write(&p, t).unwrap();
+    p
+}
+
+/// A control node whose camera is big enough to see the damage (160×120).
+fn control_config(dir: &Path, extra: &str) -> PathBuf {
+    let p = dir.join("control.toml");
+    std::fs::write(
+        &p,
+        format!("[arm]\nsim_time_scale = 0.0\n\n[camera]\nwidth = 160\nheight = 120\n{extra}\n[viewpoints]\ncount = 20\nevaluation_count = 2\n"),
+    )
+    .unwrap();
+    p
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn the_synthetic_inspector_marks_the_first_step_and_every_view_gets_its_roi() {
+    let dir = tempdir("roi-operator");
+    let session = dir.join("s");
+    let (status, out) = Proc::spawn(demo_command(
+        &session,
+        &operator_config(&dir, ""),
+        &control_config(&dir, ""),
+    ))
+    .finish(Duration::from_secs(300));
+    assert!(status.success(), "{out}");
+    assert!(out.contains("ROI from 4 marked images"), "{out}");
+    // The marks are in the store, the synthetic inspector's, one to three clicks a region.
+    let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
+    let marks = store.marks().unwrap();
+    assert_eq!(marks.len(), 4, "{marks:?}");
+    assert!(marks.iter().all(|m| m.operator == "synthetic"));
+    assert!(marks.iter().any(|m| m.clicks.iter().any(|c| c.positive)));
+    // …and in the recording: a mono8 mask per marked image, and its clicks.
+    let rec = learner_node::record::read(&session.join("session.mcap")).unwrap();
+    let on = |topic: &str| {
+        rec.messages
+            .iter()
+            .filter(|m| m.channel.topic == topic)
+            .collect::<Vec<_>>()
+    };
+    let masks = on(learner_node::record::ROI_MARKS_TOPIC);
+    assert_eq!(masks.len(), 4);
+    assert!(masks.iter().all(|m| m
+        .channel
+        .schema
+        .as_ref()
+        .is_some_and(|s| s.name == "sensor_msgs/msg/Image")));
+    let clicks = on(learner_node::record::ROI_CLICKS_TOPIC);
+    assert_eq!(clicks.len(), 4);
+    let first: serde_json::Value = serde_json::from_slice(&clicks[0].data).unwrap();
+    assert!(
+        first["clicks"].as_array().is_some_and(|c| !c.is_empty()),
+        "{first}"
+    );
+    // Every capture has a projected mask, and they agree with the scene's
+    // ground truth far better than chance (at 160×120; the bench measures 320×240).
+    let description = json(&session.join("description.json"));
+    let views = description["candidates"].as_array().unwrap().len()
+        + description["evaluation"].as_array().unwrap().len();
+    let projected = std::fs::read_dir(session.join("roi/masks"))
+        .unwrap()
+        .count();
+    assert_eq!(projected, views);
+    let report = json(&session.join("report.json"));
+    let roi = &report["roi"];
+    assert_eq!(roi["source"], "operator", "{report}");
+    assert_eq!(roi["marked_images"], 4);
+    let iou = roi["candidates_iou"][0].as_f64().unwrap();
+    assert!(iou > 0.25, "projected masks' IoU {iou}");
+    // The session scored in those masks: every policy has an ROI PSNR.
+    for (name, p) in report["policies"].as_object().unwrap() {
+        assert!(p["roi_psnr"]["mean"].as_f64().is_some(), "{name}: {p}");
+    }
+    let md = std::fs::read_to_string(session.join("report.md")).unwrap();
+    assert!(md.contains("marked by the inspector (synthetic)"), "{md}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Marks for every candidate of the cell of `control` (the test knows the
+/// cell as an inspector looking at the images would): the synthetic
+/// inspector's clicks on its ground truth, written as `roi.marks_file`.
+fn marks_for_every_candidate(control: &Path, out: &Path) {
+    use control_node::viewpoints::ViewpointSet;
+    let cfg = control_node::config::Config::load(Some(control)).unwrap();
+    let scene = control_node::rig::scene(&cfg).unwrap();
+    let robot = control_node::rig::robot(&cfg, &scene).unwrap();
+    let set = ViewpointSet::build(&robot, &scene, &cfg.viewpoints);
+    let k = control_node::rig::intrinsics(&cfg);
+    let (w, h) = (k.width as usize, k.height as usize);
+    let seg = learner_node::roi::segment::ClickSegmenter::default();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(9);
+    let mut all = vec![];
+    // Candidate ids are their indices (evaluation viewpoints count from 10000).
+    for (id, c) in set.candidates.iter().enumerate() {
+        let (mut rgb, mut mask) = (vec![0u8; w * h * 3], vec![0u8; w * h]);
+        control_node::camera::render(
+            &scene,
+            &k,
+            &c.world_from_camera,
+            &Default::default(),
+            1,
+            &mut rgb,
+            Some(&mut mask),
+        );
+        let m =
+            learner_node::roi::marker::mark(&seg, &rgb, &mask, w, h, &Default::default(), &mut rng)
+                .unwrap();
+        all.push(serde_json::json!({"viewpoint": id, "clicks": m.clicks}));
+    }
+    std::fs::write(out, serde_json::to_string(&all).unwrap()).unwrap();
+}
+
+#[test]
+fn the_ur_backend_runs_a_session_with_the_inspectors_roi_and_no_scene_masks() {
+    let dir = tempdir("roi-ur");
+    let domain = 170 + (std::process::id() % 25) as u16;
+    // The camera sends no ROI mask: nothing about the damage comes from a scene file.
+    let cfg = control_config(&dir, "roi_mask = false\n");
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text = text.replace(
+        "[arm]\nsim_time_scale = 0.0",
+        "[arm]\nbackend = \"ur\"\nsim_time_scale = 0.2",
+    );
+    text.push_str(&format!(
+        "\n[ros2]\ndomain_id = {domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = 20.0\n"
+    ));
+    std::fs::write(&cfg, text).unwrap();
+    let marks = dir.join("marks.json");
+    marks_for_every_candidate(&cfg, &marks);
+    let mut sim = Command::new(bin("sim-arm"));
+    sim.arg("--config").arg(&cfg);
+    let mut sim = Proc::spawn(sim);
+    sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
+    let prefix = unique_prefix("roi-ur");
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--prefix", &prefix, "--config"])
+        .arg(&cfg);
+    let mut control = Proc::spawn(control);
+    control.wait_for_line("control-node serving", Duration::from_secs(30));
+    let session = dir.join("s");
+    let mut learner = Command::new(bin("learner-node"));
+    learner
+        .args(["session", "--prefix", &prefix, "--session-dir"])
+        .arg(&session)
+        .arg("--config")
+        .arg(operator_config(
+            &dir,
+            &format!("marks_file = {:?}\n", marks.display().to_string()),
+        ));
+    let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
+    assert!(status.success(), "{out}");
+    // No capture came with a mask, every one has the inspector's.
+    let caps = std::fs::read_dir(session.join("captures")).unwrap();
+    let names: Vec<String> = caps
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.ends_with("-roi.png")), "{names:?}");
+    let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
+    let marks = store.marks().unwrap();
+    assert_eq!(marks.len(), 4, "{marks:?}");
+    assert!(marks.iter().all(|m| m.operator == "file"));
+    let report = json(&session.join("report.json"));
+    assert_eq!(report["roi"]["operator"], "file", "{report}");
+    assert!(
+        report["roi"]["candidates_iou"].is_null(),
+        "no truth to compare with"
+    );
+    let masked = std::fs::read_dir(session.join("roi/masks"))
+        .unwrap()
+        .count();
+    assert!(masked >= 12, "{masked} projected masks");
+    let roi_psnr = &report["policies"]["rlhf"]["roi_psnr"]["mean"];
+    assert!(roi_psnr.as_f64().is_some(), "{report}");
+    control.signal(libc::SIGINT);
+    let _ = control.finish(Duration::from_secs(10));
+    sim.signal(libc::SIGINT);
+    let _ = sim.finish(Duration::from_secs(10));
+    let _ = std::fs::remove_dir_all(&dir);
+}
