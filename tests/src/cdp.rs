@@ -221,6 +221,13 @@ impl Browser {
         self.mouse("mouseReleased", x, y, 0, 1);
     }
 
+    /// A left click at (x, y) in CSS pixels of the viewport.
+    pub fn click_at(&mut self, x: f64, y: f64) {
+        self.mouse("mouseMoved", x, y, 0, 0);
+        self.mouse("mousePressed", x, y, 1, 1);
+        self.mouse("mouseReleased", x, y, 0, 1);
+    }
+
     /// A mouse drag from the centre of `selector` by (dx, dy) in `steps` moves.
     pub fn drag(&mut self, selector: &str, dx: f64, dy: f64, steps: u32) {
         let (x, y) = self.centre(selector);

@@ -314,3 +314,26 @@ pub fn assert_same_fixed_rows(
         }
     }
 }
+
+/// The address in an "operator page: URL (…)" line.
+pub fn page_address(line: &str) -> String {
+    line.split("operator page: ")
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .to_string()
+}
+
+/// The port of `http://host:port/...`.
+pub fn port_of(url: &str) -> u16 {
+    url.split(':')
+        .nth(2)
+        .unwrap()
+        .split('/')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}

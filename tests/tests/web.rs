@@ -14,7 +14,9 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use tests::cdp::{chromium, Browser};
-use tests::{demo_command, small_control_config, small_learner_config, tempdir, Proc};
+use tests::{
+    demo_command, page_address, port_of, small_control_config, small_learner_config, tempdir, Proc,
+};
 
 /// The learner config of the small session, with the web operator on a free port.
 fn web_config(dir: &Path, token: Option<&str>) -> PathBuf {
@@ -26,29 +28,6 @@ fn web_config(dir: &Path, token: Option<&str>) -> PathBuf {
     }
     std::fs::write(&p, t).unwrap();
     p
-}
-
-/// The address in an "operator page: URL (…)" line.
-fn page_address(line: &str) -> String {
-    line.split("operator page: ")
-        .nth(1)
-        .unwrap()
-        .split_whitespace()
-        .next()
-        .unwrap()
-        .to_string()
-}
-
-/// The port of `http://host:port/...`.
-fn port_of(url: &str) -> u16 {
-    url.split(':')
-        .nth(2)
-        .unwrap()
-        .split('/')
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap()
 }
 
 /// Starts the session and returns it with the page address it printed.
