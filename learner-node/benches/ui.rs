@@ -9,6 +9,11 @@
 //! JSON line per case: `p50_ms`, `p95_ms` (request to last byte) and the
 //! server's own `render_p50_ms`, and the first (cold, model load + ROI lift) request.
 //! `PREFVIEW_BENCH_BACKEND=gaussians` serves the Gaussian backend's models.
+//! `PREFVIEW_BENCH_MARKS=1` runs the session with the inspector's ROI and
+//! first measures the marking step: a click on each damage site of the
+//! images to mark (found from the simulated camera's ground truth), each
+//! click one overlay request, as the page sends them; the renders' ROI then
+//! comes from those marks.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -24,14 +29,10 @@ use protocol::{memory, serve, ControlClient, ServeOptions, Timeouts};
 
 const TOKEN: &str = "bench-token-0123456789abcdef";
 
-/// GET `path`; returns (status, headers, body).
-fn get(port: u16, path: &str) -> (u16, String, Vec<u8>) {
+/// Sends a whole request; returns (status, headers, body).
+fn send(port: u16, request: &str) -> (u16, String, Vec<u8>) {
     let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-PrefView-Token: {TOKEN}\r\nConnection: close\r\n\r\n"
-    )
-    .unwrap();
+    s.write_all(request.as_bytes()).unwrap();
     let mut buf = Vec::new();
     s.read_to_end(&mut buf).unwrap();
     let split = buf
@@ -45,6 +46,102 @@ fn get(port: u16, path: &str) -> (u16, String, Vec<u8>) {
         .and_then(|c| c.parse().ok())
         .unwrap_or(0);
     (status, head, buf[split + 4..].to_vec())
+}
+
+/// GET `path`; returns (status, headers, body).
+fn get(port: u16, path: &str) -> (u16, String, Vec<u8>) {
+    send(
+        port,
+        &format!("GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-PrefView-Token: {TOKEN}\r\nConnection: close\r\n\r\n"),
+    )
+}
+
+/// POST a JSON body to `path`; returns (status, headers, body).
+fn post(port: u16, path: &str, body: &str) -> (u16, String, Vec<u8>) {
+    send(
+        port,
+        &format!(
+            "POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-PrefView-Token: {TOKEN}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+}
+
+/// The marking step over HTTP: one click per damage site (the middle of each
+/// ground-truth region), one overlay per click; then each image saved and marking done.
+fn mark_over_http(port: u16, dir: &std::path::Path) {
+    let (mut total, mut server, mut clicks_per_image) = (vec![], vec![], vec![]);
+    let started = Instant::now();
+    let images: Vec<u64> = loop {
+        std::thread::sleep(Duration::from_millis(300));
+        assert!(
+            started.elapsed() < Duration::from_secs(900),
+            "no image to mark in 15 min"
+        );
+        if TcpStream::connect(("127.0.0.1", port)).is_err() {
+            continue;
+        }
+        let (code, _, body) = get(port, "/api/marks");
+        if code != 200 {
+            continue;
+        }
+        let m: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        let ids: Vec<u64> = m["images"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| i["viewpoint"].as_u64().unwrap())
+            .collect();
+        if !ids.is_empty() {
+            break ids;
+        }
+    };
+    eprintln!(
+        "images to mark after {:.0} s: {images:?}",
+        started.elapsed().as_secs_f64()
+    );
+    for vp in &images {
+        let (w, _, _, truth) =
+            learner_node::imageio::read_png(&dir.join("captures").join(format!("vp{vp}-roi.png")))
+                .unwrap();
+        let mut clicks = vec![];
+        for c in learner_node::roi::marker::components(&truth, w as usize, truth.len() / w as usize)
+        {
+            if c.len() < 12 {
+                continue;
+            }
+            let i = c[c.len() / 2];
+            clicks.push(serde_json::json!({"x": (i % w as usize) as f64 + 0.5, "y": (i / w as usize) as f64 + 0.5, "positive": true}));
+            let body = serde_json::json!({"viewpoint": vp, "clicks": clicks}).to_string();
+            let t = Instant::now();
+            let (code, head, png) = post(port, "/api/marks/preview", &body);
+            total.push(t.elapsed().as_secs_f64() * 1e3);
+            assert_eq!(code, 200, "{head}");
+            assert!(png.starts_with(b"\x89PNG"));
+            server.push(
+                head.lines()
+                    .find_map(|l| l.strip_prefix("X-Segment-Ms: "))
+                    .and_then(|v| v.trim().parse::<f64>().ok())
+                    .unwrap_or(f64::NAN),
+            );
+        }
+        clicks_per_image.push(clicks.len());
+        let body =
+            serde_json::json!({"viewpoint": vp, "clicks": clicks, "key": format!("bench-{vp}")})
+                .to_string();
+        let (code, head, _) = post(port, "/api/marks", &body);
+        assert_eq!(code, 200, "{head}");
+    }
+    let (code, head, _) = post(port, "/api/marks/done", r#"{"done": true}"#);
+    assert_eq!(code, 200, "{head}");
+    println!(
+        "{}",
+        serde_json::json!({"case": "mask overlay after a click, 320x240", "requests": total.len(),
+            "images": images.len(), "clicks_per_image": clicks_per_image,
+            "p50_ms": (pct(&mut total, 0.5) * 10.0).round() / 10.0,
+            "p95_ms": (pct(&mut total, 0.95) * 10.0).round() / 10.0,
+            "segment_p50_ms": (pct(&mut server, 0.5) * 10.0).round() / 10.0})
+    );
 }
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
@@ -70,6 +167,10 @@ fn main() {
         cfg.recon.gaussians.densify_until = 0;
     }
     eprintln!("backend {}", cfg.recon.backend);
+    let marks = std::env::var("PREFVIEW_BENCH_MARKS").is_ok();
+    if marks {
+        cfg.roi.source = learner_node::roi::RoiSource::Operator;
+    }
     cfg.ui.port = port;
     cfg.ui.token = TOKEN.into();
     let control = control_node::config::Config::parse(
@@ -92,6 +193,9 @@ fn main() {
             let _ = run_session(&mut client, &cfg, &dir, &stop);
         })
     };
+    if marks {
+        mark_over_http(port, &dir);
+    }
     let started = Instant::now();
     let pair = loop {
         std::thread::sleep(Duration::from_millis(500));

@@ -335,7 +335,7 @@ impl Decoder {
     }
 
     fn orig_im_size(frame: &Frame) -> anyhow::Result<Tensor> {
-        Ok(Tensor::from_shape(&[2], &[frame.h as f32, frame.w as f32])?)
+        Tensor::from_shape(&[2], &[frame.h as f32, frame.w as f32])
     }
 
     /// The plan for `n` points (and, for [`MaskOutput::Full`], this image size).
@@ -586,7 +586,7 @@ fn encoder_input(rgb: &[u8], frame: &Frame) -> anyhow::Result<Tensor> {
             }
         }
     }
-    Ok(Tensor::from_shape(&[1, 3, SIDE, SIDE], &data)?)
+    Tensor::from_shape(&[1, 3, SIDE, SIDE], &data)
 }
 
 impl Sam {

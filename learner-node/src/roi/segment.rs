@@ -450,7 +450,7 @@ mod tests {
         let rgb = grainy(|x, y| {
             if (69.0..71.0).contains(&x) && (30.0..70.0).contains(&y) {
                 Some(25)
-            } else if x >= 90.0 && x < 104.0 {
+            } else if (90.0..104.0).contains(&x) {
                 Some(35)
             } else {
                 None
