@@ -300,7 +300,9 @@ impl Config {
                 "models.sam_encoder_onnx and models.sam_decoder_onnx must be given together (SAM needs both files) or both left out (the built-in click segmenter)"
             );
         }
-        if self.roi.images < 1 || self.roi.images > self.session.steps {
+        if self.roi.source == crate::roi::RoiSource::Operator
+            && (self.roi.images < 1 || self.roi.images > self.session.steps)
+        {
             bail!(
                 "roi.images must be within 1..=session.steps ({}): the inspector marks that many of the first exploration segment's captures (got {})",
                 self.session.steps,
@@ -351,5 +353,53 @@ mod tests {
             Config::parse("[session]\nsteps = 1\n", Path::new("l.toml")).unwrap_err()
         );
         assert!(e.contains("session.steps"), "{e}");
+    }
+
+    #[test]
+    fn the_inspectors_roi_is_configured_with_its_keys_named() {
+        let ok = Config::parse(
+            "[session]\nsteps = 8\n[roi]\nsource = \"operator\"\nimages = 8\n",
+            Path::new("l.toml"),
+        )
+        .unwrap();
+        assert_eq!(ok.roi.source, crate::roi::RoiSource::Operator);
+        let e = format!(
+            "{:#}",
+            Config::parse(
+                "[session]\nsteps = 4\n[roi]\nsource = \"operator\"\nimages = 6\n",
+                Path::new("l.toml")
+            )
+            .unwrap_err()
+        );
+        assert!(
+            e.contains("roi.images") && e.contains("session.steps"),
+            "{e}"
+        );
+        // With the scene's masks the count is not used, so it is not checked.
+        Config::parse("[session]\nsteps = 4\n", Path::new("l.toml")).unwrap();
+        let e = format!(
+            "{:#}",
+            Config::parse("[roi]\nsource = \"sam\"\n", Path::new("l.toml")).unwrap_err()
+        );
+        assert!(e.contains("source") && e.contains("operator"), "{e}");
+    }
+
+    #[test]
+    fn a_marks_file_that_is_not_marks_is_named_with_the_shape_it_needs() {
+        let p = std::env::temp_dir().join(format!("prefview-marks-{}.json", std::process::id()));
+        std::fs::write(&p, r#"[{"viewpoint": 3, "clicks": [{"x": 1}]}]"#).unwrap();
+        let e = format!("{:#}", crate::roi::read_marks_file(&p).unwrap_err());
+        assert!(
+            e.contains("roi.marks_file") && e.contains("positive"),
+            "{e}"
+        );
+        std::fs::write(
+            &p,
+            r#"[{"viewpoint": 3, "clicks": [{"x": 1.5, "y": 2, "positive": true}]}]"#,
+        )
+        .unwrap();
+        let m = crate::roi::read_marks_file(&p).unwrap();
+        assert_eq!(m[0].clicks[0].y, 2.0);
+        let _ = std::fs::remove_file(&p);
     }
 }

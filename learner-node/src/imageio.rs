@@ -10,7 +10,8 @@ use protocol::{Encoding, Image};
 /// Writes an `rgb8` or `mono8` image as PNG.
 pub fn write_png(path: &Path, image: &Image) -> anyhow::Result<()> {
     let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    encode(BufWriter::new(file), image).with_context(|| format!("cannot write {}", path.display()))
+    encode(BufWriter::new(file), image)
+        .with_context(|| format!("cannot write {} (disk full?)", path.display()))
 }
 
 /// Encodes tightly packed rgb8 (3 channels) or mono8 bytes as PNG in memory.

@@ -37,6 +37,8 @@ pub struct Recorded {
     pub preferences: Vec<PreferenceRecord>,
     pub rounds: Vec<RoundRecord>,
     pub report: Option<Report>,
+    /// The inspector's marks, the last of each image.
+    pub marks: Vec<record::RoiClicksRecord>,
     /// Messages that could not be decoded, with why (topic: reason).
     pub undecodable: Vec<String>,
 }
@@ -71,6 +73,7 @@ pub fn decode(rec: &Recording) -> anyhow::Result<Recorded> {
     let mut preferences = Vec::new();
     let mut rounds: Vec<RoundRecord> = Vec::new();
     let mut report = None;
+    let mut marks: BTreeMap<u32, record::RoiClicksRecord> = BTreeMap::new();
     let mut undecodable = Vec::new();
     for m in &rec.messages {
         let topic = m.channel.topic.as_str();
@@ -121,6 +124,11 @@ pub fn decode(rec: &Recording) -> anyhow::Result<Recorded> {
                 record::REPORT_TOPIC => {
                     report = Some(serde_json::from_slice(&m.data).map_err(json)?);
                 }
+                record::ROI_CLICKS_TOPIC => {
+                    let r: record::RoiClicksRecord =
+                        serde_json::from_slice(&m.data).map_err(json)?;
+                    marks.insert(r.viewpoint, r);
+                }
                 _ => {
                     let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
                     if !record::decodes(schema.unwrap_or(""), &m.channel.message_encoding, &m.data)
@@ -159,6 +167,7 @@ pub fn decode(rec: &Recording) -> anyhow::Result<Recorded> {
         preferences,
         rounds,
         report,
+        marks: marks.into_values().collect(),
         undecodable,
     })
 }
@@ -245,6 +254,14 @@ pub fn replay(
     }
     for p in &recorded.preferences {
         store.add_preference(&p.preference, &p.poses)?;
+    }
+    // The inspector's marks, as they were last saved.
+    let mut store = store;
+    let images: Vec<u32> = recorded.marks.iter().map(|m| m.viewpoint).collect();
+    store.post_mark_images(&images)?;
+    for m in &recorded.marks {
+        let key = format!("replay-{}-vp{}", m.operator, m.viewpoint);
+        store.put_mark(m.viewpoint, &m.clicks, &m.operator, &key)?;
     }
     drop(store);
     if let Some(r) = &recorded.report {

@@ -664,6 +664,58 @@ mod tests {
     }
 
     #[test]
+    fn marks_are_stored_once_per_key_replaced_by_a_new_key_and_survive_reopening() {
+        use crate::roi::Click;
+        let path = tmp("marks");
+        let mut s = Store::open(&path).unwrap();
+        let a = [Click {
+            x: 10.5,
+            y: 4.5,
+            positive: true,
+        }];
+        let b = [
+            Click {
+                x: 10.5,
+                y: 4.5,
+                positive: true,
+            },
+            Click {
+                x: 2.0,
+                y: 3.0,
+                positive: false,
+            },
+        ];
+        // An image the session did not ask about is refused.
+        assert_eq!(
+            s.put_mark(7, &a, "web", "k1").unwrap(),
+            MarkOutcome::UnknownImage
+        );
+        s.post_mark_images(&[7, 9]).unwrap();
+        s.post_mark_images(&[7]).unwrap();
+        assert_eq!(s.mark_images().unwrap(), vec![7, 9]);
+        assert_eq!(s.put_mark(7, &a, "web", "k1").unwrap(), MarkOutcome::Stored);
+        assert_eq!(s.put_mark(7, &a, "web", "k1").unwrap(), MarkOutcome::Repeat);
+        assert_eq!(
+            s.put_mark(7, &b, "web", "k1").unwrap(),
+            MarkOutcome::KeyUsedOtherwise
+        );
+        assert_eq!(
+            s.put_mark(9, &a, "web", "k1").unwrap(),
+            MarkOutcome::KeyUsedOtherwise
+        );
+        // A new save of the image, with a new key, replaces its marks.
+        assert_eq!(s.put_mark(7, &b, "web", "k2").unwrap(), MarkOutcome::Stored);
+        assert!(!s.marks_done().unwrap());
+        s.set_marks_done(true).unwrap();
+        drop(s);
+        let s = Store::open(&path).unwrap();
+        let m = s.marks().unwrap();
+        assert_eq!(m.len(), 1);
+        assert_eq!(m[0].clicks, b.to_vec());
+        assert!(s.marks_done().unwrap());
+    }
+
+    #[test]
     fn answers_survive_reopening_and_are_stored_once() {
         let path = tmp("reopen");
         let s = Store::open(&path).unwrap();

@@ -100,6 +100,35 @@ fn the_synthetic_inspector_marks_the_first_step_and_every_view_gets_its_roi() {
     }
     let md = std::fs::read_to_string(session.join("report.md")).unwrap();
     assert!(md.contains("marked by the inspector (synthetic)"), "{md}");
+    // A replay of the recording takes the recorded marks and makes the same ROI.
+    let out_dir = dir.join("replayed");
+    let out = Command::new(bin("learner-node"))
+        .arg("replay")
+        .arg(session.join("session.mcap"))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let replayed = learner_node::store::Store::open(&out_dir.join("preferences.sqlite"))
+        .unwrap()
+        .marks()
+        .unwrap();
+    let clicks = |m: &[learner_node::store::StoredMark]| {
+        m.iter()
+            .map(|m| (m.viewpoint, m.clicks.clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(clicks(&replayed), clicks(&marks));
+    assert_eq!(
+        std::fs::read(out_dir.join("roi/roi.json")).unwrap(),
+        std::fs::read(session.join("roi/roi.json")).unwrap(),
+        "the replay's ROI set differs from the session's"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -339,7 +339,17 @@ impl RoiSet {
                 let c = c0 + s as f64 * 2.0 * cfg.search_step_m;
                 (score(&n0, c), c)
             })
-            .reduce(|| (-2.0, c0), |a, b| if b.0 > a.0 { b } else { a });
+            // Ties go to the nearer offset: the same plane however rayon splits the work.
+            .reduce(
+                || (-2.0, c0),
+                |a, b| {
+                    if b.0 > a.0 || (b.0 == a.0 && (b.1 - c0).abs() < (a.1 - c0).abs()) {
+                        b
+                    } else {
+                        a
+                    }
+                },
+            );
         let e1 = n0
             .cross(&if n0.x.abs() < 0.9 {
                 Vector3::x()

@@ -71,6 +71,8 @@ impl<T: ClientTransport> Session<'_, T> {
         };
         // The clicks of every image: stored ones first (a killed run's, the page's).
         let have: Vec<u32> = self.store.marks()?.iter().map(|m| m.viewpoint).collect();
+        // A replay has the recording's marks and asks nobody.
+        let operator = if mode == Mode::Replay { "" } else { operator };
         match operator {
             "web" if mode == Mode::Live => self.wait_for_marks(&ids)?,
             "file" => {
@@ -111,7 +113,7 @@ impl<T: ClientTransport> Session<'_, T> {
         }
         let marks = self.store.marks()?;
         if marks.is_empty() {
-            bail!("no image of the first step is marked: the ROI cannot be found without the inspector's marks");
+            bail!("no image of the first step is marked: the ROI cannot be found without the inspector's marks (a replay needs a recording with /prefview/roi/clicks)");
         }
         let started = Instant::now();
         // The geometry: one grid model of every captured view (the depth only).
