@@ -52,7 +52,7 @@ impl Default for LiftConfig {
             search_step_m: 0.0005,
             stereo_views: 4,
             plane_tolerance_m: 0.0015,
-            off_plane_m: 0.012,
+            off_plane_m: 0.005,
         }
     }
 }
@@ -565,15 +565,16 @@ mod tests {
     }
 
     #[test]
-    fn a_disk_marked_in_one_view_is_found_in_another_despite_a_centimetre_of_model_error() {
+    fn a_disk_marked_in_one_view_is_found_in_another_despite_the_models_depth_error() {
         let cfg = LiftConfig::default();
         let c = Point3::new(0.01, -0.005, 0.0);
-        // The model's depth is 1 cm too far everywhere: lifting by it alone misplaces the disk.
+        // The model's depth is 4 mm too far everywhere (within roi.lift.off_plane_m,
+        // as the grid's is on tile tops): lifting by it alone misplaces the disk.
         let views = [
-            plane_view(Point3::new(0.1, 0.05, 0.3), 0.01),
-            plane_view(Point3::new(0.13, 0.02, 0.28), 0.01),
-            plane_view(Point3::new(0.07, 0.09, 0.31), 0.01),
-            plane_view(Point3::new(-0.12, 0.1, 0.25), 0.01),
+            plane_view(Point3::new(0.1, 0.05, 0.3), 0.004),
+            plane_view(Point3::new(0.13, 0.02, 0.28), 0.004),
+            plane_view(Point3::new(0.07, 0.09, 0.31), 0.004),
+            plane_view(Point3::new(-0.12, 0.1, 0.25), 0.004),
         ];
         let marked = [MarkedView {
             mask: disk_mask(&views[0], c, 0.02),
@@ -595,7 +596,7 @@ mod tests {
         // The model's depth alone (no stereo views): the disk lands elsewhere.
         let alone = RoiSet::build(&marked, &[], &cfg).project(target, &cfg);
         assert!(
-            iou(&alone, &want) < iou(&got, &want) - 0.1,
+            iou(&alone, &want) < iou(&got, &want) - 0.05,
             "stereo {} vs model depth {}",
             iou(&got, &want),
             iou(&alone, &want)

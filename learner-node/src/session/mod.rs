@@ -8,7 +8,8 @@
 //! and report.
 //!
 //! One module per step: [`explore`] (step 1: capture and reconstruct
-//! segments), [`ask`] (step 2: the operator's preferences), [`learn`]
+//! segments), [`mark`] (the inspector's regions of interest, with
+//! `roi.source = "operator"`), [`ask`] (step 2: the operator's preferences), [`learn`]
 //! (steps 3–4: reward model and PPO), [`online`] (step 5: online rounds) and
 //! [`evaluate`] (the policies compared, paired by start); this file holds the
 //! session's state and runs the steps in order.
