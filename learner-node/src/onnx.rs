@@ -194,11 +194,17 @@ pub mod testnets {
     use prost::Message;
     use tract_onnx::pb::*;
 
-    fn value(name: &str, shape: &[i64]) -> ValueInfoProto {
+    /// A float tensor's declaration; `-1` in a shape is the symbolic
+    /// `num_points` (as SAM's decoder export declares its points).
+    pub(crate) fn value(name: &str, shape: &[i64]) -> ValueInfoProto {
         let dims = shape
             .iter()
             .map(|&d| tensor_shape_proto::Dimension {
-                value: Some(tensor_shape_proto::dimension::Value::DimValue(d)),
+                value: Some(if d < 0 {
+                    tensor_shape_proto::dimension::Value::DimParam("num_points".into())
+                } else {
+                    tensor_shape_proto::dimension::Value::DimValue(d)
+                }),
                 ..Default::default()
             })
             .collect();
@@ -215,9 +221,15 @@ pub mod testnets {
         }
     }
 
-    fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
+    pub(crate) fn node(
+        op: &str,
+        inputs: &[&str],
+        output: &str,
+        attrs: Vec<AttributeProto>,
+    ) -> NodeProto {
         NodeProto {
             op_type: op.into(),
+            name: output.into(),
             input: inputs.iter().map(|s| s.to_string()).collect(),
             output: vec![output.into()],
             attribute: attrs,
@@ -225,7 +237,7 @@ pub mod testnets {
         }
     }
 
-    fn ints(name: &str, v: &[i64]) -> AttributeProto {
+    pub(crate) fn ints(name: &str, v: &[i64]) -> AttributeProto {
         AttributeProto {
             name: name.into(),
             r#type: attribute_proto::AttributeType::Ints as i32,
@@ -234,7 +246,7 @@ pub mod testnets {
         }
     }
 
-    fn model(graph: GraphProto) -> Vec<u8> {
+    pub(crate) fn model(graph: GraphProto) -> Vec<u8> {
         ModelProto {
             ir_version: 7,
             opset_import: vec![OperatorSetIdProto {

@@ -643,8 +643,8 @@ impl App {
             ("GET", "/app.css") => Response::new(200, "text/css; charset=utf-8", STYLE),
             (
                 _,
-                "/api/state" | "/api/render" | "/api/answer" | "/api/marks" | "/api/marks/image"
-                | "/api/marks/preview" | "/api/marks/done",
+                "/api/state" | "/api/render" | "/api/answer" | "/api/marks" | "/api/marks/preview"
+                | "/api/marks/done",
             ) if !authorised => error(
                 403,
                 "missing or wrong token: open the address with the token that the learner showed on its terminal (…/#token=…), or the ui.token of its config",
@@ -696,14 +696,12 @@ impl App {
             }
             ("POST", "/api/answer") => self.answer(req, host),
             ("GET", "/api/marks") => self.marks_state(),
-            ("GET", "/api/marks/image") => self.mark_image(get("vp")),
             ("POST", "/api/marks/preview") => self.mark_preview(req, host),
             ("POST", "/api/marks") => self.mark_commit(req, host),
             ("POST", "/api/marks/done") => self.marks_finished(req, host),
             (_, "/api/marks" | "/api/marks/preview" | "/api/marks/done") => {
                 error(405, "marks are POSTs (GET /api/marks reads them)").with_header("Allow", "GET, POST")
             }
-            (_, "/api/marks/image") => error(405, "use GET").with_header("Allow", "GET"),
             (_, "/" | "/index.html" | "/app.js" | "/app.css" | "/api/state" | "/api/render") => {
                 error(405, "use GET").with_header("Allow", "GET")
             }

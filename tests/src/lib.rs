@@ -337,3 +337,16 @@ pub fn port_of(url: &str) -> u16 {
         .parse()
         .unwrap()
 }
+
+/// Count, median and maximum of a page's latencies (a JSON array of ms).
+pub fn latency_summary(latencies: &serde_json::Value) -> (usize, f64, f64) {
+    let mut l: Vec<f64> = latencies
+        .as_array()
+        .expect("an array of latencies")
+        .iter()
+        .map(|v| v.as_f64().expect("a number"))
+        .collect();
+    assert!(!l.is_empty(), "no latency was measured");
+    l.sort_by(f64::total_cmp);
+    (l.len(), l[l.len() / 2], l[l.len() - 1])
+}

@@ -187,21 +187,9 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
         "the stored choice shown",
     );
     b.screenshot(&shots.join("05-done.png"));
-    let latencies = b.eval("window.prefview.latencies");
-    let mut l: Vec<f64> = latencies
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
-    l.sort_by(f64::total_cmp);
+    let (n, p50, max) = tests::latency_summary(&b.eval("window.prefview.latencies"));
     eprintln!(
-        "page view changes: {} renders, p50 {:.0} ms, max {:.0} ms (debug build, {}x{})",
-        l.len(),
-        l[l.len() / 2],
-        l[l.len() - 1],
-        256,
-        192
+        "page view changes: {n} renders, p50 {p50:.0} ms, max {max:.0} ms (debug build, 256x192)"
     );
     let answered = b.eval("window.prefview.answered");
     drop(b);

@@ -158,19 +158,9 @@ fn an_inspector_marks_damage_on_the_page_and_the_comparisons_highlight_it() {
     b.key("r", "KeyR", 82);
     std::thread::sleep(Duration::from_millis(800));
     b.screenshot(&shots.join("07-roi-from-marks.png"));
-    let latencies = b.eval("window.prefview.markLatencies");
-    let mut l: Vec<f64> = latencies
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
-    l.sort_by(f64::total_cmp);
+    let (n, p50, max) = tests::latency_summary(&b.eval("window.prefview.markLatencies"));
     eprintln!(
-        "mask overlays: {} after clicks, p50 {:.0} ms, max {:.0} ms (debug build, 160x120)",
-        l.len(),
-        l[l.len() / 2],
-        l[l.len() - 1]
+        "mask overlays: {n} after clicks, p50 {p50:.0} ms, max {max:.0} ms (debug build, 160x120)"
     );
     // Answer whatever is asked until the session ends.
     let mut answered = 0;

@@ -29,13 +29,14 @@ pub struct LiftConfig {
     pub visible_tolerance_m: f64,
     /// Pixels whose rendered opacity is below this have no surface.
     pub min_opacity: f32,
-    /// Stereo searches this far in front of and behind the model's depth, metres…
+    /// The plane sweep searches this far in front of and behind the model's plane, metres…
     pub search_m: f64,
     /// …in steps of this, metres.
     pub search_step_m: f64,
-    /// Views a marked image is matched against (the nearest in direction).
+    /// Views a marked image is matched against (8–40° from it, nearest to 20° first).
     pub stereo_views: usize,
-    /// Points farther than this from a region's plane are left out of its fit, metres.
+    /// The model's surface points of a region farther than this from the plane
+    /// fitted to them are left out of the fit (the sweep's starting plane), metres.
     pub plane_tolerance_m: f64,
     /// A region's pixel whose model surface is farther than this from the
     /// region's plane is on another face and left out, metres.
@@ -51,7 +52,7 @@ impl Default for LiftConfig {
             search_m: 0.025,
             search_step_m: 0.0005,
             stereo_views: 4,
-            plane_tolerance_m: 0.0015,
+            plane_tolerance_m: 0.003,
             off_plane_m: 0.005,
         }
     }
@@ -226,8 +227,6 @@ pub struct RoiSet {
     pub cell_m: f64,
     /// The voxels, sorted.
     pub cells: Vec<[i32; 3]>,
-    #[serde(skip)]
-    lookup: HashSet<[i32; 3]>,
 }
 
 impl RoiSet {
@@ -266,7 +265,7 @@ impl RoiSet {
             .map(|(i, (o, d))| o + d * m.depth[*i] as f64)
             .collect();
         // The model's plane of the region; facing the camera at the median depth without one.
-        let (n0, c0) = fit_plane(&model, 0.003).unwrap_or_else(|| {
+        let (n0, c0) = fit_plane(&model, cfg.plane_tolerance_m).unwrap_or_else(|| {
             let mut t: Vec<f64> = region.iter().map(|&i| m.depth[i] as f64).collect();
             t.sort_by(f64::total_cmp);
             let (o, d) = rays[rays.len() / 2];
@@ -412,32 +411,20 @@ impl RoiSet {
             frame: "base_link".into(),
             cell_m: cfg.cell_m,
             cells: vec![],
-            lookup: HashSet::new(),
         };
+        let mut cells = HashSet::new();
         for m in marked {
             let others = neighbours(&m.view, views, cfg.stereo_views);
             let (w, h) = (m.view.width(), m.view.intrinsics.height as usize);
             for region in crate::roi::marker::components(&m.mask, w, h) {
                 for p in Self::lift_region(&m.view, &region, &others, cfg) {
-                    set.lookup.insert(set.cell(&p));
+                    cells.insert(set.cell(&p));
                 }
             }
         }
-        set.cells = set.lookup.iter().copied().collect();
+        set.cells = cells.into_iter().collect();
         set.cells.sort_unstable();
         set
-    }
-
-    /// The set as saved, with its lookup rebuilt.
-    pub fn from_saved(mut saved: RoiSet) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            saved.frame == "base_link" && saved.cell_m > 0.0,
-            "an ROI set must be in base_link with a positive cell size (got {:?}, {} m)",
-            saved.frame,
-            saved.cell_m
-        );
-        saved.lookup = saved.cells.iter().copied().collect();
-        Ok(saved)
     }
 
     /// Number of voxels.
@@ -447,11 +434,6 @@ impl RoiSet {
 
     pub fn is_empty(&self) -> bool {
         self.cells.is_empty()
-    }
-
-    /// Whether a point lies in an ROI voxel.
-    pub fn contains(&self, p: &Point3<f64>) -> bool {
-        self.lookup.contains(&self.cell(p))
     }
 
     /// The ROI mask of a view (mono8, 255 inside): every voxel splatted where
@@ -622,7 +604,7 @@ mod tests {
     }
 
     #[test]
-    fn a_saved_set_round_trips_and_a_wrong_frame_is_refused() {
+    fn the_saved_set_is_in_base_link_and_reads_back_the_same() {
         let cfg = LiftConfig::default();
         let a = plane_view(Point3::new(0.0, 0.05, 0.3), 0.0);
         let marked = [MarkedView {
@@ -631,10 +613,16 @@ mod tests {
         }];
         let set = RoiSet::build(&marked, &[], &cfg);
         let text = serde_json::to_string(&set).unwrap();
-        let back = RoiSet::from_saved(serde_json::from_str(&text).unwrap()).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["frame"], "base_link");
+        assert_eq!(v["cell_m"], cfg.cell_m);
+        let back: RoiSet = serde_json::from_str(&text).unwrap();
         assert_eq!(back.project(&a, &cfg), set.project(&a, &cfg));
-        let mut wrong = back.clone();
-        wrong.frame = "map".into();
-        assert!(RoiSet::from_saved(wrong).is_err());
+        // The voxels lie on the plane z = 0, around the disk's centre.
+        assert!(
+            set.cells.iter().all(|c| c[2] == -1 || c[2] == 0),
+            "{:?}",
+            &set.cells[..3]
+        );
     }
 }

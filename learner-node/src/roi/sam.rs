@@ -675,7 +675,7 @@ impl Segmenter for Sam {
 /// for images of that size, which is enough to test the `masks` fallback.
 #[doc(hidden)]
 pub mod testnets {
-    use prost::Message;
+    use crate::onnx::testnets::{ints, model, node, value};
     use tract_onnx::pb::*;
 
     /// The test decoder's disk radius, in original-image pixels.
@@ -684,52 +684,6 @@ pub mod testnets {
     pub const FULL_W: usize = 64;
     #[allow(missing_docs)]
     pub const FULL_H: usize = 48;
-
-    /// `-1` in a shape is the symbolic `num_points`, as in the official export.
-    fn value(name: &str, shape: &[i64]) -> ValueInfoProto {
-        let dim = shape
-            .iter()
-            .map(|&d| tensor_shape_proto::Dimension {
-                value: Some(if d < 0 {
-                    tensor_shape_proto::dimension::Value::DimParam("num_points".into())
-                } else {
-                    tensor_shape_proto::dimension::Value::DimValue(d)
-                }),
-                ..Default::default()
-            })
-            .collect();
-        ValueInfoProto {
-            name: name.into(),
-            r#type: Some(TypeProto {
-                value: Some(type_proto::Value::TensorType(type_proto::Tensor {
-                    elem_type: tensor_proto::DataType::Float as i32,
-                    shape: Some(TensorShapeProto { dim }),
-                })),
-                ..Default::default()
-            }),
-            ..Default::default()
-        }
-    }
-
-    fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
-        NodeProto {
-            op_type: op.into(),
-            name: output.into(),
-            input: inputs.iter().map(|s| s.to_string()).collect(),
-            output: vec![output.into()],
-            attribute,
-            ..Default::default()
-        }
-    }
-
-    fn ints(name: &str, v: &[i64]) -> AttributeProto {
-        AttributeProto {
-            name: name.into(),
-            r#type: attribute_proto::AttributeType::Ints as i32,
-            ints: v.to_vec(),
-            ..Default::default()
-        }
-    }
 
     fn int(name: &str, v: i64) -> AttributeProto {
         AttributeProto {
@@ -758,20 +712,6 @@ pub mod testnets {
             int64_data: vec![v],
             ..Default::default()
         }
-    }
-
-    fn model(graph: GraphProto) -> Vec<u8> {
-        ModelProto {
-            ir_version: 7,
-            opset_import: vec![OperatorSetIdProto {
-                domain: String::new(),
-                version: 13,
-            }],
-            producer_name: "prefview-tests".into(),
-            graph: Some(graph),
-            ..Default::default()
-        }
-        .encode_to_vec()
     }
 
     /// `images` [1, 3, 1024, 1024] → `image_embeddings` [1, 256, 64, 64]:

@@ -42,8 +42,8 @@ impl<T: ClientTransport> Session<'_, T> {
     /// The masks from the inspector's marks: loaded when an earlier run made
     /// them, made now otherwise. Every later step reads them from the cache.
     pub(super) fn mark_rois(&mut self, mode: Mode) -> anyhow::Result<()> {
+        // The cache already takes its masks from here (the session set it up).
         let masks_dir = self.dir.join(roi::MASKS_DIR);
-        self.cache.use_operator_masks(&masks_dir);
         let all = self.cache.ids();
         if self.dir.join(roi::SET_FILE).exists()
             && all
@@ -83,13 +83,13 @@ impl<T: ClientTransport> Session<'_, T> {
                         continue;
                     }
                     if !have.contains(&m.viewpoint) {
-                        self.commit_marks(m.viewpoint, &m.clicks, operator, segmenter.name())?;
+                        self.commit_marks(m.viewpoint, &m.clicks, operator)?;
                     }
                 }
             }
             "synthetic" => {
                 let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.session.seed ^ 0x524f49);
-                for &id in &ids {
+                for &id in ids.iter().filter(|id| !have.contains(id)) {
                     let c = self.cache.get(id).expect("captured");
                     let Some(truth) = c.reference.clone() else {
                         bail!("the synthetic inspector marks from the camera's ground-truth masks, and viewpoint {id}'s capture has none; give roi.marks_file, mark on the page (operator.kind = \"web\"), or turn the control node's camera.roi_mask on");
@@ -104,9 +104,7 @@ impl<T: ClientTransport> Session<'_, T> {
                         &self.cfg.roi.marker,
                         &mut rng,
                     )?;
-                    if !have.contains(&id) {
-                        self.commit_marks(id, &m.clicks, operator, segmenter.name())?;
-                    }
+                    self.commit_marks(id, &m.clicks, operator)?;
                 }
             }
             _ => {}
@@ -148,6 +146,21 @@ impl<T: ClientTransport> Session<'_, T> {
                 1,
                 &mask,
             )?;
+            // Recorded as used: the image's final clicks and the mask they gave.
+            if let Some(r) = &mut self.recorder {
+                r.roi_marks(
+                    &RoiClicksRecord {
+                        viewpoint: m.viewpoint,
+                        clicks: m.clicks.clone(),
+                        operator: m.operator.clone(),
+                        segmenter: segmenter.name().into(),
+                    },
+                    &mask,
+                    c.width,
+                    c.height,
+                    c.meta.stamp_ns,
+                )?;
+            }
             let i = all
                 .iter()
                 .position(|id| *id == m.viewpoint)
@@ -250,74 +263,31 @@ impl<T: ClientTransport> Session<'_, T> {
         Ok(())
     }
 
-    /// Commits one image's clicks to the store and the recording.
+    /// Commits one image's clicks to the store.
     fn commit_marks(
         &mut self,
         viewpoint: u32,
         clicks: &[Click],
         operator: &str,
-        segmenter: &str,
     ) -> anyhow::Result<()> {
         let key = format!("{operator}-vp{viewpoint}");
         match self.store.put_mark(viewpoint, clicks, operator, &key)? {
-            MarkOutcome::Stored | MarkOutcome::Repeat => {}
+            MarkOutcome::Stored | MarkOutcome::Repeat => Ok(()),
             other => bail!("the marks of viewpoint {viewpoint} could not be stored: {other:?}"),
         }
-        self.record_marks(viewpoint, clicks, operator, segmenter)
     }
 
-    /// Records an image's current marks (mask and clicks) to the MCAP.
-    pub(super) fn record_marks(
-        &mut self,
-        viewpoint: u32,
-        clicks: &[Click],
-        operator: &str,
-        segmenter: &str,
-    ) -> anyhow::Result<()> {
-        let Some(r) = &mut self.recorder else {
-            return Ok(());
-        };
-        let c = self.cache.get(viewpoint).expect("captured");
-        let mask = self.cfg.roi.segmenter(&self.cfg.models)?.segment(
-            &c.rgb,
-            c.width as usize,
-            c.height as usize,
-            clicks,
-        )?;
-        r.roi_marks(
-            &RoiClicksRecord {
-                viewpoint,
-                clicks: clicks.to_vec(),
-                operator: operator.into(),
-                segmenter: segmenter.into(),
-            },
-            &mask,
-            c.width,
-            c.height,
-            c.meta.stamp_ns,
-        )?;
-        Ok(())
-    }
-
-    /// Waits until the inspector says on the page that marking is done; the
-    /// page's marks are recorded as they are.
+    /// Waits until the inspector says on the page that marking is done (the
+    /// page commits each image's marks to the store itself).
     fn wait_for_marks(&mut self, ids: &[u32]) -> anyhow::Result<()> {
         tracing::info!(
             images = ids.len(),
             "mark the regions of interest on the operator page: click on damage (shift-click or right-click: not damage), then Done"
         );
         let started = Instant::now();
-        let segmenter = self.cfg.roi.segmenter(&self.cfg.models)?.name();
-        let mut recorded: std::collections::HashMap<u32, Vec<Click>> = Default::default();
         loop {
             self.stopped()?;
-            for m in self.store.marks()? {
-                if recorded.get(&m.viewpoint) != Some(&m.clicks) {
-                    self.record_marks(m.viewpoint, &m.clicks, "web", segmenter)?;
-                    recorded.insert(m.viewpoint, m.clicks);
-                }
-            }
-            if self.store.marks_done()? && !recorded.is_empty() {
+            if self.store.marks_done()? && !self.store.marks()?.is_empty() {
                 return Ok(());
             }
             if started.elapsed().as_secs_f64() > self.cfg.operator.answer_timeout_s {

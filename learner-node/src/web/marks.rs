@@ -118,23 +118,10 @@ impl App {
         }
     }
 
-    /// `GET /api/marks/image?vp=`: the capture to mark, as PNG.
-    pub(super) fn mark_image(&self, vp: Option<&str>) -> Response {
-        let Some(vp) = vp.and_then(|v| v.parse::<u32>().ok()) else {
-            return error(400, "image needs ?vp=<viewpoint id>");
-        };
-        match self.capture_to_mark(vp) {
-            Ok((w, h, rgb)) => match crate::imageio::encode_png(w, h, 3, &rgb) {
-                Ok(png) => Response::new(200, "image/png", png),
-                Err(e) => error(500, format!("{e:#}")),
-            },
-            Err(r) => r,
-        }
-    }
-
     /// `POST /api/marks/preview {viewpoint, clicks}`: the capture with the
-    /// mask those clicks give tinted over it and the clicks drawn, as PNG.
-    /// Nothing is stored.
+    /// mask those clicks give tinted over it and the clicks drawn, as PNG (no
+    /// clicks: the capture itself, which is how the page shows an image to
+    /// mark). Nothing is stored.
     pub(super) fn mark_preview(&self, req: &Request, host: &str) -> Response {
         if let Some(r) = Self::cross_origin(req, host) {
             return r;
