@@ -63,6 +63,10 @@ enum Command {
         /// Overrides `ros2.namespace`.
         #[arg(long)]
         namespace: Option<String>,
+        /// Overrides `ros2.interfaces`: this host's address on the arm LAN
+        /// (repeat for several).
+        #[arg(long = "interface", value_name = "ADDRESS")]
+        interfaces: Vec<std::net::IpAddr>,
         /// Overrides `arm.backend`.
         #[arg(long, value_enum)]
         arm: Option<Backend>,
@@ -105,6 +109,23 @@ enum Command {
         #[arg(long)]
         goal_json: PathBuf,
     },
+    /// Ask the control node serving this config's link for a ping, as a
+    /// learner would (a container healthcheck): exit status 0 when it answers.
+    Ping {
+        /// TOML config of the control node to ask; embedded defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Overrides `shm.prefix`.
+        #[arg(long)]
+        prefix: Option<String>,
+        /// Overrides `link.transport`: shm or ros2.
+        #[arg(long)]
+        transport: Option<TransportKind>,
+        /// How long to wait for the link and the answer, in seconds (a move in
+        /// progress is finished before the ping is answered).
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
+    },
     /// Inspect the configuration.
     Config {
         #[command(subcommand)]
@@ -144,9 +165,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             prefix,
             transport,
             namespace,
+            interfaces,
             arm,
         } => {
             let mut cfg = cell.load()?;
+            if !interfaces.is_empty() {
+                cfg.ros2.interfaces = interfaces;
+            }
             if let Some(p) = prefix {
                 cfg.shm.prefix = p;
             }
@@ -161,6 +186,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             cfg.validate().context("invalid command-line override")?;
             serve_arm(&cfg)
+        }
+        Command::Ping {
+            config,
+            prefix,
+            transport,
+            timeout_s,
+        } => {
+            let mut cfg = Config::load(config.as_deref())?;
+            if let Some(p) = prefix {
+                cfg.shm.prefix = p;
+            }
+            if let Some(t) = transport {
+                cfg.link.transport = t;
+            }
+            ping(&cfg, timeout_s)
         }
         Command::Viewpoints { cell, plot, json } => viewpoints(&cell.load()?, &plot, json),
         Command::Capture {
@@ -221,6 +261,57 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
         requests = stats.requests,
         refused = stats.errors,
         "control-node stopped"
+    );
+    Ok(())
+}
+
+/// `control-node ping`: one liveness call over `cfg`'s link, as a learner makes it.
+fn ping(cfg: &Config, timeout_s: f64) -> anyhow::Result<()> {
+    use protocol::ros2::Ros2Client;
+    use protocol::shm::ShmClient;
+    use protocol::{ControlClient, Timeouts};
+    if !(timeout_s.is_finite() && timeout_s > 0.0) {
+        anyhow::bail!("--timeout-s {timeout_s}: give a positive number of seconds");
+    }
+    let wait = std::time::Duration::from_secs_f64(timeout_s);
+    let timeouts = Timeouts {
+        ping: wait,
+        ..Timeouts::default()
+    };
+    let started = std::time::Instant::now();
+    let (live, link) = match cfg.link.transport {
+        TransportKind::Shm => {
+            let transport = ShmClient::connect(&ShmConfig::new(&cfg.shm.prefix), wait)
+                .with_context(|| {
+                    format!("no control node serves shm prefix '{}'", cfg.shm.prefix)
+                })?;
+            let live = ControlClient::new(transport, timeouts).liveness()?;
+            (live, format!("iceoryx2 prefix '{}'", cfg.shm.prefix))
+        }
+        TransportKind::Ros2 => {
+            let ros = cfg.ros2.resolve()?;
+            let transport = Ros2Client::connect(&ros, wait).with_context(|| {
+                format!(
+                    "no control node serves ROS 2 namespace '{}' (domain {})",
+                    ros.namespace, ros.domain_id
+                )
+            })?;
+            let live = ControlClient::new(transport, timeouts).liveness()?;
+            (
+                live,
+                format!(
+                    "ROS 2 namespace '{}' (domain {})",
+                    ros.namespace, ros.domain_id
+                ),
+            )
+        }
+    };
+    println!(
+        "{} on {link} answered in {:.0} ms: serving for {:.0} s, {} requests answered",
+        live.node,
+        started.elapsed().as_secs_f64() * 1e3,
+        live.uptime_s,
+        live.requests_served
     );
     Ok(())
 }

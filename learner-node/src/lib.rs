@@ -5,6 +5,7 @@
 // Kernels index channels and corners by number, as the maths does.
 #![allow(clippy::needless_range_loop)]
 
+pub mod alive;
 pub mod cache;
 pub mod config;
 pub mod coverage;

@@ -58,9 +58,23 @@ enum Command {
         /// Overrides `ros2.namespace`.
         #[arg(long)]
         namespace: Option<String>,
+        /// Overrides `ros2.interfaces`: this host's address on the arm LAN
+        /// (repeat for several).
+        #[arg(long = "interface", value_name = "ADDRESS")]
+        interfaces: Vec<std::net::IpAddr>,
         /// Session directory (default: a new one under ./sessions/).
         #[arg(long)]
         session_dir: Option<PathBuf>,
+    },
+    /// Whether a learner is running the session in DIR (a container
+    /// healthcheck): exit status 0 when its liveness file is fresh.
+    Status {
+        /// The session directory.
+        #[arg(long)]
+        session_dir: PathBuf,
+        /// Older than this, in seconds, and the learner counts as gone.
+        #[arg(long, default_value_t = 15.0)]
+        max_age_s: f64,
     },
     /// Inspect a session recording (`session.mcap`).
     Record {
@@ -291,11 +305,30 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             print!("{}", learner_node::report::markdown(&report));
             println!("session directory: {}", session_dir.display());
         }
+        Command::Status {
+            session_dir,
+            max_age_s,
+        } => {
+            let age = learner_node::alive::age(&session_dir)?;
+            if age.as_secs_f64() > max_age_s {
+                anyhow::bail!(
+                    "the learner of {} was last heard from {:.0} s ago (more than {max_age_s:.0} s): it is stopped or gone",
+                    session_dir.display(),
+                    age.as_secs_f64()
+                );
+            }
+            println!(
+                "the learner of {} is running (heard from {:.1} s ago)",
+                session_dir.display(),
+                age.as_secs_f64()
+            );
+        }
         Command::Session {
             config,
             prefix,
             transport,
             namespace,
+            interfaces,
             session_dir,
         } => {
             let mut config = Config::load(config.as_deref())?;
@@ -304,6 +337,9 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             }
             if let Some(t) = transport {
                 config.link.transport = t;
+            }
+            if !interfaces.is_empty() {
+                config.ros2.interfaces = interfaces;
             }
             if let Some(n) = namespace {
                 config.ros2.namespace = n;
@@ -315,6 +351,7 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
                 ..Timeouts::default()
             };
             let wait = Duration::from_secs_f64(config.link.connect_timeout_s);
+            let _alive = learner_node::alive::Heartbeat::start(&session_dir)?;
             let report = match config.link.transport {
                 TransportKind::Shm => {
                     let transport = ShmClient::connect(&ShmConfig::new(&config.link.prefix), wait)

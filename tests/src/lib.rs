@@ -4,6 +4,7 @@
 //! killed when its [`Proc`] is dropped, so a failing test never leaves one behind.
 
 pub mod cdp;
+pub mod docker;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

@@ -13,55 +13,50 @@ fn repo() -> PathBuf {
         .to_path_buf()
 }
 
-/// `docker compose` (v2 plugin) or `docker-compose` (v1), whichever is installed.
-fn compose() -> Option<Command> {
-    let ok = |c: &mut Command| {
-        c.arg("version")
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false)
-    };
-    if ok(Command::new("docker").arg("compose")) {
-        let mut c = Command::new("docker");
-        c.arg("compose");
-        return Some(c);
-    }
-    if ok(&mut Command::new("docker-compose")) {
-        return Some(Command::new("docker-compose"));
-    }
-    None
-}
-
 #[test]
-fn compose_file_is_valid_and_shares_iceoryx2_state() {
-    let Some(mut c) = compose() else {
+fn compose_files_are_valid_and_share_only_what_iceoryx2_needs() {
+    let Some(_) = tests::docker::compose_command() else {
         // scripts/setup installs docker-compose; only a bare `cargo test` lands here.
-        eprintln!("SKIPPED: neither `docker compose` nor `docker-compose` is installed (run scripts/setup)");
+        tests::skip_or_fail(
+            "docker",
+            "neither `docker compose` nor `docker-compose` is installed (run scripts/setup)",
+        );
         return;
     };
-    let out = c
-        .arg("-f")
-        .arg(repo().join("deploy/docker-compose.yml"))
-        .arg("config")
-        .output()
-        .expect("compose config");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "compose rejected the file:\n{}{}",
-        text,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    for service in ["control-node:", "learner-node:"] {
-        assert!(text.contains(service), "{service} missing:\n{text}");
+    let config = |file: &str| {
+        let out = tests::docker::compose_command()
+            .unwrap()
+            .arg("-f")
+            .arg(repo().join(file))
+            .arg("config")
+            .output()
+            .expect("compose config");
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "compose rejected {file}:\n{}{}",
+            text,
+            String::from_utf8_lossy(&out.stderr)
+        );
+        text
+    };
+    let one = config("deploy/docker-compose.yml");
+    for service in ["ipc:", "control-node:", "learner-node:"] {
+        assert!(one.contains(service), "{service} missing:\n{one}");
     }
-    assert_eq!(text.matches("ipc: host").count(), 2, "{text}");
-    assert_eq!(text.matches("/dev/shm:/dev/shm").count(), 2, "{text}");
-    assert_eq!(
-        text.matches("/tmp/iceoryx2:/tmp/iceoryx2").count(),
-        2,
-        "{text}"
-    );
+    assert!(!one.contains("ipc: host"), "{one}");
+    assert!(!one.contains("/dev/shm:"), "{one}");
+    assert_eq!(one.matches("ipc: shareable").count(), 1, "{one}");
+    assert_eq!(one.matches("ipc: service:ipc").count(), 2, "{one}");
+    // iceoryx2's directory: one named volume, in both nodes (compose v1 and
+    // v2 print volumes differently).
+    let shared = one.matches("iceoryx2:/tmp/iceoryx2").count()
+        + one.matches("target: /tmp/iceoryx2").count();
+    assert_eq!(shared, 2, "{one}");
+    let two = config("deploy/docker-compose.two-host.yml");
+    assert_eq!(two.matches("ipv4_address:").count(), 2, "{two}");
+    assert!(two.contains("--interface"), "{two}");
+    assert!(!two.contains("ipc:"), "{two}");
 }
 
 #[test]
@@ -106,6 +101,26 @@ fn shipped_two_host_configs_load_speak_ros2_and_agree_on_the_namespace() {
         assert!(out.contains("namespace = \"/prefview\""), "{file}: {out}");
     }
     assert!(show("control-node", "control.toml").contains("backend = \"ur\""));
+}
+
+#[test]
+fn shipped_two_host_compose_configs_load_and_speak_ros2() {
+    let dir = repo().join("deploy/config/two-host-compose");
+    for (binary, file) in [
+        ("control-node", "control.toml"),
+        ("learner-node", "learner.toml"),
+    ] {
+        let mut c = Command::new(bin(binary));
+        c.args(["config", "show", "--config"]).arg(dir.join(file));
+        c.env("ROS_DOMAIN_ID", "42");
+        let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
+        assert!(status.success(), "{binary} rejects {file}:\n{out}");
+        assert!(out.contains("transport = \"ros2\""), "{file}: {out}");
+        assert!(out.contains("namespace = \"/prefview\""), "{file}: {out}");
+        if binary == "control-node" {
+            assert!(out.contains("backend = \"sim\""), "{file}: {out}");
+        }
+    }
 }
 
 #[test]

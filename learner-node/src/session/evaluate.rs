@@ -134,7 +134,7 @@ impl<T: ClientTransport> Session<'_, T> {
                 .collect::<Vec<u32>>()
         };
         let mut out = std::collections::BTreeMap::new();
-        let bar = progress((4 * n) as u64, "evaluation");
+        let mut bar = progress((4 * n) as u64, "evaluation");
         for name in ["random", "coverage", "rlhf", "oracle"] {
             let mut trajs = Vec::new();
             for &s in &starts {

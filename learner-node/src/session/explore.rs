@@ -103,7 +103,7 @@ impl<T: ClientTransport> Session<'_, T> {
         trajectories: Vec<Vec<u32>>,
     ) -> anyhow::Result<()> {
         let mut pending: Option<(i64, ReconJob)> = None;
-        let bar = progress(
+        let mut bar = progress(
             trajectories.len() as u64,
             &format!("round {round}: segments"),
         );

@@ -146,7 +146,48 @@ fn pair_key(a: i64, b: i64) -> String {
     format!("seg{}-seg{}", a.min(b), a.max(b))
 }
 
-fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+/// A step's progress: a bar on a terminal; elsewhere (a container's log, a
+/// journal, a file) a log line at each quarter and at the end.
+struct Progress {
+    bar: indicatif::ProgressBar,
+    what: String,
+    len: u64,
+    done: u64,
+    started: std::time::Instant,
+    lines: bool,
+}
+
+impl Progress {
+    fn inc(&mut self, n: u64) {
+        self.bar.inc(n);
+        let before = self.done * 4 / self.len.max(1);
+        self.done += n;
+        if self.lines && self.done < self.len && self.done * 4 / self.len.max(1) > before {
+            tracing::info!(
+                "{}: {} of {} done after {:.0} s",
+                self.what,
+                self.done,
+                self.len,
+                self.started.elapsed().as_secs_f64()
+            );
+        }
+    }
+
+    fn finish_and_clear(&self) {
+        self.bar.finish_and_clear();
+        if self.lines {
+            tracing::info!(
+                "{}: all {} done in {:.0} s",
+                self.what,
+                self.len,
+                self.started.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
+
+fn progress(len: u64, what: &str) -> Progress {
+    use std::io::IsTerminal;
     let bar = indicatif::ProgressBar::with_draw_target(
         Some(len),
         indicatif::ProgressDrawTarget::stderr(),
@@ -157,7 +198,14 @@ fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
             .progress_chars("=> "),
     );
     bar.set_message(what.to_string());
-    bar
+    Progress {
+        bar,
+        what: what.to_string(),
+        len,
+        done: 0,
+        started: std::time::Instant::now(),
+        lines: !std::io::stderr().is_terminal(),
+    }
 }
 
 struct StopOnDrop(Option<crate::web::UiServer>);

@@ -843,23 +843,100 @@ struct SensorTopics {
     info: Publisher<CameraInfo>,
 }
 
+/// The interfaces a participant's sockets were made on: each address with
+/// its interface's index. RustDDS fixes a multicast socket's interface by
+/// index when the participant is made, so when an interface is re-created (a
+/// re-plugged NIC, `docker network disconnect` then `connect`) that socket
+/// fails with ENODEV for ever, though the address is back: the participant
+/// must be made again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attachment(Vec<(IpAddr, u32)>);
+
+impl Attachment {
+    /// The interfaces carrying `addresses` now (every non-loopback one when
+    /// `addresses` is empty, as DDS then uses them all).
+    pub fn now(addresses: &[IpAddr]) -> Self {
+        let mut v: Vec<(IpAddr, u32)> = if_addrs::get_if_addrs()
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|i| {
+                if addresses.is_empty() {
+                    !i.is_loopback()
+                } else {
+                    addresses.contains(&i.ip())
+                }
+            })
+            .map(|i| (i.ip(), i.index.unwrap_or(0)))
+            .collect();
+        v.sort();
+        v.dedup();
+        Self(v)
+    }
+
+    /// Whether a participant made on `self` must be made again, now that the
+    /// interfaces are `now`: every address it used is there again (a missing
+    /// one is a cut link: wait), and some interface is not the one it was.
+    pub fn needs_rejoin(&self, now: &Attachment) -> bool {
+        let back = self
+            .0
+            .iter()
+            .all(|(a, _)| now.0.iter().any(|(b, _)| a == b));
+        back && now != self
+    }
+}
+
+impl std::fmt::Display for Attachment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let parts: Vec<String> = self
+            .0
+            .iter()
+            .map(|(a, i)| format!("{a} (interface {i})"))
+            .collect();
+        if parts.is_empty() {
+            f.write_str("no interface")
+        } else {
+            f.write_str(&parts.join(", "))
+        }
+    }
+}
+
+/// How often the control node looks at its interfaces.
+const ATTACHMENT_CHECK: Duration = Duration::from_secs(1);
+
 /// The control node's end: serves `<ns>/control` and beats `<ns>/heartbeat`.
 pub struct Ros2Server {
     config: Ros2Config,
-    requests: Subscription<ServiceSample<ControlRequest>>,
-    replies: Publisher<ServiceSample<ControlResponse>>,
-    camera_pose: Publisher<PoseStamped>,
-    sensors: Option<SensorTopics>,
+    node_name: String,
+    endpoints: ServerEndpoints,
     receipts: Arc<Receipts>,
-    stop: Arc<AtomicBool>,
-    beat: Option<std::thread::JoinHandle<()>>,
     pending: std::collections::HashMap<u64, (ServiceHeader, ControlRequest)>,
     recent: VecDeque<(u64, u64)>,
     next_incoming: u64,
     pacer: Pacer,
     /// Joint names and intrinsics from the last `describe` reply, for the sensor topics.
     described: Option<(Vec<String>, CameraIntrinsics)>,
+    attached: Attachment,
+    checked: Instant,
+}
+
+/// The server's participant and everything made on it.
+struct ServerEndpoints {
+    requests: Subscription<ServiceSample<ControlRequest>>,
+    replies: Publisher<ServiceSample<ControlResponse>>,
+    camera_pose: Publisher<PoseStamped>,
+    sensors: Option<SensorTopics>,
+    stop: Arc<AtomicBool>,
+    beat: Option<std::thread::JoinHandle<()>>,
     _node: Node,
+}
+
+impl Drop for ServerEndpoints {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(b) = self.beat.take() {
+            let _ = b.join();
+        }
+    }
 }
 
 impl Ros2Server {
@@ -868,6 +945,63 @@ impl Ros2Server {
     /// Two control nodes in one namespace cannot be told apart by a learner:
     /// refused with [`ControlError::Busy`] when another one's heartbeat is heard.
     pub fn bind(config: &Ros2Config, node_name: &str) -> Result<Self, ControlError> {
+        let attached = Attachment::now(&config.only_networks);
+        let receipts = Arc::new(Receipts::default());
+        let endpoints = ServerEndpoints::open(config, node_name, &receipts, true)?;
+        tracing::info!(
+            service = %config.topic("control"),
+            domain = config.domain_id,
+            "serving over ROS 2"
+        );
+        Ok(Self {
+            pacer: Pacer::new(config.max_bytes_per_s, config.burst_bytes),
+            config: config.clone(),
+            node_name: node_name.to_string(),
+            endpoints,
+            receipts,
+            pending: Default::default(),
+            recent: VecDeque::new(),
+            next_incoming: 1,
+            described: None,
+            attached,
+            checked: Instant::now(),
+        })
+    }
+
+    /// Makes the participant again when an interface it used was re-created
+    /// (see [`Attachment`]); requests in flight are answered on the new one.
+    fn rejoin_if_reattached(&mut self) {
+        if self.checked.elapsed() < ATTACHMENT_CHECK {
+            return;
+        }
+        self.checked = Instant::now();
+        let now = Attachment::now(&self.config.only_networks);
+        if !self.attached.needs_rejoin(&now) {
+            return;
+        }
+        tracing::warn!(was = %self.attached, now = %now, "the link's interface was made again: rejoining the ROS 2 graph");
+        match ServerEndpoints::open(&self.config, &self.node_name, &self.receipts, false) {
+            Ok(e) => {
+                self.endpoints = e;
+                self.attached = now;
+                tracing::info!(service = %self.config.topic("control"), "serving over ROS 2 again");
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot rejoin the ROS 2 graph; trying again in a second")
+            }
+        }
+    }
+}
+
+impl ServerEndpoints {
+    /// The participant, the service's topics, the capture topics and the
+    /// heartbeat. `first`: also refuse when another control node serves here.
+    fn open(
+        config: &Ros2Config,
+        node_name: &str,
+        receipts: &Arc<Receipts>,
+        first: bool,
+    ) -> Result<Self, ControlError> {
         let (context, mut node) = join(config, node_name)?;
         let hb_topic = node
             .create_topic(
@@ -876,33 +1010,35 @@ impl Ros2Server {
                 &best_effort(),
             )
             .map_err(ros_err("cannot create the heartbeat topic".into()))?;
-        // Another control node here? Listen for one peer timeout first: discovery
-        // of a running participant takes a few hundred milliseconds.
-        let listen = node
-            .create_subscription::<Heartbeat>(&hb_topic, Some(best_effort()))
-            .map_err(ros_err("cannot subscribe to the heartbeat".into()))?;
-        let until = Instant::now() + config.peer_timeout;
-        while Instant::now() < until {
-            if let Ok(Some((beat, _))) = listen.take() {
-                return Err(ControlError::Busy {
-                    reason: format!(
-                        "control node '{}' already serves {} in ROS 2 domain {}: stop it, or give this one another namespace",
-                        beat.node,
-                        config.topic("control"),
-                        config.domain_id
-                    ),
-                });
+        if first {
+            // Another control node here? Listen for one peer timeout first: discovery
+            // of a running participant takes a few hundred milliseconds.
+            let listen = node
+                .create_subscription::<Heartbeat>(&hb_topic, Some(best_effort()))
+                .map_err(ros_err("cannot subscribe to the heartbeat".into()))?;
+            let until = Instant::now() + config.peer_timeout;
+            while Instant::now() < until {
+                if let Ok(Some((beat, _))) = listen.take() {
+                    return Err(ControlError::Busy {
+                        reason: format!(
+                            "control node '{}' already serves {} in ROS 2 domain {}: stop it, or give this one another namespace",
+                            beat.node,
+                            config.topic("control"),
+                            config.domain_id
+                        ),
+                    });
+                }
+                std::thread::sleep(Duration::from_millis(10));
             }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        drop(listen);
-        let conflicts = type_conflicts(&context, &expected_types(config));
-        if !conflicts.is_empty() {
-            return Err(ControlError::transport(format!(
-                "cannot serve {}: {}",
-                config.topic("control"),
-                conflicts.join("; ")
-            )));
+            drop(listen);
+            let conflicts = type_conflicts(&context, &expected_types(config));
+            if !conflicts.is_empty() {
+                return Err(ControlError::transport(format!(
+                    "cannot serve {}: {}",
+                    config.topic("control"),
+                    conflicts.join("; ")
+                )));
+            }
         }
         let (rq, rr) = service_topics(&context, config)?;
         let what = || format!("cannot create the service {}", config.topic("control"));
@@ -948,7 +1084,6 @@ impl Ros2Server {
         let heartbeat = node
             .create_publisher::<Heartbeat>(&hb_topic, Some(best_effort()))
             .map_err(ros_err("cannot publish the heartbeat".into()))?;
-        let receipts = Arc::new(Receipts::default());
         let stop = Arc::new(AtomicBool::new(false));
         let beat = {
             let (receipts, stop) = (receipts.clone(), stop.clone());
@@ -976,29 +1111,19 @@ impl Ros2Server {
                 })
                 .map_err(|e| ControlError::transport(format!("cannot start the heartbeat: {e}")))?
         };
-        tracing::info!(
-            service = %config.topic("control"),
-            domain = config.domain_id,
-            "serving over ROS 2"
-        );
         Ok(Self {
-            pacer: Pacer::new(config.max_bytes_per_s, config.burst_bytes),
-            config: config.clone(),
             requests,
             replies,
             camera_pose,
             sensors,
-            receipts,
             stop,
             beat: Some(beat),
-            pending: Default::default(),
-            recent: VecDeque::new(),
-            next_incoming: 1,
-            described: None,
             _node: node,
         })
     }
+}
 
+impl Ros2Server {
     /// The capture on the ecosystem topics (after its reply has gone).
     fn publish_capture(&self, meta: &crate::CaptureMeta, image: RosImage, mask: RosImage) {
         let stamp = if meta.stamp_ns > 0 {
@@ -1014,10 +1139,12 @@ impl Ros2Server {
             header: header(WORLD_FRAME),
             pose: RosPose::from(&meta.world_from_camera),
         };
-        if let Err(e) = self.camera_pose.publish(pose) {
+        if let Err(e) = self.endpoints.camera_pose.publish(pose) {
             tracing::warn!(error = ?e, topic = %self.config.topic("camera_pose"), "cannot publish");
         }
-        let Some(s) = &self.sensors else { return };
+        let Some(s) = &self.endpoints.sensors else {
+            return;
+        };
         let warn = |topic: &str, r: Result<(), String>| {
             if let Err(e) = r {
                 tracing::warn!(error = %e, topic, "cannot publish");
@@ -1058,15 +1185,6 @@ impl Ros2Server {
     }
 }
 
-impl Drop for Ros2Server {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(b) = self.beat.take() {
-            let _ = b.join();
-        }
-    }
-}
-
 fn ros_image(p: Option<(ImageLayout, Vec<u8>)>) -> RosImage {
     match p {
         Some((l, data)) => RosImage {
@@ -1087,10 +1205,17 @@ impl ServerTransport for Ros2Server {
         let topic = self.config.topic("control");
         let deadline = Instant::now() + timeout;
         loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let got = block_on_timeout(self.requests.async_take(), left);
+            self.rejoin_if_reattached();
+            let left = deadline
+                .saturating_duration_since(Instant::now())
+                .min(ATTACHMENT_CHECK);
+            if left.is_zero() {
+                return Ok(None);
+            }
+            let got = block_on_timeout(self.endpoints.requests.async_take(), left);
             let (header, message) = match got {
-                None => return Ok(None),
+                // Not a request within this slice: look at the interfaces again.
+                None => continue,
                 Some(Ok((sample, _info))) => (sample.header, sample.body),
                 Some(Err(e)) => {
                     // Its sender cannot be answered: name the problem and go on.
@@ -1185,7 +1310,7 @@ impl ServerTransport for Ros2Server {
         };
         // The ecosystem topics get the capture after its reply has gone (a copy
         // of the pixels only where they are published: the simulated arm).
-        let echo = match (&reply, &self.sensors) {
+        let echo = match (&reply, &self.endpoints.sensors) {
             (Ok(Reply::Captured(meta)), Some(_)) => Some((
                 meta.clone(),
                 response.image.clone(),
@@ -1195,7 +1320,7 @@ impl ServerTransport for Ros2Server {
             _ => None,
         };
         let sent = block_on_timeout(
-            self.replies.async_publish(ServiceSample {
+            self.endpoints.replies.async_publish(ServiceSample {
                 header,
                 body: response,
             }),
@@ -1215,6 +1340,28 @@ impl ServerTransport for Ros2Server {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_participant_is_made_again_only_when_its_interfaces_are_back_and_new() {
+        let a: IpAddr = "10.56.0.10".parse().unwrap();
+        let b: IpAddr = "10.57.0.10".parse().unwrap();
+        let bound = Attachment(vec![(a, 7)]);
+        // The same interface: nothing to do.
+        assert!(!bound.needs_rejoin(&Attachment(vec![(a, 7)])));
+        // The cable is out (the address is gone): wait for it.
+        assert!(!bound.needs_rejoin(&Attachment(vec![])));
+        assert!(!bound.needs_rejoin(&Attachment(vec![(b, 9)])));
+        // The address is back on a new interface: make the participant again.
+        assert!(bound.needs_rejoin(&Attachment(vec![(a, 9)])));
+        // On every interface (no ros2.interfaces): a new one is taken in too.
+        assert!(bound.needs_rejoin(&Attachment(vec![(a, 7), (b, 9)])));
+        // This host's loopback is never among them, whatever it holds.
+        let here = Attachment::now(&[]);
+        assert!(here.0.iter().all(|(ip, _)| !ip.is_loopback()), "{here}");
+        let lo = Attachment::now(&["127.0.0.1".parse().unwrap()]);
+        assert_eq!(lo.0.len(), 1, "{lo}");
+        assert!(lo.0[0].1 > 0, "{lo}");
+    }
 
     #[test]
     fn domain_id_from_the_environment_value() {

@@ -1,0 +1,312 @@
+//! Both nodes in containers, started by docker-compose from the shipped
+//! compose files and the image `scripts/docker-images` makes: one host over
+//! iceoryx2 (the same rows as the same session on the host), and two hosts
+//! over ROS 2 through a cut link and a crashed control node.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use tests::docker::{self, Project};
+use tests::{bin, small_control_config, small_learner_config, tempdir, test_ros_domain, Proc};
+
+/// Docker is there (or the test is skipped knowingly); the images are built.
+fn docker_or_skip() -> bool {
+    if let Some(why) = docker::unavailable() {
+        tests::skip_or_fail("docker", &format!("skipped: {why}"));
+        return false;
+    }
+    docker::build_images();
+    true
+}
+
+/// Configs in `dir` readable by the containers' user (bind-mounted read-only).
+fn readable(dir: &Path) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o644)).unwrap();
+    }
+}
+
+fn json(text: &str) -> serde_json::Value {
+    serde_json::from_str(text).unwrap_or_else(|e| panic!("not JSON ({e}): {text}"))
+}
+
+/// `record check` in the `inspect` service: the recording of session `name`
+/// is complete, every message decodes, and it holds `answers` answers.
+fn assert_recording_complete(project: &Project, name: &str, answers: u64) {
+    let path = format!("sessions/{name}/session.mcap");
+    let check = json(&project.inspect_run(&["learner-node", "record", "check", "--json", &path]));
+    assert_eq!(check["complete"], true, "{check}");
+    let channels = check["channels"].as_array().unwrap();
+    for c in channels {
+        assert_eq!(c["undecodable"], 0, "{c}");
+    }
+    let recorded = channels
+        .iter()
+        .find(|c| c["topic"] == learner_node::record::PREFERENCE_TOPIC)
+        .unwrap_or_else(|| panic!("no preference channel: {check}"));
+    assert_eq!(recorded["messages"], answers, "{recorded}");
+}
+
+#[test]
+fn one_host_compose_runs_a_session_over_iceoryx2_between_containers() {
+    let _one = docker::serial();
+    if !docker_or_skip() {
+        return;
+    }
+    let dir = tempdir("compose-one-host");
+    let configs = dir.join("configs");
+    std::fs::create_dir_all(&configs).unwrap();
+    small_control_config(&configs, 0.0);
+    small_learner_config(&configs, 3);
+    readable(&configs);
+
+    // The reference: the same configs on the host, both nodes as processes.
+    let prefix = tests::unique_prefix("compose");
+    let mut control = Command::new(bin("control-node"));
+    control
+        .args(["serve", "--prefix", &prefix, "--config"])
+        .arg(configs.join("control.toml"));
+    let mut control = Proc::spawn(control);
+    control.wait_for_line("control-node serving", Duration::from_secs(30));
+    let host_session = dir.join("host-session");
+    let mut learner = Command::new(bin("learner-node"));
+    learner
+        .args(["session", "--prefix", &prefix, "--session-dir"])
+        .arg(&host_session)
+        .arg("--config")
+        .arg(configs.join("learner.toml"));
+    let t = Instant::now();
+    let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(400));
+    let host_s = t.elapsed().as_secs_f64();
+    assert!(status.success(), "{out}");
+    drop(control);
+
+    let project = Project::new(
+        "deploy/docker-compose.yml",
+        "one",
+        &[
+            ("PREFVIEW_CONFIG", configs.display().to_string()),
+            ("PREFVIEW_UI_PUBLISH", "127.0.0.1:".into()),
+        ],
+    );
+    let t = Instant::now();
+    let out = project
+        .command()
+        .args(["up", "--exit-code-from", "learner-node"])
+        .output()
+        .unwrap();
+    let compose_s = t.elapsed().as_secs_f64();
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "compose up failed:\n{log}");
+    assert!(log.contains("| RLHF (ours) |"), "{log}");
+    println!(
+        "session on the host {host_s:.1} s, in containers {compose_s:.1} s (×{:.2}, compose's start and stop included)",
+        compose_s / host_s
+    );
+
+    // What iceoryx2 shares, and only that: the holder's IPC namespace, joined.
+    let holder = project.container("ipc");
+    assert_eq!(
+        project.inspect("ipc", "{{.HostConfig.IpcMode}}"),
+        "shareable"
+    );
+    for node in ["control-node", "learner-node"] {
+        assert_eq!(
+            project.inspect(node, "{{.HostConfig.IpcMode}}"),
+            format!("container:{holder}"),
+            "{node}"
+        );
+        let mounts = project.inspect(node, "{{json .Mounts}}");
+        assert!(
+            !mounts.contains("\"/dev/shm\""),
+            "{node} binds /dev/shm: {mounts}"
+        );
+        assert!(mounts.contains("\"/tmp/iceoryx2\""), "{node}: {mounts}");
+        assert_eq!(project.inspect(node, "{{.Config.User}}"), "prefview");
+        assert_eq!(
+            project.inspect(node, "{{.HostConfig.ReadonlyRootfs}}"),
+            "true"
+        );
+    }
+    // The learner waited for the control node's healthcheck (a ping over iceoryx2).
+    let health = project.inspect("control-node", "{{json .State.Health}}");
+    assert!(health.contains("answered in"), "no ping answered: {health}");
+
+    // The session is in the named volume, and readable with `run`.
+    let report = json(&project.inspect_run(&["cat", "sessions/compose/report.json"]));
+    let host = json(&std::fs::read_to_string(host_session.join("report.json")).unwrap());
+    tests::assert_same_fixed_rows(&host, &report, 1e-9, "host vs compose");
+    assert_eq!(host["preference_queries"], report["preference_queries"]);
+    assert_recording_complete(&project, "compose", 6);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A /24 for one test run, out of 10.231.0.0/16, that no Docker network uses.
+fn free_subnet() -> (String, String, String) {
+    let used = docker::docker(&[
+        "network",
+        "inspect",
+        "--format",
+        "{{range .IPAM.Config}}{{.Subnet}} {{end}}",
+        "bridge",
+    ]);
+    let taken: Vec<String> = Command::new("docker")
+        .args(["network", "ls", "-q"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default()
+        .lines()
+        .map(|id| {
+            docker::docker(&[
+                "network",
+                "inspect",
+                "--format",
+                "{{range .IPAM.Config}}{{.Subnet}} {{end}}",
+                id,
+            ])
+        })
+        .chain(std::iter::once(used))
+        .collect();
+    let start = std::process::id() % 200;
+    for k in 0..200 {
+        let third = 20 + (start + k) % 200;
+        let net = format!("10.231.{third}.0/24");
+        if !taken.iter().any(|t| t.contains(&net)) {
+            return (
+                net,
+                format!("10.231.{third}.10"),
+                format!("10.231.{third}.20"),
+            );
+        }
+    }
+    panic!("no free 10.231.x.0/24 subnet for the test's arm LAN");
+}
+
+#[test]
+fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
+    let _one = docker::serial();
+    if !docker_or_skip() {
+        return;
+    }
+    let dir = tempdir("compose-two-host");
+    let configs = dir.join("configs");
+    std::fs::create_dir_all(&configs).unwrap();
+    // Real-time motion, so the session is mid-move when the link is cut.
+    let control = small_control_config(&configs, 1.0);
+    let learner = small_learner_config(&configs, 3);
+    let ros = "\n[ros2]\nnamespace = \"/prefview\"\nheartbeat_ms = 100\npeer_timeout_ms = 1000\n";
+    for (p, table) in [
+        (&control, "[link]\ntransport = \"ros2\"\n\n"),
+        (&learner, ""),
+    ] {
+        let mut text = std::fs::read_to_string(p).unwrap();
+        text = format!(
+            "{table}{}",
+            text.replace("[link]\n", "[link]\ntransport = \"ros2\"\n")
+        );
+        text.push_str(ros);
+        std::fs::write(p, text).unwrap();
+    }
+    readable(&configs);
+    let (subnet, control_addr, learner_addr) = free_subnet();
+    println!("arm LAN {subnet}: control node {control_addr}, learner {learner_addr}");
+    let project = Project::new(
+        "deploy/docker-compose.two-host.yml",
+        "two",
+        &[
+            ("PREFVIEW_CONFIG", configs.display().to_string()),
+            ("PREFVIEW_UI_PUBLISH", "127.0.0.1:".into()),
+            ("PREFVIEW_LAN_SUBNET", subnet.clone()),
+            ("PREFVIEW_CONTROL_ADDR", control_addr.clone()),
+            ("PREFVIEW_LEARNER_ADDR", learner_addr.clone()),
+            ("ROS_DOMAIN_ID", test_ros_domain().to_string()),
+        ],
+    );
+    project.run(&["up", "-d"]);
+    let lan = format!("{}_arm-lan", project.name);
+    // Each node has its own address on the arm LAN.
+    assert_eq!(
+        project.inspect(
+            "control-node",
+            &format!("{{{{(index .NetworkSettings.Networks \"{lan}\").IPAddress}}}}")
+        ),
+        control_addr
+    );
+    assert_eq!(
+        project.inspect(
+            "learner-node",
+            &format!("{{{{(index .NetworkSettings.Networks \"{lan}\").IPAddress}}}}")
+        ),
+        learner_addr
+    );
+
+    // Mid-session: the cable is pulled for 3 s.
+    project.wait_for_captures(
+        "learner-node",
+        "sessions/two-host",
+        2,
+        Duration::from_secs(120),
+    );
+    let control = project.container("control-node");
+    docker::docker(&["network", "disconnect", &lan, &control]);
+    let t = Instant::now();
+    project.wait_for_log(
+        "learner-node",
+        "session is paused until it is back",
+        1,
+        Duration::from_secs(10),
+    );
+    println!("link cut noticed after {:.2} s", t.elapsed().as_secs_f64());
+    std::thread::sleep(Duration::from_secs(3));
+    docker::docker(&["network", "connect", "--ip", &control_addr, &lan, &control]);
+    project.wait_for_log(
+        "learner-node",
+        "control node is back",
+        1,
+        Duration::from_secs(60),
+    );
+    // The control node saw its interface made again and rejoined the graph
+    // (its old multicast sockets were bound to the deleted interface).
+    project.wait_for_log(
+        "control-node",
+        "rejoining the ROS 2 graph",
+        1,
+        Duration::from_secs(5),
+    );
+
+    // Then the control node's process dies (killed from outside, as a crash
+    // or the OOM killer would): the restart policy brings it back.
+    let pid: i32 = project
+        .inspect("control-node", "{{.State.Pid}}")
+        .parse()
+        .unwrap();
+    assert!(pid > 1, "control node's pid {pid}");
+    // SAFETY: kill(2) on the container's main process, found by docker inspect.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    project.wait_for_log(
+        "learner-node",
+        "control node is back",
+        2,
+        Duration::from_secs(120),
+    );
+    assert_eq!(project.inspect("control-node", "{{.RestartCount}}"), "1");
+
+    let code = project.wait_exit("learner-node", Duration::from_secs(600));
+    let log = project.logs("learner-node");
+    assert_eq!(code, 0, "the learner failed:\n{log}");
+    assert!(log.contains("| RLHF (ours) |"), "{log}");
+
+    // Nothing lost: every answer is in the report and in the recording.
+    let report = json(&project.inspect_run(&["cat", "sessions/two-host/report.json"]));
+    assert_eq!(report["preference_queries"], 6, "{report}");
+    assert_recording_complete(&project, "two-host", 6);
+    let _ = std::fs::remove_dir_all(&dir);
+}
