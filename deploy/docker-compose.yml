@@ -51,9 +51,11 @@ services:
     network_mode: none
     restart: on-failure
     stop_signal: SIGTERM
+    # The learner starts once this has passed (the first check runs one
+    # interval after the start); a ping over iceoryx2 costs well under 0.1 s.
     healthcheck:
       test: ["CMD", "control-node", "ping", "--config", "/etc/prefview/control.toml", "--timeout-s", "20"]
-      interval: 10s
+      interval: 5s
       timeout: 25s
       start_period: 60s
       retries: 3

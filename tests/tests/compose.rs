@@ -140,6 +140,14 @@ fn one_host_compose_runs_a_session_over_iceoryx2_between_containers() {
     let health = project.inspect("control-node", "{{json .State.Health}}");
     assert!(health.contains("answered in"), "no ping answered: {health}");
 
+    // The runtime image has no build tools.
+    let tools = project.inspect_run(&[
+        "sh",
+        "-c",
+        "for t in cc gcc ld as make cargo rustc objcopy; do command -v $t; done; true",
+    ]);
+    assert_eq!(tools.trim(), "", "build tools in the runtime image");
+
     // The session is in the named volume, and readable with `run`.
     let report = json(&project.inspect_run(&["cat", "sessions/compose/report.json"]));
     let host = json(&std::fs::read_to_string(host_session.join("report.json")).unwrap());
@@ -199,8 +207,11 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     let dir = tempdir("compose-two-host");
     let configs = dir.join("configs");
     std::fs::create_dir_all(&configs).unwrap();
-    // Real-time motion, so the session is mid-move when the link is cut.
+    // Real-time motion over 40 candidates, so the session is mid-move at
+    // each cut and at the kill.
     let control = small_control_config(&configs, 1.0);
+    let text = std::fs::read_to_string(&control).unwrap();
+    std::fs::write(&control, text.replace("count = 20", "count = 40")).unwrap();
     let learner = small_learner_config(&configs, 3);
     let ros = "\n[ros2]\nnamespace = \"/prefview\"\nheartbeat_ms = 100\npeer_timeout_ms = 1000\n";
     for (p, table) in [
@@ -282,6 +293,30 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
         Duration::from_secs(5),
     );
 
+    // The learner's cable next: its own participant is made again too.
+    let learner = project.container("learner-node");
+    docker::docker(&["network", "disconnect", &lan, &learner]);
+    project.wait_for_log(
+        "learner-node",
+        "session is paused until it is back",
+        2,
+        Duration::from_secs(10),
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    docker::docker(&["network", "connect", "--ip", &learner_addr, &lan, &learner]);
+    project.wait_for_log(
+        "learner-node",
+        "control node is back",
+        2,
+        Duration::from_secs(60),
+    );
+    project.wait_for_log(
+        "learner-node",
+        "rejoining the ROS 2 graph",
+        1,
+        Duration::from_secs(1),
+    );
+
     // Then the control node's process dies (killed from outside, as a crash
     // or the OOM killer would): the restart policy brings it back.
     let pid: i32 = project
@@ -294,7 +329,7 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     project.wait_for_log(
         "learner-node",
         "control node is back",
-        2,
+        3,
         Duration::from_secs(120),
     );
     assert_eq!(project.inspect("control-node", "{{.RestartCount}}"), "1");

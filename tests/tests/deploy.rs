@@ -82,6 +82,45 @@ fn shipped_one_host_configs_load_and_agree_on_the_prefix() {
 }
 
 #[test]
+fn the_one_host_compose_session_is_the_demos() {
+    let show = |binary: &str, file: PathBuf| {
+        let mut c = Command::new(bin(binary));
+        c.args(["config", "show", "--config"]).arg(&file);
+        let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
+        assert!(
+            status.success(),
+            "{binary} rejects {}:\n{out}",
+            file.display()
+        );
+        out
+    };
+    // Everything but the link's and the page's settings.
+    let strip = |text: String, tables: &[&str]| -> String {
+        let mut keep = true;
+        let mut out = vec![];
+        for line in text.lines() {
+            if line.starts_with('[') {
+                keep = !tables.contains(&line.trim());
+            }
+            if keep {
+                out.push(line.to_string());
+            }
+        }
+        out.join("\n")
+    };
+    let learner = |f: &str| strip(show("learner-node", repo().join(f)), &["[link]", "[ui]"]);
+    assert_eq!(
+        learner("deploy/config/one-host/learner.toml"),
+        learner("learner-node/assets/demo.toml")
+    );
+    let control = |f: &str| strip(show("control-node", repo().join(f)), &["[shm]"]);
+    assert_eq!(
+        control("deploy/config/one-host/control.toml"),
+        control("learner-node/assets/demo-control.toml")
+    );
+}
+
+#[test]
 fn shipped_two_host_configs_load_speak_ros2_and_agree_on_the_namespace() {
     let dir = repo().join("deploy/config/two-host");
     let show = |binary: &str, file: &str| {

@@ -546,6 +546,8 @@ pub struct Ros2Client {
     client_id: u64,
     next_id: u64,
     last: Option<Seen>,
+    attached: Attachment,
+    checked: Instant,
 }
 
 impl Ros2Client {
@@ -554,44 +556,7 @@ impl Ros2Client {
     /// [`ControlError::Timeout`] when none is heard (the message lists any
     /// peer that offers our names with another interface type).
     pub fn connect(config: &Ros2Config, wait: Duration) -> Result<Self, ControlError> {
-        let (context, mut node) = join(
-            config,
-            &format!("learner_{:08x}", crate::transport::random_id() as u32),
-        )?;
-        let (rq, rr) = service_topics(&context, config)?;
-        let requests = node
-            .create_publisher::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
-            .map_err(ros_err(format!(
-                "cannot create the client of {}",
-                config.topic("control")
-            )))?;
-        let replies = node
-            .create_subscription::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
-            .map_err(ros_err(format!(
-                "cannot create the client of {}",
-                config.topic("control")
-            )))?;
-        let mut guid_half = [0u8; 8];
-        guid_half.copy_from_slice(&requests.guid().to_bytes()[8..16]);
-        let heartbeat = subscription(
-            &mut node,
-            &config.topic("heartbeat"),
-            (INTERFACE_PACKAGE, "Heartbeat"),
-            best_effort(),
-        )?;
-        let mut me = Self {
-            config: config.clone(),
-            requests,
-            replies,
-            guid_half,
-            sequence: 0,
-            heartbeat,
-            _node: node,
-            context,
-            client_id: crate::transport::random_id(),
-            next_id: 1,
-            last: None,
-        };
+        let mut me = Self::open(config)?;
         let started = Instant::now();
         loop {
             me.drain_heartbeats()?;
@@ -621,6 +586,75 @@ impl Ros2Client {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
+    }
+
+    /// Makes the participant again when an interface it used was re-created
+    /// (see [`Attachment`]), keeping this learner's id and request numbers.
+    fn rejoin_if_reattached(&mut self) {
+        if self.checked.elapsed() < ATTACHMENT_CHECK {
+            return;
+        }
+        self.checked = Instant::now();
+        let now = Attachment::now(&self.config.only_networks);
+        if !self.attached.needs_rejoin(&now) {
+            return;
+        }
+        tracing::warn!(was = %self.attached, now = %now, "the link's interface was made again: rejoining the ROS 2 graph");
+        match Self::open(&self.config) {
+            Ok(mut fresh) => {
+                fresh.client_id = self.client_id;
+                fresh.next_id = self.next_id;
+                *self = fresh;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot rejoin the ROS 2 graph; trying again at the next call")
+            }
+        }
+    }
+
+    /// The participant and the client's topics, without waiting for a peer.
+    fn open(config: &Ros2Config) -> Result<Self, ControlError> {
+        let attached = Attachment::now(&config.only_networks);
+        let (context, mut node) = join(
+            config,
+            &format!("learner_{:08x}", crate::transport::random_id() as u32),
+        )?;
+        let (rq, rr) = service_topics(&context, config)?;
+        let requests = node
+            .create_publisher::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
+            .map_err(ros_err(format!(
+                "cannot create the client of {}",
+                config.topic("control")
+            )))?;
+        let replies = node
+            .create_subscription::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
+            .map_err(ros_err(format!(
+                "cannot create the client of {}",
+                config.topic("control")
+            )))?;
+        let mut guid_half = [0u8; 8];
+        guid_half.copy_from_slice(&requests.guid().to_bytes()[8..16]);
+        let heartbeat = subscription(
+            &mut node,
+            &config.topic("heartbeat"),
+            (INTERFACE_PACKAGE, "Heartbeat"),
+            best_effort(),
+        )?;
+        Ok(Self {
+            config: config.clone(),
+            requests,
+            replies,
+            guid_half,
+            sequence: 0,
+            heartbeat,
+            _node: node,
+            context,
+            client_id: crate::transport::random_id(),
+            next_id: 1,
+            last: None,
+            attached,
+            checked: Instant::now(),
+        })
     }
 
     fn drain_heartbeats(&mut self) -> Result<(), ControlError> {
@@ -673,6 +707,7 @@ impl Ros2Client {
 impl ClientTransport for Ros2Client {
     fn call(&mut self, request: &Request, timeout: Duration) -> Result<Response, ControlError> {
         let topic = self.config.topic("control");
+        self.rejoin_if_reattached();
         self.drain_heartbeats()?;
         // A control node that (re)started moments ago is heard once discovery
         // has matched us: give it one peer timeout before calling it gone.
