@@ -92,7 +92,9 @@ impl Lease {
     /// Renews or grants the lease for `client`, or says why `request` is refused.
     fn admit(&mut self, client: u64, request: &Request, timeout: Duration) -> Option<ControlError> {
         if let Some((holder, at)) = self.holder {
-            if holder != client && at.elapsed() > timeout {
+            // Only another learner's move takes a lapsed lease (a ping, a
+            // healthcheck's, leaves it be: the holder may be training).
+            if holder != client && request.moves_the_arm() && at.elapsed() > timeout {
                 tracing::info!(
                     learner = %format!("{holder:016x}"),
                     "the arm's lease lapsed after {:.0} s without a request",
@@ -190,4 +192,28 @@ pub fn serve<T: ServerTransport, S: ControlService + ?Sized>(
         stats.errors += failed as u64;
     }
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_lapsed_lease_goes_only_to_another_learners_move() {
+        let mut lease = Lease::default();
+        let timeout = Duration::from_millis(20);
+        assert!(lease.admit(1, &Request::Home, timeout).is_none());
+        // Within the lease another learner may not move the arm.
+        assert!(matches!(
+            lease.admit(2, &Request::Home, timeout),
+            Some(ControlError::Busy { .. })
+        ));
+        std::thread::sleep(Duration::from_millis(30));
+        // Lapsed, but a ping (a healthcheck's) leaves the holder be.
+        assert!(lease.admit(2, &Request::Ping, timeout).is_none());
+        assert_eq!(lease.holder.map(|h| h.0), Some(1));
+        // Another learner's move takes it.
+        assert!(lease.admit(2, &Request::Home, timeout).is_none());
+        assert_eq!(lease.holder.map(|h| h.0), Some(2));
+    }
 }
