@@ -34,6 +34,32 @@ fn json(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or_else(|e| panic!("not JSON ({e}): {text}"))
 }
 
+/// A small control config in `dir` moving in real time over 40 candidates,
+/// so a session is mid-move for long enough to cut or kill something.
+fn moving_control_config(dir: &Path) -> std::path::PathBuf {
+    let control = small_control_config(dir, 1.0);
+    let text = std::fs::read_to_string(&control).unwrap();
+    std::fs::write(&control, text.replace("count = 20", "count = 40")).unwrap();
+    control
+}
+
+/// SIGKILL to `service`'s main process from outside, as a crash or the OOM
+/// killer would (`docker kill` counts as an operator's stop: no restart).
+fn crash(project: &Project, service: &str) {
+    let pid: i32 = project.inspect(service, "{{.State.Pid}}").parse().unwrap();
+    assert!(pid > 1, "{service}'s pid {pid}");
+    // SAFETY: kill(2) on the container's main process, found by docker inspect.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+}
+
+/// The learner's container exits 0 with its report printed.
+fn learner_finishes(project: &Project) {
+    let code = project.wait_exit("learner-node", Duration::from_secs(600));
+    let log = project.logs("learner-node");
+    assert_eq!(code, 0, "the learner failed:\n{log}");
+    assert!(log.contains("| RLHF (ours) |"), "{log}");
+}
+
 /// `record check` in the `inspect` service: the recording of session `name`
 /// is complete, every message decodes, and it holds `answers` answers.
 fn assert_recording_complete(project: &Project, name: &str, answers: u64) {
@@ -157,6 +183,55 @@ fn one_host_compose_runs_a_session_over_iceoryx2_between_containers() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn one_host_compose_brings_a_crashed_control_node_back_on_the_same_shared_memory() {
+    let _one = docker::serial();
+    if !docker_or_skip() {
+        return;
+    }
+    let dir = tempdir("compose-one-host-crash");
+    let configs = dir.join("configs");
+    std::fs::create_dir_all(&configs).unwrap();
+    // Real-time motion over 40 candidates: mid-move when the node dies.
+    moving_control_config(&configs);
+    small_learner_config(&configs, 3);
+    readable(&configs);
+    let project = Project::new(
+        "deploy/docker-compose.yml",
+        "crash",
+        &[
+            ("PREFVIEW_CONFIG", configs.display().to_string()),
+            ("PREFVIEW_UI_PUBLISH", "127.0.0.1:".into()),
+        ],
+    );
+    project.run(&["up", "-d"]);
+    project.wait_for_captures(
+        "learner-node",
+        "sessions/compose",
+        2,
+        Duration::from_secs(120),
+    );
+    crash(&project, "control-node");
+    project.wait_for_log(
+        "learner-node",
+        "session is paused until it is back",
+        1,
+        Duration::from_secs(10),
+    );
+    // Restarted by its policy, it joins the holder's /dev/shm again and the
+    // learner (which never left it) finds it.
+    project.wait_for_log(
+        "learner-node",
+        "control node is back",
+        1,
+        Duration::from_secs(60),
+    );
+    assert_eq!(project.inspect("control-node", "{{.RestartCount}}"), "1");
+    learner_finishes(&project);
+    assert_recording_complete(&project, "compose", 6);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A /24 for one test run, out of 10.231.0.0/16, that no Docker network uses.
 fn free_subnet() -> (String, String, String) {
     let used = docker::docker(&[
@@ -209,9 +284,7 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     std::fs::create_dir_all(&configs).unwrap();
     // Real-time motion over 40 candidates, so the session is mid-move at
     // each cut and at the kill.
-    let control = small_control_config(&configs, 1.0);
-    let text = std::fs::read_to_string(&control).unwrap();
-    std::fs::write(&control, text.replace("count = 20", "count = 40")).unwrap();
+    let control = moving_control_config(&configs);
     let learner = small_learner_config(&configs, 3);
     let ros = "\n[ros2]\nnamespace = \"/prefview\"\nheartbeat_ms = 100\npeer_timeout_ms = 1000\n";
     for (p, table) in [
@@ -319,13 +392,7 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
 
     // Then the control node's process dies (killed from outside, as a crash
     // or the OOM killer would): the restart policy brings it back.
-    let pid: i32 = project
-        .inspect("control-node", "{{.State.Pid}}")
-        .parse()
-        .unwrap();
-    assert!(pid > 1, "control node's pid {pid}");
-    // SAFETY: kill(2) on the container's main process, found by docker inspect.
-    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    crash(&project, "control-node");
     project.wait_for_log(
         "learner-node",
         "control node is back",
@@ -334,10 +401,7 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     );
     assert_eq!(project.inspect("control-node", "{{.RestartCount}}"), "1");
 
-    let code = project.wait_exit("learner-node", Duration::from_secs(600));
-    let log = project.logs("learner-node");
-    assert_eq!(code, 0, "the learner failed:\n{log}");
-    assert!(log.contains("| RLHF (ours) |"), "{log}");
+    learner_finishes(&project);
 
     // Nothing lost: every answer is in the report and in the recording.
     let report = json(&project.inspect_run(&["cat", "sessions/two-host/report.json"]));
