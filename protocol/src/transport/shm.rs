@@ -661,13 +661,8 @@ impl ShmClient {
         // `sample` lives (in this function or inside the SharedFrame below);
         // moving the Sample handle does not move them.
         let payload: &[u8] = unsafe { std::slice::from_raw_parts(ptr, len) };
-        if il + ml + mlen > payload.len() {
-            return Err(ControlError::malformed(format!(
-                "response claims {il} image + {ml} mask + {mlen} metadata bytes but carries {}",
-                payload.len()
-            )));
-        }
-        let reply = decode(&payload[il + ml..il + ml + mlen], "response")?;
+        let meta = response_meta_range(il, ml, mlen, payload.len())?;
+        let reply = decode(&payload[meta], "response")?;
         if image_layout.is_none() && mask_layout.is_none() {
             return Ok(Response {
                 reply,
@@ -700,6 +695,24 @@ impl ShmClient {
             .map(|l| Image::new(l, bytes(il, ml)))
             .transpose()?;
         Ok(Response { reply, image, mask })
+    }
+}
+
+/// Where a response's metadata lies after its image and mask, checked
+/// against the bytes it carries: the sizes come from the wire, so their sum
+/// may overflow (a header claiming 2^32 rows of 2^32 bytes).
+fn response_meta_range(
+    image: usize,
+    mask: usize,
+    meta: usize,
+    carried: usize,
+) -> Result<std::ops::Range<usize>, ControlError> {
+    let start = image.checked_add(mask);
+    match start.and_then(|s| s.checked_add(meta).map(|e| s..e)) {
+        Some(r) if r.end <= carried => Ok(r),
+        _ => Err(ControlError::malformed(format!(
+            "response claims {image} image + {mask} mask + {meta} metadata bytes but carries {carried}"
+        ))),
     }
 }
 
@@ -784,6 +797,25 @@ impl ClientTransport for ShmClient {
                 continue;
             }
             wait_for_event(&self.waitset, &self.listener, left)?;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_response_header_claiming_more_than_it_carries_is_malformed_not_a_panic() {
+        assert_eq!(response_meta_range(10, 4, 6, 20).unwrap(), 14..20);
+        assert_eq!(response_meta_range(0, 0, 0, 0).unwrap(), 0..0);
+        let short = response_meta_range(10, 4, 7, 20).unwrap_err().to_string();
+        assert!(short.contains("carries 20"), "{short}");
+        // Sizes that overflow when added (step · height of two u32s each).
+        let huge = (u32::MAX as usize) * (u32::MAX as usize);
+        for (i, m, n) in [(huge, huge, 0), (usize::MAX, 1, 0), (1, 1, usize::MAX)] {
+            let e = response_meta_range(i, m, n, 64).unwrap_err();
+            assert!(matches!(e, ControlError::Malformed { .. }), "{e:?}");
         }
     }
 }
