@@ -4,8 +4,7 @@
 //! reads its age. A stopped, hung-at-exit or killed learner stops writing it.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::mpsc;
 use std::time::{Duration, SystemTime};
 
 use anyhow::Context;
@@ -18,7 +17,8 @@ pub const PERIOD: Duration = Duration::from_secs(2);
 /// Rewrites the liveness file until dropped; then removes it.
 pub struct Heartbeat {
     path: PathBuf,
-    stop: Arc<AtomicBool>,
+    /// Dropped to stop the thread at once.
+    stop: Option<mpsc::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -33,28 +33,21 @@ impl Heartbeat {
         })?;
         let path = session_dir.join(FILE);
         beat(&path).with_context(|| format!("cannot write {}", path.display()))?;
-        let stop = Arc::new(AtomicBool::new(false));
-        let (p, s) = (path.clone(), stop.clone());
+        let (stop, stopped) = mpsc::channel::<()>();
+        let p = path.clone();
         let thread = std::thread::Builder::new()
             .name("alive".into())
             .spawn(move || {
-                let tick = Duration::from_millis(100);
-                let mut since = Duration::ZERO;
-                while !s.load(Ordering::Relaxed) {
-                    std::thread::sleep(tick);
-                    since += tick;
-                    if since >= PERIOD {
-                        since = Duration::ZERO;
-                        if let Err(e) = beat(&p) {
-                            tracing::debug!(error = %e, "cannot rewrite the liveness file");
-                        }
+                while let Err(mpsc::RecvTimeoutError::Timeout) = stopped.recv_timeout(PERIOD) {
+                    if let Err(e) = beat(&p) {
+                        tracing::debug!(error = %e, "cannot rewrite the liveness file");
                     }
                 }
             })
             .context("cannot start the liveness thread")?;
         Ok(Self {
             path,
-            stop,
+            stop: Some(stop),
             thread: Some(thread),
         })
     }
@@ -62,7 +55,7 @@ impl Heartbeat {
 
 impl Drop for Heartbeat {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
+        drop(self.stop.take());
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -115,6 +108,11 @@ mod tests {
         assert!(age(&dir).is_err(), "no session yet");
         let beat = Heartbeat::start(&dir).unwrap();
         assert!(age(&dir).unwrap() < Duration::from_secs(1));
+        // It is rewritten while the session runs.
+        let first = std::fs::read_to_string(dir.join(FILE)).unwrap();
+        std::thread::sleep(PERIOD + Duration::from_secs(1));
+        let later = std::fs::read_to_string(dir.join(FILE)).unwrap();
+        assert_ne!(first, later, "not rewritten within {PERIOD:?}");
         drop(beat);
         let err = age(&dir).unwrap_err().to_string();
         assert!(err.contains("no learner is running"), "{err}");

@@ -253,12 +253,10 @@ impl Project {
     /// Stdout of `command` run in the `inspect` service (the session volume,
     /// no link), which must succeed.
     pub fn inspect_run(&self, command: &[&str]) -> String {
+        // `--profile` is a global option of compose: it goes before `run`.
         let mut args = vec!["--profile", "tools", "run", "--rm", "-T", "inspect"];
         args.extend_from_slice(command);
-        // `--profile` is a global option of compose: it goes before `run`.
-        let mut c = self.command();
-        c.args(&args);
-        checked(&mut c)
+        self.run(&args)
     }
 }
 

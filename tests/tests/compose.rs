@@ -234,35 +234,20 @@ fn one_host_compose_brings_a_crashed_control_node_back_on_the_same_shared_memory
 
 /// A /24 for one test run, out of 10.231.0.0/16, that no Docker network uses.
 fn free_subnet() -> (String, String, String) {
-    let used = docker::docker(&[
+    let networks = docker::docker(&["network", "ls", "-q"]);
+    let mut args = vec![
         "network",
         "inspect",
         "--format",
         "{{range .IPAM.Config}}{{.Subnet}} {{end}}",
-        "bridge",
-    ]);
-    let taken: Vec<String> = Command::new("docker")
-        .args(["network", "ls", "-q"])
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
-        .unwrap_or_default()
-        .lines()
-        .map(|id| {
-            docker::docker(&[
-                "network",
-                "inspect",
-                "--format",
-                "{{range .IPAM.Config}}{{.Subnet}} {{end}}",
-                id,
-            ])
-        })
-        .chain(std::iter::once(used))
-        .collect();
+    ];
+    args.extend(networks.lines());
+    let taken = docker::docker(&args);
     let start = std::process::id() % 200;
     for k in 0..200 {
         let third = 20 + (start + k) % 200;
         let net = format!("10.231.{third}.0/24");
-        if !taken.iter().any(|t| t.contains(&net)) {
+        if !taken.contains(&net) {
             return (
                 net,
                 format!("10.231.{third}.10"),

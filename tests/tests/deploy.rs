@@ -4,14 +4,8 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
+use tests::docker::repo;
 use tests::{bin, Proc};
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
-}
 
 #[test]
 fn compose_files_are_valid_and_share_only_what_iceoryx2_needs() {

@@ -524,6 +524,102 @@ pub fn type_conflicts(context: &Context, expected: &[(String, String)]) -> Vec<S
 }
 
 // ---------------------------------------------------------------------------
+// Both ends: the interfaces under a participant
+
+/// The interfaces a participant's sockets were made on: each address with
+/// its interface's index. RustDDS fixes a multicast socket's interface by
+/// index when the participant is made, so when an interface is re-created (a
+/// re-plugged NIC, `docker network disconnect` then `connect`) that socket
+/// fails with ENODEV for ever, though the address is back: the participant
+/// must be made again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attachment(Vec<(IpAddr, u32)>);
+
+impl Attachment {
+    /// The interfaces carrying `addresses` now (every non-loopback one when
+    /// `addresses` is empty, as DDS then uses them all).
+    pub fn now(addresses: &[IpAddr]) -> Self {
+        let mut v: Vec<(IpAddr, u32)> = if_addrs::get_if_addrs()
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|i| {
+                if addresses.is_empty() {
+                    !i.is_loopback()
+                } else {
+                    addresses.contains(&i.ip())
+                }
+            })
+            .map(|i| (i.ip(), i.index.unwrap_or(0)))
+            .collect();
+        v.sort();
+        v.dedup();
+        Self(v)
+    }
+
+    /// Whether a participant made on `self` must be made again, now that the
+    /// interfaces are `now`: every address it used is there again (a missing
+    /// one is a cut link: wait), and some interface is not the one it was.
+    pub fn needs_rejoin(&self, now: &Attachment) -> bool {
+        let back = self
+            .0
+            .iter()
+            .all(|(a, _)| now.0.iter().any(|(b, _)| a == b));
+        back && now != self
+    }
+}
+
+impl std::fmt::Display for Attachment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let parts: Vec<String> = self
+            .0
+            .iter()
+            .map(|(a, i)| format!("{a} (interface {i})"))
+            .collect();
+        if parts.is_empty() {
+            f.write_str("no interface")
+        } else {
+            f.write_str(&parts.join(", "))
+        }
+    }
+}
+
+/// How often a node looks at its interfaces.
+const ATTACHMENT_CHECK: Duration = Duration::from_secs(1);
+
+/// The interfaces under a participant, looked at again at most once per
+/// [`ATTACHMENT_CHECK`].
+#[derive(Debug)]
+struct InterfaceWatch {
+    attached: Attachment,
+    checked: Instant,
+}
+
+impl InterfaceWatch {
+    fn new(networks: &[IpAddr]) -> Self {
+        Self {
+            attached: Attachment::now(networks),
+            checked: Instant::now(),
+        }
+    }
+
+    /// The interfaces now, when the participant must be made again on them
+    /// (said in the log); `None` when it need not, or was looked at just now.
+    /// Until the caller records a rejoin in `attached`, it is due again.
+    fn rejoin_due(&mut self, networks: &[IpAddr]) -> Option<Attachment> {
+        if self.checked.elapsed() < ATTACHMENT_CHECK {
+            return None;
+        }
+        self.checked = Instant::now();
+        let now = Attachment::now(networks);
+        if !self.attached.needs_rejoin(&now) {
+            return None;
+        }
+        tracing::warn!(was = %self.attached, now = %now, "the link's interface was made again: rejoining the ROS 2 graph");
+        Some(now)
+    }
+}
+
+// ---------------------------------------------------------------------------
 // The learner's end
 
 #[derive(Debug, Clone)]
@@ -546,8 +642,7 @@ pub struct Ros2Client {
     client_id: u64,
     next_id: u64,
     last: Option<Seen>,
-    attached: Attachment,
-    checked: Instant,
+    watch: InterfaceWatch,
 }
 
 impl Ros2Client {
@@ -591,15 +686,10 @@ impl Ros2Client {
     /// Makes the participant again when an interface it used was re-created
     /// (see [`Attachment`]), keeping this learner's id and request numbers.
     fn rejoin_if_reattached(&mut self) {
-        if self.checked.elapsed() < ATTACHMENT_CHECK {
+        if self.watch.rejoin_due(&self.config.only_networks).is_none() {
             return;
         }
-        self.checked = Instant::now();
-        let now = Attachment::now(&self.config.only_networks);
-        if !self.attached.needs_rejoin(&now) {
-            return;
-        }
-        tracing::warn!(was = %self.attached, now = %now, "the link's interface was made again: rejoining the ROS 2 graph");
+        // The fresh client watches the interfaces it is made on.
         match Self::open(&self.config) {
             Ok(mut fresh) => {
                 fresh.client_id = self.client_id;
@@ -614,7 +704,6 @@ impl Ros2Client {
 
     /// The participant and the client's topics, without waiting for a peer.
     fn open(config: &Ros2Config) -> Result<Self, ControlError> {
-        let attached = Attachment::now(&config.only_networks);
         let (context, mut node) = join(
             config,
             &format!("learner_{:08x}", crate::transport::random_id() as u32),
@@ -652,8 +741,7 @@ impl Ros2Client {
             client_id: crate::transport::random_id(),
             next_id: 1,
             last: None,
-            attached,
-            checked: Instant::now(),
+            watch: InterfaceWatch::new(&config.only_networks),
         })
     }
 
@@ -878,66 +966,6 @@ struct SensorTopics {
     info: Publisher<CameraInfo>,
 }
 
-/// The interfaces a participant's sockets were made on: each address with
-/// its interface's index. RustDDS fixes a multicast socket's interface by
-/// index when the participant is made, so when an interface is re-created (a
-/// re-plugged NIC, `docker network disconnect` then `connect`) that socket
-/// fails with ENODEV for ever, though the address is back: the participant
-/// must be made again.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Attachment(Vec<(IpAddr, u32)>);
-
-impl Attachment {
-    /// The interfaces carrying `addresses` now (every non-loopback one when
-    /// `addresses` is empty, as DDS then uses them all).
-    pub fn now(addresses: &[IpAddr]) -> Self {
-        let mut v: Vec<(IpAddr, u32)> = if_addrs::get_if_addrs()
-            .unwrap_or_default()
-            .into_iter()
-            .filter(|i| {
-                if addresses.is_empty() {
-                    !i.is_loopback()
-                } else {
-                    addresses.contains(&i.ip())
-                }
-            })
-            .map(|i| (i.ip(), i.index.unwrap_or(0)))
-            .collect();
-        v.sort();
-        v.dedup();
-        Self(v)
-    }
-
-    /// Whether a participant made on `self` must be made again, now that the
-    /// interfaces are `now`: every address it used is there again (a missing
-    /// one is a cut link: wait), and some interface is not the one it was.
-    pub fn needs_rejoin(&self, now: &Attachment) -> bool {
-        let back = self
-            .0
-            .iter()
-            .all(|(a, _)| now.0.iter().any(|(b, _)| a == b));
-        back && now != self
-    }
-}
-
-impl std::fmt::Display for Attachment {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let parts: Vec<String> = self
-            .0
-            .iter()
-            .map(|(a, i)| format!("{a} (interface {i})"))
-            .collect();
-        if parts.is_empty() {
-            f.write_str("no interface")
-        } else {
-            f.write_str(&parts.join(", "))
-        }
-    }
-}
-
-/// How often the control node looks at its interfaces.
-const ATTACHMENT_CHECK: Duration = Duration::from_secs(1);
-
 /// The control node's end: serves `<ns>/control` and beats `<ns>/heartbeat`.
 pub struct Ros2Server {
     config: Ros2Config,
@@ -950,8 +978,7 @@ pub struct Ros2Server {
     pacer: Pacer,
     /// Joint names and intrinsics from the last `describe` reply, for the sensor topics.
     described: Option<(Vec<String>, CameraIntrinsics)>,
-    attached: Attachment,
-    checked: Instant,
+    watch: InterfaceWatch,
 }
 
 /// The server's participant and everything made on it.
@@ -980,7 +1007,6 @@ impl Ros2Server {
     /// Two control nodes in one namespace cannot be told apart by a learner:
     /// refused with [`ControlError::Busy`] when another one's heartbeat is heard.
     pub fn bind(config: &Ros2Config, node_name: &str) -> Result<Self, ControlError> {
-        let attached = Attachment::now(&config.only_networks);
         let receipts = Arc::new(Receipts::default());
         let endpoints = ServerEndpoints::open(config, node_name, &receipts, true)?;
         tracing::info!(
@@ -998,27 +1024,20 @@ impl Ros2Server {
             recent: VecDeque::new(),
             next_incoming: 1,
             described: None,
-            attached,
-            checked: Instant::now(),
+            watch: InterfaceWatch::new(&config.only_networks),
         })
     }
 
     /// Makes the participant again when an interface it used was re-created
     /// (see [`Attachment`]); requests in flight are answered on the new one.
     fn rejoin_if_reattached(&mut self) {
-        if self.checked.elapsed() < ATTACHMENT_CHECK {
+        let Some(now) = self.watch.rejoin_due(&self.config.only_networks) else {
             return;
-        }
-        self.checked = Instant::now();
-        let now = Attachment::now(&self.config.only_networks);
-        if !self.attached.needs_rejoin(&now) {
-            return;
-        }
-        tracing::warn!(was = %self.attached, now = %now, "the link's interface was made again: rejoining the ROS 2 graph");
+        };
         match ServerEndpoints::open(&self.config, &self.node_name, &self.receipts, false) {
             Ok(e) => {
                 self.endpoints = e;
-                self.attached = now;
+                self.watch.attached = now;
                 tracing::info!(service = %self.config.topic("control"), "serving over ROS 2 again");
             }
             Err(e) => {
