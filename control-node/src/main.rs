@@ -131,6 +131,14 @@ enum Command {
         #[command(subcommand)]
         action: ConfigAction,
     },
+    /// Make a new cell key for ROS 2 request authentication (mode 600; an
+    /// existing file is never overwritten). Copy it to the learner's host and
+    /// set `ros2.key_file` on both.
+    Keygen {
+        /// Where to write the key.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -154,6 +162,15 @@ fn main() {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Keygen { out } => {
+            protocol::auth::CellKeys::generate(&out)?;
+            println!(
+                "wrote a new cell key to {} (mode 600). Copy it to the learner's host (scp -p keeps the mode) and set ros2.key_file = \"{}\" in both nodes' configs.",
+                out.display(),
+                out.display()
+            );
+            Ok(())
+        }
         Command::Config {
             action: ConfigAction::Show { config },
         } => {

@@ -352,17 +352,20 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             };
             let wait = Duration::from_secs_f64(config.link.connect_timeout_s);
             let _alive = learner_node::alive::Heartbeat::start(&session_dir)?;
+            let identity = learner_node::files::learner_identity(&session_dir)?;
             let report = match config.link.transport {
                 TransportKind::Shm => {
                     let transport = ShmClient::connect(&ShmConfig::new(&config.link.prefix), wait)
-                        .context("no control node to talk to")?;
+                        .context("no control node to talk to")?
+                        .with_identity(identity);
                     let mut client = ControlClient::new(transport, timeouts);
                     run_session(&mut client, &config, &session_dir, stop)?
                 }
                 TransportKind::Ros2 => {
                     let ros = config.ros2.resolve()?;
                     let transport = Ros2Client::connect(&ros, wait)
-                        .context("no control node to talk to over ROS 2")?;
+                        .context("no control node to talk to over ROS 2")?
+                        .with_identity(identity);
                     let mut client = ControlClient::new(transport, timeouts);
                     run_session(&mut client, &config, &session_dir, stop)?
                 }

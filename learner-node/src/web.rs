@@ -22,6 +22,7 @@
 //! CSP without inline scripts that forbids framing. The HTTP limits (body and
 //! header caps, timeouts, connection limits) are in [`server`].
 
+pub mod bodies;
 mod marks;
 pub mod server;
 
@@ -215,15 +216,6 @@ struct State {
     pending: Vec<PairInfo>,
     initial_view: [f64; 3],
     render_size: [u32; 2],
-}
-
-#[derive(Debug, Deserialize)]
-struct AnswerBody {
-    pair: String,
-    /// `left` (= a), `right` (= b) or `equal`.
-    choice: String,
-    /// Idempotency key: the page makes one per pair and resends it on retry.
-    key: String,
 }
 
 /// The page's name of a stored μ.
@@ -724,32 +716,11 @@ impl App {
                 return error(403, format!("cross-origin write from {o} refused"));
             }
         }
-        let Ok(body) = std::str::from_utf8(&req.body) else {
-            return error(400, "the body is not UTF-8 text");
-        };
-        let a: AnswerBody = match serde_json::from_str(body) {
+        let a = match bodies::answer(&req.body) {
             Ok(a) => a,
-            Err(e) => {
-                return error(
-                    400,
-                    format!("the body must be JSON {{\"pair\", \"choice\", \"key\"}}: {e}"),
-                )
-            }
+            Err(r) => return r,
         };
-        let mu = match a.choice.as_str() {
-            "left" | "a" => 1.0,
-            "right" | "b" => 0.0,
-            "equal" => 0.5,
-            other => {
-                return error(
-                    400,
-                    format!("choice must be \"left\", \"right\" or \"equal\" (got {other:?})"),
-                )
-            }
-        };
-        if a.key.is_empty() || a.key.len() > 200 {
-            return error(400, "key (the idempotency key) must be 1 to 200 characters");
-        }
+        let mu = a.mu;
         let outcome = self.stores.with(|s| s.answer(&a.pair, mu, "web", &a.key));
         let saved = |repeat: bool, mu: f64| {
             let (answered, total) = self.progress();
@@ -811,7 +782,7 @@ impl server::Handler for App {
             return error(500, format!("the server failed on this request: {message}"));
         }
         // Whether the answer made it is the store's to say, by its key.
-        let key = serde_json::from_slice::<AnswerBody>(&req.body).map(|a| a.key);
+        let key = serde_json::from_slice::<bodies::AnswerBody>(&req.body).map(|a| a.key);
         match key.map(|k| self.stores.with(|s| s.answer_for_key(&k))) {
             Ok(Ok(Some((_pair, mu)))) => json_response(
                 200,

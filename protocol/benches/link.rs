@@ -331,7 +331,83 @@ fn ros2_config_from_args() -> Ros2Config {
     let a: Vec<String> = std::env::args().skip(1).collect();
     let mut c = Ros2Config::new(a[0].parse().unwrap(), a[1].as_str());
     c.only_networks = vec![a[2].parse().unwrap()];
+    // A fourth argument: the cell key file (authenticated requests).
+    c.key_file = a.get(3).filter(|k| !k.starts_with("--")).map(Into::into);
     c
+}
+
+const PINGS: usize = 2000;
+
+/// Small requests back to back (`ping`): what signing and verifying each
+/// request costs shows here, not behind a 900 KB image.
+fn ping_rate(config: &Ros2Config, label: &str) -> serde_json::Value {
+    let mut client = ros2_client(config);
+    for _ in 0..100 {
+        client.liveness().expect("ping");
+    }
+    let mut rtt = Vec::with_capacity(PINGS);
+    let wall = Instant::now();
+    for _ in 0..PINGS {
+        let t = Instant::now();
+        client.liveness().expect("ping");
+        rtt.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    let rate = PINGS as f64 / wall.elapsed().as_secs_f64();
+    rtt.sort_by(f64::total_cmp);
+    serde_json::json!({"transport": label, "request": "ping", "requests_per_s": rate.round(),
+        "p50_us": rtt[PINGS / 2].round(), "p99_us": rtt[PINGS * 99 / 100].round()})
+}
+
+/// Requests per second over ROS 2 loopback with authentication off and on
+/// (one control node each, measured in turn in this run), and the HMAC's own
+/// cost per request (sign on the learner plus verify on the control node).
+fn bench_auth() -> Vec<serde_json::Value> {
+    let domain = (100 + std::process::id() % 100).to_string();
+    let dir = std::env::temp_dir().join(format!("prefview-bench-key-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let key = dir.join("cell.key");
+    let _ = std::fs::remove_file(&key);
+    protocol::auth::CellKeys::generate(&key).unwrap();
+    let key_arg = key.to_string_lossy().into_owned();
+    let mut rows = vec![];
+    for (label, with_key) in [
+        ("ros2-loopback-auth-off", false),
+        ("ros2-loopback-auth-on", true),
+    ] {
+        let ns = format!("/prefview_bench_auth_{}_{with_key}", std::process::id());
+        let mut args = vec![domain.as_str(), ns.as_str(), "127.0.0.1"];
+        if with_key {
+            args.push(&key_arg);
+        }
+        let (_peer, ready) = spawn_peer_in(None, "ros2", &args);
+        assert_eq!(ready, "ready");
+        let mut config = Ros2Config::loopback(domain.parse().unwrap(), ns.as_str());
+        config.key_file = with_key.then(|| key.clone());
+        rows.push(ping_rate(&config, label));
+    }
+    let keys = protocol::auth::CellKeys::load(&key).unwrap();
+    let request = protocol::ros2::ControlRequest {
+        client_id: 1,
+        request_id: 2,
+        request: "move_and_capture".into(),
+        viewpoint_id: 3,
+        timeout_ms: 60_000,
+        auth: vec![],
+    };
+    let n = 100_000;
+    let t = Instant::now();
+    let mut ok = 0;
+    for i in 0..n {
+        let tag = keys.sign(i, &request.fields());
+        ok += keys.verify(i, &request.fields(), &tag) as usize;
+    }
+    assert_eq!(ok, n as usize);
+    rows.push(serde_json::json!({"hmac_sign_and_verify_us": (t.elapsed().as_secs_f64() * 1e6 / n as f64 * 100.0).round() / 100.0}));
+    let rate = |i: usize| rows[i]["requests_per_s"].as_f64().unwrap();
+    let ratio = rate(1) / rate(0);
+    rows.push(serde_json::json!({"ratio": "ping requests/s, auth on / off", "value": (ratio * 100.0).round() / 100.0}));
+    let _ = std::fs::remove_dir_all(&dir);
+    rows
 }
 
 fn serve_tcp() {
@@ -402,8 +478,12 @@ fn main() {
     let shm = bench_shm();
     let tcp = bench_tcp();
     let ros = bench_ros2();
+    let auth = bench_auth();
     for s in shm.iter().chain(&tcp).chain(&ros) {
         print(s);
+    }
+    for row in &auth {
+        println!("{row}");
     }
     for (a, b) in shm.iter().zip(&tcp) {
         println!(

@@ -103,6 +103,10 @@ pub struct Ros2Section {
     pub burst_mb: f64,
     /// Socket buffers asked of the kernel, MiB (capped by net.core.rmem_max / wmem_max).
     pub socket_buffer_mib: usize,
+    /// The cell's key file (`control-node keygen`), the same on both hosts:
+    /// the control node serves only requests signed with it. Unset: none are
+    /// authenticated (the control node warns at start).
+    pub key_file: Option<std::path::PathBuf>,
 }
 
 impl Default for Ros2Section {
@@ -117,6 +121,7 @@ impl Default for Ros2Section {
             max_mb_per_s: d.max_bytes_per_s / 1e6,
             burst_mb: d.burst_bytes / 1e6,
             socket_buffer_mib: d.socket_buffer_bytes >> 20,
+            key_file: None,
         }
     }
 }
@@ -157,6 +162,7 @@ impl Ros2Section {
             burst_bytes: self.burst_mb * 1e6,
             socket_buffer_bytes: self.socket_buffer_mib << 20,
             publish_sensor_topics: false,
+            key_file: self.key_file.clone(),
         })
     }
 }

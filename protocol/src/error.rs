@@ -37,6 +37,9 @@ pub enum ControlError {
     /// The transport itself could not be set up or used.
     #[error("transport error: {reason}")]
     Transport { reason: String },
+    /// The request is not signed with the cell's key (`ros2.key_file`).
+    #[error("not authorised: {reason}")]
+    Unauthorized { reason: String },
 }
 
 impl ControlError {

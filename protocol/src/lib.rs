@@ -25,6 +25,7 @@
 //! ```
 
 pub mod app;
+pub mod auth;
 pub mod client;
 pub mod error;
 pub mod image;

@@ -240,6 +240,7 @@ fn ros2_interface_package_matches_the_wire_structs_field_for_field() {
         request: "ping".into(),
         viewpoint_id: 0,
         timeout_ms: 0,
+        auth: vec![],
     };
     assert_eq!(fields(req), keys(&request));
     let image = protocol::ros::RosImage {

@@ -788,6 +788,7 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
                 request: "move_and_capture".into(),
                 viewpoint_id: 12,
                 timeout_ms: 60_000,
+                auth: (0..32).collect(),
             }
         ),
         entry(

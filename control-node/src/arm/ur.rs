@@ -109,6 +109,21 @@ fn action_qos() -> ActionClientQosPolicies {
     }
 }
 
+/// Positions and velocities of the joints `names` in `m`, in that order, or
+/// `None` when it lacks one of them or its arrays are short. Pure: the fuzz
+/// target `ur_messages` drives it with joint states from the wire.
+pub fn ur_joints(names: &[String], m: &JointState) -> Option<(Vec<f64>, Vec<f64>)> {
+    let mut q = Vec::with_capacity(names.len());
+    let mut v = Vec::with_capacity(names.len());
+    for n in names {
+        let i = m.name.iter().position(|x| x == n)?;
+        q.push(*m.position.get(i)?);
+        // No velocity: unknown, which never counts as at rest.
+        v.push(m.velocity.get(i).copied().unwrap_or(f64::NAN));
+    }
+    Some((q, v))
+}
+
 /// The latest joint state, in controller order.
 struct Joints {
     sub: Subscription<JointState>,
@@ -121,24 +136,10 @@ struct Joints {
 }
 
 impl Joints {
-    /// Positions and velocities of the UR joints in `m`, controller order, or
-    /// `None` when it lacks one of them or its arrays are short.
-    fn ur_joints(&self, m: &JointState) -> Option<(Vec<f64>, Vec<f64>)> {
-        let mut q = Vec::with_capacity(self.names.len());
-        let mut v = Vec::with_capacity(self.names.len());
-        for n in &self.names {
-            let i = m.name.iter().position(|x| x == n)?;
-            q.push(*m.position.get(i)?);
-            // No velocity: unknown, which never counts as at rest.
-            v.push(m.velocity.get(i).copied().unwrap_or(f64::NAN));
-        }
-        Some((q, v))
-    }
-
     fn drain(&mut self) -> Result<(), ControlError> {
         loop {
             match self.sub.take() {
-                Ok(Some((m, _))) => match self.ur_joints(&m) {
+                Ok(Some((m, _))) => match ur_joints(&self.names, &m) {
                     Some((q, v)) => self.latest = Some((m.header.stamp.as_ns(), q, v)),
                     None => {
                         self.foreign += 1;

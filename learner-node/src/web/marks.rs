@@ -2,31 +2,11 @@
 //! inspector's clicks, the mask overlaid at once, committed like answers
 //! (to the store, under an idempotency key, same-origin only).
 
-use serde::Deserialize;
-
+use super::bodies::{self, check_clicks};
 use super::{error, json_response, store_error, App};
 use crate::roi::Click;
 use crate::store::MarkOutcome;
 use crate::web::server::{Request, Response};
-
-/// Clicks one image may carry: more is a client's mistake, not marking.
-const MAX_CLICKS: usize = 64;
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MarksBody {
-    viewpoint: u32,
-    clicks: Vec<Click>,
-    /// Idempotency key (commits only): the page makes one per version of an image's marks.
-    #[serde(default)]
-    key: String,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct DoneBody {
-    done: bool,
-}
 
 impl App {
     /// A write from another origin is refused (the page's own has none or its own).
@@ -34,13 +14,6 @@ impl App {
         let o = req.header("Origin")?;
         (!o.eq_ignore_ascii_case(&format!("http://{host}")))
             .then(|| error(403, format!("cross-origin write from {o} refused")))
-    }
-
-    fn body<T: serde::de::DeserializeOwned>(req: &Request, shape: &str) -> Result<T, Response> {
-        let text =
-            std::str::from_utf8(&req.body).map_err(|_| error(400, "the body is not UTF-8 text"))?;
-        serde_json::from_str(text)
-            .map_err(|e| error(400, format!("the body must be JSON {shape}: {e}")))
     }
 
     /// The capture of an image the session asked to be marked: rgb8 with its size.
@@ -64,32 +37,6 @@ impl App {
             )),
             Err(e) => Err(error(500, format!("the capture could not be read: {e:#}"))),
         }
-    }
-
-    /// Checks a body's clicks against the image: finite, inside, not too many.
-    fn check_clicks(clicks: &[Click], w: u32, h: u32) -> Result<(), Response> {
-        if clicks.len() > MAX_CLICKS {
-            return Err(error(
-                400,
-                format!("{} clicks on one image; at most {MAX_CLICKS}", clicks.len()),
-            ));
-        }
-        if let Some(c) = clicks.iter().find(|c| {
-            !(c.x.is_finite() && c.y.is_finite())
-                || c.x < 0.0
-                || c.y < 0.0
-                || c.x >= w as f64
-                || c.y >= h as f64
-        }) {
-            return Err(error(
-                400,
-                format!(
-                    "click ({}, {}) is outside the {w}×{h} image (pixel coordinates, corner at 0)",
-                    c.x, c.y
-                ),
-            ));
-        }
-        Ok(())
     }
 
     /// `GET /api/marks`: the images to mark, their stored clicks, whether marking is done.
@@ -126,7 +73,7 @@ impl App {
         if let Some(r) = Self::cross_origin(req, host) {
             return r;
         }
-        let b: MarksBody = match Self::body(req, "{\"viewpoint\", \"clicks\"}") {
+        let b = match bodies::marks(&req.body, false) {
             Ok(b) => b,
             Err(r) => return r,
         };
@@ -135,7 +82,7 @@ impl App {
             Ok(c) => c,
             Err(r) => return r,
         };
-        if let Err(r) = Self::check_clicks(&b.clicks, w, h) {
+        if let Err(r) = check_clicks(&b.clicks, w, h) {
             return r;
         }
         let mask = match self
@@ -163,18 +110,15 @@ impl App {
         if let Some(r) = Self::cross_origin(req, host) {
             return r;
         }
-        let b: MarksBody = match Self::body(req, "{\"viewpoint\", \"clicks\", \"key\"}") {
+        let b = match bodies::marks(&req.body, true) {
             Ok(b) => b,
             Err(r) => return r,
         };
-        if b.key.is_empty() || b.key.len() > 200 {
-            return error(400, "key (the idempotency key) must be 1 to 200 characters");
-        }
         let (w, h, _) = match self.capture_to_mark(b.viewpoint) {
             Ok(c) => c,
             Err(r) => return r,
         };
-        if let Err(r) = Self::check_clicks(&b.clicks, w, h) {
+        if let Err(r) = check_clicks(&b.clicks, w, h) {
             return r;
         }
         let outcome = self
@@ -218,22 +162,22 @@ impl App {
         if let Some(r) = Self::cross_origin(req, host) {
             return r;
         }
-        let b: DoneBody = match Self::body(req, "{\"done\": true}") {
-            Ok(b) => b,
+        let done = match bodies::done(&req.body) {
+            Ok(d) => d,
             Err(r) => return r,
         };
         let marked = match self.stores.with(|s| s.marks()) {
             Ok(m) => m.len(),
             Err(e) => return store_error(e.into(), "the marks could not be read"),
         };
-        if b.done && marked == 0 {
+        if done && marked == 0 {
             return error(
                 409,
                 "no image is marked yet: click on the damage in at least one image and save it first",
             );
         }
-        match self.stores.with(|s| s.set_marks_done(b.done)) {
-            Ok(()) => json_response(200, &serde_json::json!({"done": b.done, "marked": marked})),
+        match self.stores.with(|s| s.set_marks_done(done)) {
+            Ok(()) => json_response(200, &serde_json::json!({"done": done, "marked": marked})),
             Err(e) => store_error(e.into(), "marking's end was NOT stored"),
         }
     }

@@ -63,6 +63,17 @@ pub trait ServerTransport {
         -> Result<(), ControlError>;
 }
 
+/// The first request id of a client: microseconds since the epoch, so a
+/// learner restarted under the same identity ([`ClientTransport`]'s
+/// `with_identity`) numbers its requests after every one it sent before.
+pub(crate) fn first_request_id() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(1)
+        .max(1)
+}
+
 /// A random id (per process start): client ids, instance ids.
 pub(crate) fn random_id() -> u64 {
     use std::hash::{BuildHasher, Hasher};

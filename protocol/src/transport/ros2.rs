@@ -34,7 +34,6 @@
 //! unpaced bursts of megabyte samples overrun the receiver's socket buffer
 //! (clamped by the kernel's `rmem_max`) and stall reliable delivery.
 
-use std::collections::VecDeque;
 use std::net::IpAddr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -48,6 +47,7 @@ use ros2_client::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::auth::{CellKeys, ReplayWindow, RequestFields, Seen};
 use crate::image::Encoding;
 use crate::ros::{
     CameraInfo, Header, JointState, PoseStamped, RosImage, RosPose, TfMessage, Time, CAMERA_FRAME,
@@ -89,6 +89,10 @@ pub struct Ros2Config {
     /// capture (on for the simulated arm; off where ur_robot_driver and
     /// realsense2_camera publish them).
     pub publish_sensor_topics: bool,
+    /// The cell's key file ([`crate::auth`]): the learner signs its requests
+    /// with it and the control node serves only requests signed with it.
+    /// `None`: requests are not authenticated (anyone on the domain may send them).
+    pub key_file: Option<std::path::PathBuf>,
 }
 
 impl Ros2Config {
@@ -105,6 +109,7 @@ impl Ros2Config {
             burst_bytes: 8e6,
             socket_buffer_bytes: 8 << 20,
             publish_sensor_topics: false,
+            key_file: None,
         }
     }
 
@@ -154,6 +159,19 @@ impl Ros2Config {
     }
 }
 
+/// The cell's keys named by `ros2.key_file`, checked now (at start).
+fn load_keys(config: &Ros2Config) -> Result<Option<Arc<CellKeys>>, ControlError> {
+    config
+        .key_file
+        .as_deref()
+        .map(|p| {
+            CellKeys::load(p)
+                .map(Arc::new)
+                .map_err(|e| ControlError::transport(e.to_string()))
+        })
+        .transpose()
+}
+
 /// The domain named by `ROS_DOMAIN_ID` (0 when unset or empty), as every ROS 2 node reads it.
 pub fn domain_from_env() -> Result<u16, ControlError> {
     parse_domain(std::env::var("ROS_DOMAIN_ID").ok().as_deref())
@@ -190,8 +208,25 @@ pub struct ControlRequest {
     pub viewpoint_id: u32,
     /// How long the learner waits for a `move_and_capture`, ms (0: no limit).
     pub timeout_ms: u32,
+    /// HMAC-SHA256 of the fields above and the control node's instance id
+    /// under the cell's key ([`crate::auth`]); empty when the learner has no key.
+    #[serde(with = "serde_bytes")]
+    pub auth: Vec<u8>,
 }
 impl ros2_client::Message for ControlRequest {}
+
+impl ControlRequest {
+    /// The fields a tag covers.
+    pub fn fields(&self) -> RequestFields<'_> {
+        RequestFields {
+            client_id: self.client_id,
+            request_id: self.request_id,
+            request: &self.request,
+            viewpoint_id: self.viewpoint_id,
+            timeout_ms: self.timeout_ms,
+        }
+    }
+}
 
 /// `prefview_interfaces/srv/Control` response.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -307,10 +342,12 @@ fn request_to_ros(client_id: u64, request_id: u64, r: &Request) -> ControlReques
             Request::MoveAndCapture(m) => m.timeout_ms,
             _ => 0,
         },
+        auth: vec![],
     }
 }
 
-fn request_from_ros(r: &ControlRequest) -> Result<Request, ControlError> {
+/// What the control node makes of a decoded `Control` request.
+pub fn request_from_ros(r: &ControlRequest) -> Result<Request, ControlError> {
     Ok(match r.request.as_str() {
         "describe" => Request::Describe,
         "move_and_capture" => Request::MoveAndCapture(MoveAndCapture {
@@ -449,7 +486,9 @@ pub fn block_on_timeout<F: std::future::Future>(f: F, timeout: Duration) -> Opti
 }
 
 /// The control service's request and reply topics (see the module docs).
-fn service_topics(
+/// The DDS topics of `<ns>/control` (requests, replies) in rmw_cyclonedds'
+/// mapping, made on `context`.
+pub fn service_topics(
     context: &Context,
     config: &Ros2Config,
 ) -> Result<(rustdds::Topic, rustdds::Topic), ControlError> {
@@ -623,7 +662,7 @@ impl InterfaceWatch {
 // The learner's end
 
 #[derive(Debug, Clone)]
-struct Seen {
+struct Heard {
     at: Instant,
     beat: Heartbeat,
 }
@@ -641,8 +680,10 @@ pub struct Ros2Client {
     context: Context,
     client_id: u64,
     next_id: u64,
-    last: Option<Seen>,
+    last: Option<Heard>,
     watch: InterfaceWatch,
+    /// Signs each request when the cell has a key.
+    keys: Option<Arc<CellKeys>>,
 }
 
 impl Ros2Client {
@@ -651,7 +692,9 @@ impl Ros2Client {
     /// [`ControlError::Timeout`] when none is heard (the message lists any
     /// peer that offers our names with another interface type).
     pub fn connect(config: &Ros2Config, wait: Duration) -> Result<Self, ControlError> {
+        let keys = load_keys(config)?;
         let mut me = Self::open(config)?;
+        me.keys = keys;
         let started = Instant::now();
         loop {
             me.drain_heartbeats()?;
@@ -683,6 +726,14 @@ impl Ros2Client {
         }
     }
 
+    /// This learner speaks as `client_id` (a session's identity, kept in its
+    /// directory): restarted, it still holds the arm's lease it held before,
+    /// and its request ids (from the clock) follow every one it sent then.
+    pub fn with_identity(mut self, client_id: u64) -> Self {
+        self.client_id = client_id;
+        self
+    }
+
     /// Makes the participant again when an interface it used was re-created
     /// (see [`Attachment`]), keeping this learner's id and request numbers.
     fn rejoin_if_reattached(&mut self) {
@@ -694,6 +745,7 @@ impl Ros2Client {
             Ok(mut fresh) => {
                 fresh.client_id = self.client_id;
                 fresh.next_id = self.next_id;
+                fresh.keys = self.keys.clone();
                 *self = fresh;
             }
             Err(e) => {
@@ -739,9 +791,10 @@ impl Ros2Client {
             _node: node,
             context,
             client_id: crate::transport::random_id(),
-            next_id: 1,
+            next_id: crate::transport::first_request_id(),
             last: None,
             watch: InterfaceWatch::new(&config.only_networks),
+            keys: None,
         })
     }
 
@@ -753,7 +806,7 @@ impl Ros2Client {
                         beat.instance_id != s.beat.instance_id || beat.stamp >= s.beat.stamp
                     });
                     if newer {
-                        self.last = Some(Seen {
+                        self.last = Some(Heard {
                             at: Instant::now(),
                             beat,
                         });
@@ -815,7 +868,10 @@ impl ClientTransport for Ros2Client {
         let instance = self.last.as_ref().map(|s| s.beat.instance_id);
         let id = self.next_id;
         self.next_id += 1;
-        let message = request_to_ros(self.client_id, id, request);
+        let mut message = request_to_ros(self.client_id, id, request);
+        if let (Some(keys), Some(instance)) = (&self.keys, instance) {
+            message.auth = keys.sign(instance, &message.fields());
+        }
         let send = |me: &mut Self| {
             me.sequence += 1;
             let sample = ServiceSample {
@@ -896,7 +952,9 @@ impl ClientTransport for Ros2Client {
     }
 }
 
-fn response_from_ros(r: ControlResponse, topic: &str) -> Result<Response, ControlError> {
+/// What the learner makes of a decoded `Control` response: the reply or the
+/// control node's error, and the images checked against their layouts.
+pub fn response_from_ros(r: ControlResponse, topic: &str) -> Result<Response, ControlError> {
     if !r.ok {
         let error: ControlError = decode(&r.reply, "error")
             .unwrap_or_else(|_| ControlError::malformed(format!("refused on {topic}: {}", r.text)));
@@ -923,6 +981,8 @@ struct Receipts {
     last_client_id: AtomicU64,
     last_request_id: AtomicU64,
     received: AtomicU64,
+    /// This control node's random id, in every heartbeat; requests are signed for it.
+    instance_id: AtomicU64,
 }
 
 /// Token bucket over reply bytes.
@@ -973,7 +1033,12 @@ pub struct Ros2Server {
     endpoints: ServerEndpoints,
     receipts: Arc<Receipts>,
     pending: std::collections::HashMap<u64, (ServiceHeader, ControlRequest)>,
-    recent: VecDeque<(u64, u64)>,
+    /// Request ids served per learner: a resend or a replay is not served twice.
+    window: ReplayWindow,
+    /// Serves only requests signed with these (`ros2.key_file`).
+    keys: Option<Arc<CellKeys>>,
+    /// Requests refused (unsigned, badly signed, replayed), for the log's counts.
+    refused: u64,
     next_incoming: u64,
     pacer: Pacer,
     /// Joint names and intrinsics from the last `describe` reply, for the sensor topics.
@@ -1007,13 +1072,27 @@ impl Ros2Server {
     /// Two control nodes in one namespace cannot be told apart by a learner:
     /// refused with [`ControlError::Busy`] when another one's heartbeat is heard.
     pub fn bind(config: &Ros2Config, node_name: &str) -> Result<Self, ControlError> {
+        let keys = load_keys(config)?;
         let receipts = Arc::new(Receipts::default());
+        // One id for this process, kept when the participant is made again:
+        // a rejoin is not a restart.
+        receipts
+            .instance_id
+            .store(crate::transport::random_id(), Ordering::Relaxed);
         let endpoints = ServerEndpoints::open(config, node_name, &receipts, true)?;
-        tracing::info!(
-            service = %config.topic("control"),
-            domain = config.domain_id,
-            "serving over ROS 2"
-        );
+        match &keys {
+            Some(k) => tracing::info!(
+                service = %config.topic("control"),
+                domain = config.domain_id,
+                key_file = %k.path().display(),
+                "serving over ROS 2; only requests signed with the cell's key are served"
+            ),
+            None => tracing::warn!(
+                service = %config.topic("control"),
+                domain = config.domain_id,
+                "serving over ROS 2 WITHOUT authentication: anyone who reaches this domain can move the arm; make a key with `control-node keygen --out cell.key` and set ros2.key_file on both hosts"
+            ),
+        }
         Ok(Self {
             pacer: Pacer::new(config.max_bytes_per_s, config.burst_bytes),
             config: config.clone(),
@@ -1021,7 +1100,9 @@ impl Ros2Server {
             endpoints,
             receipts,
             pending: Default::default(),
-            recent: VecDeque::new(),
+            window: ReplayWindow::default(),
+            keys,
+            refused: 0,
             next_incoming: 1,
             described: None,
             watch: InterfaceWatch::new(&config.only_networks),
@@ -1044,6 +1125,44 @@ impl Ros2Server {
                 tracing::error!(error = %e, "cannot rejoin the ROS 2 graph; trying again in a second")
             }
         }
+    }
+}
+
+impl Ros2Server {
+    /// Refuses a request that is not signed with the cell's key: logged (the
+    /// first ten, then every hundredth, with the count) and answered with
+    /// [`ControlError::Unauthorized`], so a learner with a wrong key learns why
+    /// at once. Nothing is done with it.
+    fn refuse(&mut self, header: ServiceHeader, message: &ControlRequest, why: String) {
+        self.refused += 1;
+        if self.refused <= 10 || self.refused % 100 == 0 {
+            tracing::warn!(
+                client = format!("{:016x}", message.client_id),
+                request = message.request_id,
+                refused = self.refused,
+                "request '{}' refused: {why}; the arm does not move",
+                message.request.chars().take(40).collect::<String>()
+            );
+        }
+        let error = ControlError::Unauthorized {
+            reason: format!("{why}; the control node serves only requests signed with its cell key (ros2.key_file)"),
+        };
+        let response = ControlResponse {
+            client_id: message.client_id,
+            request_id: message.request_id,
+            ok: false,
+            text: error.to_string(),
+            reply: encode(&error).unwrap_or_default(),
+            image: empty_image(),
+            roi_mask: empty_image(),
+        };
+        let _ = block_on_timeout(
+            self.endpoints.replies.async_publish(ServiceSample {
+                header,
+                body: response,
+            }),
+            Duration::from_secs(1),
+        );
     }
 }
 
@@ -1143,7 +1262,7 @@ impl ServerEndpoints {
             let (receipts, stop) = (receipts.clone(), stop.clone());
             let period = config.heartbeat_period;
             let node_name = node.fully_qualified_name();
-            let instance_id = crate::transport::random_id();
+            let instance_id = receipts.instance_id.load(Ordering::Relaxed);
             std::thread::Builder::new()
                 .name("ros2-heartbeat".into())
                 .spawn(move || {
@@ -1278,14 +1397,30 @@ impl ServerTransport for Ros2Server {
                 }
             };
             let key = (message.client_id, message.request_id);
-            if self.recent.contains(&key) {
-                tracing::debug!(?key, "duplicate request dropped");
-                continue;
+            if let Some(keys) = &self.keys {
+                let instance = self.receipts.instance_id.load(Ordering::Relaxed);
+                if !keys.verify(instance, &message.fields(), &message.auth) {
+                    let why = if message.auth.is_empty() {
+                        "it is not signed (the learner has no ros2.key_file)".to_string()
+                    } else {
+                        format!("its signature does not verify for this control node (instance {instance:016x}): another cell's key, a changed request, or one recorded before this control node started")
+                    };
+                    self.refuse(header, &message, why);
+                    continue;
+                }
             }
-            if self.recent.len() >= 64 {
-                self.recent.pop_front();
+            match self.window.check(key.0, key.1) {
+                Seen::Fresh => {}
+                Seen::Again => {
+                    tracing::debug!(?key, "duplicate request dropped");
+                    continue;
+                }
+                Seen::TooOld => {
+                    self.refused += 1;
+                    tracing::warn!(client = format!("{:016x}", key.0), request = key.1, refused = self.refused, "request '{}' refused: its id is older than the last {} this learner sent (a replay); the arm does not move", message.request, ReplayWindow::WIDTH);
+                    continue;
+                }
             }
-            self.recent.push_back(key);
             self.receipts.last_client_id.store(key.0, Ordering::Release);
             self.receipts
                 .last_request_id
@@ -1464,6 +1599,7 @@ mod tests {
             request: "dance".into(),
             viewpoint_id: 0,
             timeout_ms: 0,
+            auth: vec![],
         };
         assert!(request_from_ros(&bad)
             .unwrap_err()

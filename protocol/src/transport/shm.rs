@@ -388,25 +388,9 @@ impl ServerTransport for ShmServer {
                 .map_err(ice("cannot receive a request".into()))?
             {
                 let h = *sample.user_header();
-                if h.magic != MAGIC || h.kind != 1 {
+                let Some(request) = decode_request_frame(&h, &sample) else {
                     tracing::warn!(?h, "dropped a message that is not a PrefView request");
                     continue;
-                }
-                let request = if h.version != VERSION {
-                    Err(ControlError::malformed(format!(
-                        "request has protocol version {}, this control node speaks {VERSION}",
-                        h.version
-                    )))
-                } else {
-                    let payload: &[u8] = &sample;
-                    match payload.get(..h.meta_len as usize) {
-                        Some(meta) => decode::<Request>(meta, "request"),
-                        None => Err(ControlError::malformed(format!(
-                            "request claims {} metadata bytes, has {}",
-                            h.meta_len,
-                            payload.len()
-                        ))),
-                    }
                 };
                 return Ok(Some(Incoming {
                     id: h.request_id,
@@ -638,11 +622,18 @@ impl ShmClient {
             listener,
             notifier,
             client_id,
-            next_id: 1,
+            next_id: crate::transport::first_request_id(),
             live_frames: Arc::new(AtomicUsize::new(0)),
             liveness_check: config.liveness_check,
             spin: config.spin,
         })
+    }
+
+    /// This learner speaks as `client_id` (a session's identity, kept in its
+    /// directory): restarted, it still holds the arm's lease it held before.
+    pub fn with_identity(mut self, client_id: u64) -> Self {
+        self.client_id = client_id;
+        self
     }
 
     fn decode_response(
@@ -650,9 +641,6 @@ impl ShmClient {
         sample: Sample<Flavour, [u8], WireHeader>,
         h: WireHeader,
     ) -> Result<Response, ControlError> {
-        let image_layout = h.image.to_layout("response image")?;
-        let mask_layout = h.mask.to_layout("response mask")?;
-        let (il, ml, mlen) = (h.image.len(), h.mask.len(), h.meta_len as usize);
         let (ptr, len) = {
             let p: &[u8] = &sample;
             (p.as_ptr(), p.len())
@@ -661,8 +649,12 @@ impl ShmClient {
         // `sample` lives (in this function or inside the SharedFrame below);
         // moving the Sample handle does not move them.
         let payload: &[u8] = unsafe { std::slice::from_raw_parts(ptr, len) };
-        let meta = response_meta_range(il, ml, mlen, payload.len())?;
-        let reply = decode(&payload[meta], "response")?;
+        let ResponseFrame {
+            reply,
+            image: image_layout,
+            mask: mask_layout,
+        } = decode_response_frame(&h, payload)?;
+        let (il, ml) = (h.image.len(), h.mask.len());
         if image_layout.is_none() && mask_layout.is_none() {
             return Ok(Response {
                 reply,
@@ -696,6 +688,69 @@ impl ShmClient {
             .transpose()?;
         Ok(Response { reply, image, mask })
     }
+}
+
+/// A request frame's header and payload as the control node reads them:
+/// `None` when the message is not a PrefView request at all (wrong magic or
+/// kind), an error naming the problem when it is one but cannot be read.
+/// Pure, so the fuzz target `shm_request` drives exactly this code.
+pub fn decode_request_frame(
+    h: &WireHeader,
+    payload: &[u8],
+) -> Option<Result<Request, ControlError>> {
+    if h.magic != MAGIC || h.kind != 1 {
+        return None;
+    }
+    Some(if h.version != VERSION {
+        Err(ControlError::malformed(format!(
+            "request has protocol version {}, this control node speaks {VERSION}",
+            h.version
+        )))
+    } else {
+        match payload.get(..h.meta_len as usize) {
+            Some(meta) => decode::<Request>(meta, "request"),
+            None => Err(ControlError::malformed(format!(
+                "request claims {} metadata bytes, has {}",
+                h.meta_len,
+                payload.len()
+            ))),
+        }
+    })
+}
+
+/// A response frame checked and its metadata decoded: the image and the mask
+/// (when present) lie at `0..image.len()` and after it, each checked against
+/// its layout.
+#[derive(Debug)]
+pub struct ResponseFrame {
+    pub reply: Result<crate::Reply, ControlError>,
+    pub image: Option<ImageLayout>,
+    pub mask: Option<ImageLayout>,
+}
+
+/// Reads a response frame as the learner does, without touching shared
+/// memory: the header's sizes come from the wire and are checked against the
+/// payload before anything is sliced. Pure, for the fuzz target `shm_response`.
+pub fn decode_response_frame(
+    h: &WireHeader,
+    payload: &[u8],
+) -> Result<ResponseFrame, ControlError> {
+    let image = h.image.to_layout("response image")?;
+    let mask = h.mask.to_layout("response mask")?;
+    let (il, ml, mlen) = (h.image.len(), h.mask.len(), h.meta_len as usize);
+    let meta = response_meta_range(il, ml, mlen, payload.len())?;
+    let reply = decode(&payload[meta], "response")?;
+    for (what, layout, start, n) in [("image", image, 0, il), ("mask", mask, il, ml)] {
+        if let Some(l) = layout {
+            l.validate(n).map_err(|e| {
+                ControlError::malformed(format!(
+                    "response {what} at bytes {start}..{}: {e}",
+                    start + n
+                ))
+            })?;
+        }
+    }
+    Ok(ResponseFrame { reply, image, mask })
 }
 
 /// Where a response's metadata lies after its image and mask, checked

@@ -16,6 +16,8 @@
 //! All messages of one capture share the MCAP `sequence` number, the
 //! recorder's capture index (`/prefview/action` carries it as `index`).
 
+mod bounds;
+
 use std::collections::BTreeMap;
 use std::fs::{self, File};
 use std::io::BufWriter;
@@ -638,6 +640,11 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
         path: path.into(),
         source,
     })?;
+    read_bytes(path, buf)
+}
+
+/// [`read`] of a file's bytes already in memory (`path` names it in errors).
+pub fn read_bytes(path: &Path, buf: Vec<u8>) -> Result<Recording, RecordError> {
     if buf.len() < MAGIC.len() || &buf[..MAGIC.len()] != MAGIC {
         return Err(RecordError::Foreign {
             path: path.into(),
@@ -649,11 +656,15 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
             },
         });
     }
-    let complete = buf.ends_with(MAGIC) && mcap::read::footer(&buf).is_ok();
+    let (safe, out_of_bounds) = bounds::safe_prefix(&buf);
+    let complete =
+        out_of_bounds.is_none() && buf.ends_with(MAGIC) && mcap::read::footer(&buf).is_ok();
     let mut messages = Vec::new();
     let mut damage: Option<String>;
-    let stream =
-        mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into());
+    let stream = mcap::MessageStream::new_with_options(
+        &buf[..safe],
+        mcap::read::Options::IgnoreEndMagic.into(),
+    );
     match stream {
         Ok(stream) => {
             // mcap 0.26 can panic on a corrupt record length (an unchecked
@@ -686,6 +697,10 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
             });
         }
         Err(e) => damage = Some(e.to_string()),
+    }
+    if let Some(why) = out_of_bounds {
+        // The reader stopped where it was told to: say why it was told.
+        damage = Some(format!("{why} ({} whole messages)", messages.len()));
     }
     if damage.is_none() && !complete {
         damage = Some(format!(

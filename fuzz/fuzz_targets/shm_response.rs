@@ -1,0 +1,6 @@
+#![no_main]
+
+#[global_allocator]
+static ALLOCATOR: prefview_fuzz::Capped = prefview_fuzz::Capped;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| prefview_fuzz::shm_response(data));

@@ -1,0 +1,444 @@
+//! Who may make the control node move over ROS 2: a learner holding the
+//! cell's key.
+//!
+//! Every `Control` request carries an HMAC-SHA256 tag (the `auth` field) over
+//! its fields and the instance id of the control node it is meant for (the
+//! random id in that node's heartbeat, new at each start). The control node
+//! refuses, with a logged reason, a request whose tag does not verify under
+//! one of its keys, and one whose id it has seen already or that is older
+//! than its replay window ([`ReplayWindow`]). A request recorded on the LAN
+//! therefore cannot be sent again: not to the same control node (its id was
+//! seen), not after a restart (another instance id).
+//!
+//! Why a MAC and not DDS Security: RustDDS 0.15's security plugins (behind
+//! its and ros2-client's `security` feature) need OpenSSL (a C build or the
+//! system library), a certificate authority, a certificate per participant
+//! and signed governance and permissions documents on each host, to be
+//! renewed before they expire; a Cyclone DDS peer in the lab would need the
+//! same set. A per-cell shared key is one file copied to two hosts, leaves
+//! the wire readable by any ROS 2 tool, and costs microseconds per request
+//! (`cargo bench -p protocol --bench link`). What it does not do: hide the
+//! traffic (captures go in clear, as on any unsecured ROS 2 graph) or
+//! authenticate the replies (the learner trusts the arm LAN for those).
+//!
+//! The key file holds one or more keys, one per line as 64 hex digits (`#`
+//! starts a comment). The first signs; any verifies. Rotation: put the new
+//! key first and the old one second on the control node, restart it, give
+//! the learner the new key, then remove the old one. Files readable by the
+//! group or others are refused.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+
+use hmac::{Hmac, Mac};
+use sha2::Sha256;
+
+/// Bytes of a key.
+pub const KEY_BYTES: usize = 32;
+/// Bytes of a request's tag.
+pub const TAG_BYTES: usize = 32;
+/// What the tag covers, first: the protocol and its version.
+const DOMAIN: &[u8] = b"prefview/control/v1\0";
+
+/// Why a key file cannot be used; each names the file and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum KeyError {
+    #[error("cannot read the cell key file {path}: {source} (make one with `control-node keygen --out {path}`)")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "the cell key file {path} can be read by {who} (mode {mode:o}): run `chmod 600 {path}`"
+    )]
+    Permissions {
+        path: PathBuf,
+        who: &'static str,
+        mode: u32,
+    },
+    #[error("the cell key file {path}, line {line}: {reason}")]
+    Format {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
+    #[error("the cell key file {path} holds no key (one per line, 64 hex digits)")]
+    Empty { path: PathBuf },
+    #[error("cannot write the cell key file {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// The cell's keys: the first signs, any verifies.
+#[derive(Clone)]
+pub struct CellKeys {
+    keys: Vec<[u8; KEY_BYTES]>,
+    path: PathBuf,
+}
+
+impl std::fmt::Debug for CellKeys {
+    // Never the key bytes: a debug log of the config must not leak them.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CellKeys")
+            .field("path", &self.path)
+            .field("keys", &self.keys.len())
+            .finish()
+    }
+}
+
+impl CellKeys {
+    /// Reads `path`, refusing it when the group or others may read it.
+    pub fn load(path: &Path) -> Result<Self, KeyError> {
+        use std::os::unix::fs::PermissionsExt;
+        let read = |source| KeyError::Read {
+            path: path.into(),
+            source,
+        };
+        let meta = std::fs::metadata(path).map_err(read)?;
+        let mode = meta.permissions().mode() & 0o777;
+        if mode & 0o077 != 0 {
+            return Err(KeyError::Permissions {
+                path: path.into(),
+                who: if mode & 0o007 != 0 {
+                    "everyone"
+                } else {
+                    "its group"
+                },
+                mode,
+            });
+        }
+        let text = std::fs::read_to_string(path).map_err(read)?;
+        Self::parse(&text, path)
+    }
+
+    /// Keys from the file's text (`path` names it in errors).
+    pub fn parse(text: &str, path: &Path) -> Result<Self, KeyError> {
+        let mut keys = vec![];
+        for (i, line) in text.lines().enumerate() {
+            let line = line.split('#').next().unwrap_or("").trim();
+            if line.is_empty() {
+                continue;
+            }
+            let bytes = data_encoding::HEXLOWER_PERMISSIVE
+                .decode(line.as_bytes())
+                .map_err(|e| KeyError::Format {
+                    path: path.into(),
+                    line: i + 1,
+                    reason: format!("not hex ({e})"),
+                })?;
+            let key: [u8; KEY_BYTES] = bytes.try_into().map_err(|b: Vec<u8>| KeyError::Format {
+                path: path.into(),
+                line: i + 1,
+                reason: format!(
+                    "a key is {KEY_BYTES} bytes (64 hex digits), this one {}",
+                    b.len()
+                ),
+            })?;
+            keys.push(key);
+        }
+        if keys.is_empty() {
+            return Err(KeyError::Empty { path: path.into() });
+        }
+        Ok(Self {
+            keys,
+            path: path.into(),
+        })
+    }
+
+    /// Writes a new random key to `path` (mode 600); an existing file is kept.
+    pub fn generate(path: &Path) -> Result<(), KeyError> {
+        use rand::TryRngCore;
+        use std::io::Write;
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut key = [0u8; KEY_BYTES];
+        rand::rngs::OsRng
+            .try_fill_bytes(&mut key)
+            .map_err(|e| KeyError::Write {
+                path: path.into(),
+                source: std::io::Error::other(format!("no randomness from the OS: {e}")),
+            })?;
+        let write = |source| KeyError::Write {
+            path: path.into(),
+            source,
+        };
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(path)
+            .map_err(write)?;
+        writeln!(
+            f,
+            "# PrefView cell key (HMAC-SHA256 of Control requests). Same file on both hosts; mode 600.\n{}",
+            data_encoding::HEXLOWER.encode(&key)
+        )
+        .and_then(|()| f.sync_all())
+        .map_err(write)
+    }
+
+    /// The file the keys came from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The tag of a request meant for control-node instance `instance`.
+    pub fn sign(&self, instance: u64, fields: &RequestFields<'_>) -> Vec<u8> {
+        tag(&self.keys[0], instance, fields).to_vec()
+    }
+
+    /// Whether `tag` is a request's tag under one of the keys (constant time per key).
+    pub fn verify(&self, instance: u64, fields: &RequestFields<'_>, tag: &[u8]) -> bool {
+        self.keys
+            .iter()
+            .any(|k| mac(k, instance, fields).verify_slice(tag).is_ok())
+    }
+}
+
+/// The fields of a `Control` request that its tag covers: all of them.
+#[derive(Debug, Clone, Copy)]
+pub struct RequestFields<'a> {
+    pub client_id: u64,
+    pub request_id: u64,
+    pub request: &'a str,
+    pub viewpoint_id: u32,
+    pub timeout_ms: u32,
+}
+
+fn mac(key: &[u8; KEY_BYTES], instance: u64, r: &RequestFields<'_>) -> Hmac<Sha256> {
+    let mut m = <Hmac<Sha256> as Mac>::new_from_slice(key).expect("HMAC takes any key length");
+    m.update(DOMAIN);
+    m.update(&instance.to_le_bytes());
+    m.update(&r.client_id.to_le_bytes());
+    m.update(&r.request_id.to_le_bytes());
+    m.update(&(r.request.len() as u32).to_le_bytes());
+    m.update(r.request.as_bytes());
+    m.update(&r.viewpoint_id.to_le_bytes());
+    m.update(&r.timeout_ms.to_le_bytes());
+    m
+}
+
+fn tag(key: &[u8; KEY_BYTES], instance: u64, r: &RequestFields<'_>) -> [u8; TAG_BYTES] {
+    mac(key, instance, r).finalize().into_bytes().into()
+}
+
+/// What the replay window says of a request id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Seen {
+    /// Not seen before: serve it.
+    Fresh,
+    /// Seen already (a learner's resend, or a replay): answer nothing.
+    Again,
+    /// Older than the window: refuse.
+    TooOld,
+}
+
+/// Request ids each learner (client id) has sent, as the last
+/// [`ReplayWindow::WIDTH`] below its highest: an id seen again, or older
+/// than that, is not served. Learners send one request at a time with
+/// increasing ids, so a legitimate request is never older than the window.
+#[derive(Debug, Default)]
+pub struct ReplayWindow {
+    /// client id → (highest id, bit i set: highest − i seen).
+    clients: HashMap<u64, (u64, u64)>,
+    /// Client ids, least recently heard first (to forget the oldest).
+    order: VecDeque<u64>,
+}
+
+impl ReplayWindow {
+    /// Ids below a client's highest that are still told apart.
+    pub const WIDTH: u64 = 64;
+    /// Learners remembered; the least recently heard is forgotten beyond it.
+    pub const CLIENTS: usize = 1024;
+
+    /// Records `id` from `client` and says whether it is new.
+    pub fn check(&mut self, client: u64, id: u64) -> Seen {
+        let seen = match self.clients.get_mut(&client) {
+            None => {
+                self.clients.insert(client, (id, 1));
+                Seen::Fresh
+            }
+            Some((highest, bits)) => {
+                if id > *highest {
+                    let shift = id - *highest;
+                    *bits = if shift >= Self::WIDTH {
+                        0
+                    } else {
+                        *bits << shift
+                    } | 1;
+                    *highest = id;
+                    Seen::Fresh
+                } else if *highest - id >= Self::WIDTH {
+                    Seen::TooOld
+                } else {
+                    let bit = 1u64 << (*highest - id);
+                    if *bits & bit != 0 {
+                        Seen::Again
+                    } else {
+                        *bits |= bit;
+                        Seen::Fresh
+                    }
+                }
+            }
+        };
+        if let Some(i) = self.order.iter().position(|c| *c == client) {
+            self.order.remove(i);
+        }
+        self.order.push_back(client);
+        while self.order.len() > Self::CLIENTS {
+            if let Some(old) = self.order.pop_front() {
+                self.clients.remove(&old);
+            }
+        }
+        seen
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn keys(text: &str) -> CellKeys {
+        CellKeys::parse(text, Path::new("cell.key")).unwrap()
+    }
+
+    const K1: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
+    const K2: &str = "ffeeddccbbaa99887766554433221100ffeeddccbbaa99887766554433221100";
+
+    fn fields(request: &str) -> RequestFields<'_> {
+        RequestFields {
+            client_id: 7,
+            request_id: 8,
+            request,
+            viewpoint_id: 12,
+            timeout_ms: 60_000,
+        }
+    }
+
+    #[test]
+    fn a_tag_verifies_only_for_its_fields_its_instance_and_a_key_of_the_cell() {
+        let k = keys(K1);
+        let f = fields("move_and_capture");
+        let t = k.sign(99, &f);
+        assert_eq!(t.len(), TAG_BYTES);
+        assert!(k.verify(99, &f, &t));
+        // Another instance: a request recorded before a restart.
+        assert!(!k.verify(100, &f, &t));
+        // Any field changed.
+        for g in [
+            RequestFields { client_id: 6, ..f },
+            RequestFields { request_id: 9, ..f },
+            RequestFields {
+                viewpoint_id: 13,
+                ..f
+            },
+            RequestFields { timeout_ms: 1, ..f },
+            fields("home"),
+        ] {
+            assert!(!k.verify(99, &g, &t), "{g:?}");
+        }
+        // Another cell's key, a cut tag, no tag.
+        assert!(!keys(K2).verify(99, &f, &t));
+        assert!(!k.verify(99, &f, &t[..16]));
+        assert!(!k.verify(99, &f, &[]));
+    }
+
+    #[test]
+    fn during_rotation_both_keys_verify_and_the_first_signs() {
+        let both = keys(&format!(
+            "# new\n{K2}\n# old, until the learner has the new one\n{K1}\n"
+        ));
+        let f = fields("ping");
+        assert!(both.verify(1, &f, &keys(K1).sign(1, &f)));
+        assert!(both.verify(1, &f, &keys(K2).sign(1, &f)));
+        assert_eq!(both.sign(1, &f), keys(K2).sign(1, &f));
+    }
+
+    #[test]
+    fn bad_key_files_are_refused_naming_the_line_and_the_fix() {
+        let e = CellKeys::parse("abcd\n", Path::new("c.key"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 1") && e.contains("64 hex digits"), "{e}");
+        let e = CellKeys::parse(&format!("{K1}\nnot hex at all\n"), Path::new("c.key"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 2") && e.contains("not hex"), "{e}");
+        let e = CellKeys::parse("# nothing\n\n", Path::new("c.key"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("holds no key"), "{e}");
+    }
+
+    #[test]
+    fn a_generated_key_is_private_and_readable_and_a_shared_one_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("prefview-auth-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("cell.key");
+        let _ = std::fs::remove_file(&path);
+        CellKeys::generate(&path).unwrap();
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        let k = CellKeys::load(&path).unwrap();
+        let f = fields("describe");
+        assert!(k.verify(5, &f, &k.sign(5, &f)));
+        // Never overwritten: a second generate fails and the key stays.
+        assert!(CellKeys::generate(&path).is_err());
+        assert!(CellKeys::load(&path).unwrap().verify(5, &f, &k.sign(5, &f)));
+        // Two keys made the same way differ.
+        let other = dir.join("other.key");
+        let _ = std::fs::remove_file(&other);
+        CellKeys::generate(&other).unwrap();
+        assert!(!CellKeys::load(&other)
+            .unwrap()
+            .verify(5, &f, &k.sign(5, &f)));
+        for (mode, who) in [(0o640, "its group"), (0o604, "everyone")] {
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+            let e = CellKeys::load(&path).unwrap_err().to_string();
+            assert!(e.contains(who) && e.contains("chmod 600"), "{e}");
+        }
+        assert!(
+            !format!("{k:?}").contains("0102"),
+            "the debug form shows no key bytes"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_replay_window_serves_each_id_once_and_refuses_old_ones() {
+        let mut w = ReplayWindow::default();
+        assert_eq!(w.check(1, 10), Seen::Fresh);
+        assert_eq!(w.check(1, 10), Seen::Again);
+        assert_eq!(w.check(1, 12), Seen::Fresh);
+        // Out of order inside the window: once.
+        assert_eq!(w.check(1, 11), Seen::Fresh);
+        assert_eq!(w.check(1, 11), Seen::Again);
+        assert_eq!(w.check(1, 12 + ReplayWindow::WIDTH), Seen::Fresh);
+        assert_eq!(w.check(1, 12), Seen::TooOld);
+        assert_eq!(w.check(1, 13), Seen::Fresh);
+        // Other learners have their own ids.
+        assert_eq!(w.check(2, 10), Seen::Fresh);
+        // A jump far ahead forgets what was below.
+        assert_eq!(w.check(2, 10_000), Seen::Fresh);
+        assert_eq!(w.check(2, 9_999), Seen::Fresh);
+        assert_eq!(w.check(2, 10), Seen::TooOld);
+    }
+
+    #[test]
+    fn the_replay_window_forgets_the_least_recently_heard_learner_first() {
+        let mut w = ReplayWindow::default();
+        w.check(0, 1);
+        for c in 1..=ReplayWindow::CLIENTS as u64 {
+            w.check(c, 1);
+            // Learner 0 keeps talking, so it is never the one forgotten.
+            assert_eq!(w.check(0, c + 1), Seen::Fresh);
+        }
+        assert_eq!(w.clients.len(), ReplayWindow::CLIENTS);
+        assert_eq!(w.check(0, ReplayWindow::CLIENTS as u64 + 1), Seen::Again);
+        // Learner 1 was forgotten: its id 1 looks new again (harmless: only
+        // a key holder gets this far, and its requests have moved on).
+        assert_eq!(w.check(1, 1), Seen::Fresh);
+    }
+}

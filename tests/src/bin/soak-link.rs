@@ -1,0 +1,362 @@
+//! The link's soak: a real `control-node serve` (simulated arm, 640×480
+//! camera, no motion time) answering move-and-capture back to back for a
+//! set time over iceoryx2 or ROS 2 (loopback), while this process, the
+//! learner's end, samples every few seconds:
+//!
+//! - resident memory (VmRSS) and open file descriptors of both processes;
+//! - iceoryx2's use of /dev/shm (blocks of its `iox2*` files).
+//!
+//! It writes `<out>/soak-<transport>.csv` and `.png` and prints one JSON line
+//! per transport; each series' growth is its last sample over its first
+//! after the warm-up. Exit 1 when a growth is over `--max-growth` (5 %).
+//!
+//! `soak-link --transport shm --seconds 3600 --out DIR` (scripts/soak-link
+//! runs both transports for an hour; a test runs them for a minute).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use protocol::ros2::{Ros2Client, Ros2Config};
+use protocol::shm::{ShmClient, ShmConfig};
+use protocol::{ClientTransport, ControlClient, Timeouts};
+
+struct Args {
+    transport: String,
+    seconds: f64,
+    sample_s: f64,
+    warmup_s: f64,
+    max_growth: f64,
+    out: PathBuf,
+}
+
+fn args() -> Args {
+    let mut a = Args {
+        transport: "shm".into(),
+        seconds: 600.0,
+        sample_s: 10.0,
+        warmup_s: 60.0,
+        max_growth: 0.05,
+        out: PathBuf::from("."),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(k) = it.next() {
+        let mut v = || {
+            it.next()
+                .unwrap_or_else(|| fail(&format!("{k} needs a value (see --help)")))
+        };
+        let num = |s: String| {
+            s.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .unwrap_or_else(|| fail(&format!("{k} {s}: give a number of seconds")))
+        };
+        match k.as_str() {
+            "--transport" => a.transport = v(),
+            "--seconds" => a.seconds = num(v()),
+            "--sample-s" => a.sample_s = num(v()).max(0.5),
+            "--warmup-s" => a.warmup_s = num(v()),
+            "--max-growth" => a.max_growth = num(v()),
+            "--out" => a.out = v().into(),
+            "-h" | "--help" => {
+                println!("soak-link [--transport shm|ros2] [--seconds 600] [--sample-s 10] [--warmup-s 60] [--max-growth 0.05] [--out DIR]");
+                std::process::exit(0);
+            }
+            other => fail(&format!("unknown argument {other} (see --help)")),
+        }
+    }
+    if !matches!(a.transport.as_str(), "shm" | "ros2") {
+        fail(&format!("--transport {}: use shm or ros2", a.transport));
+    }
+    if a.warmup_s + 2.0 * a.sample_s > a.seconds {
+        fail("--seconds must leave room for the warm-up and two samples after it");
+    }
+    a
+}
+
+fn fail(why: &str) -> ! {
+    eprintln!("soak-link: {why}");
+    std::process::exit(2)
+}
+
+/// (VmRSS in kB, open fds) of `pid`.
+fn usage(pid: u32) -> (u64, u64) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let rss = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0);
+    let fds = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .map(|d| d.count() as u64)
+        .unwrap_or(0);
+    (rss, fds)
+}
+
+/// Bytes of /dev/shm that iceoryx2's files occupy.
+fn shm_bytes() -> u64 {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with("iox2"))
+                .filter_map(|e| e.metadata().ok())
+                .map(|m| m.blocks() * 512)
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
+struct Sample {
+    t_s: f64,
+    captures: u64,
+    control: (u64, u64),
+    learner: (u64, u64),
+    shm: u64,
+}
+
+fn main() {
+    let a = args();
+    std::fs::create_dir_all(&a.out)
+        .unwrap_or_else(|e| fail(&format!("cannot create {}: {e}", a.out.display())));
+    let tag = format!("soak_{}_{}", a.transport, std::process::id());
+    let domain = 100 + (std::process::id() % 100) as u16;
+    let cfg = a.out.join(format!("soak-{}-control.toml", a.transport));
+    std::fs::write(
+        &cfg,
+        format!(
+            "[arm]\nsim_time_scale = 0.0\n\n[camera]\nwidth = 640\nheight = 480\n\n[viewpoints]\ncount = 24\nevaluation_count = 2\n\n\
+             [shm]\nprefix = \"prefview/{tag}\"\n\n[ros2]\ndomain_id = {domain}\nnamespace = \"/{tag}\"\ninterfaces = [\"127.0.0.1\"]\n"
+        ),
+    )
+    .unwrap();
+    let exe = std::env::current_exe().unwrap();
+    let control_bin = exe.with_file_name("control-node");
+    let mut control = Command::new(&control_bin)
+        .args(["serve", "--transport", &a.transport, "--config"])
+        .arg(&cfg)
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap_or_else(|e| {
+            fail(&format!(
+                "cannot start {}: {e} (build it: cargo build --bins)",
+                control_bin.display()
+            ))
+        });
+    let wait = Duration::from_secs(30);
+    let timeouts = Timeouts::default();
+    let samples = match a.transport.as_str() {
+        "shm" => {
+            let t = ShmClient::connect(&ShmConfig::new(format!("prefview/{tag}")), wait)
+                .unwrap_or_else(|e| fail(&format!("no control node: {e}")));
+            soak(ControlClient::new(t, timeouts), control.id(), &a)
+        }
+        _ => {
+            let t = Ros2Client::connect(&Ros2Config::loopback(domain, format!("/{tag}")), wait)
+                .unwrap_or_else(|e| fail(&format!("no control node: {e}")));
+            soak(ControlClient::new(t, timeouts), control.id(), &a)
+        }
+    };
+    unsafe {
+        libc::kill(control.id() as i32, libc::SIGTERM);
+    }
+    let _ = control.wait();
+    let _ = std::fs::remove_file(&cfg);
+    let growth = report(&samples, &a);
+    let over: Vec<_> = growth.iter().filter(|(_, g)| *g > a.max_growth).collect();
+    if !over.is_empty() {
+        eprintln!(
+            "soak-link: growth after the warm-up over {:.0} %: {over:?}",
+            a.max_growth * 100.0
+        );
+        std::process::exit(1);
+    }
+}
+
+fn soak<T: ClientTransport>(
+    mut client: ControlClient<T>,
+    control_pid: u32,
+    a: &Args,
+) -> Vec<Sample> {
+    let description = client
+        .describe()
+        .unwrap_or_else(|e| fail(&format!("describe: {e}")));
+    let ids: Vec<u32> = description.candidates.iter().map(|c| c.id).collect();
+    let started = Instant::now();
+    let mut next = Duration::ZERO;
+    let mut samples = vec![];
+    let mut captures = 0u64;
+    let me = std::process::id();
+    loop {
+        let t = started.elapsed();
+        if t >= next {
+            samples.push(Sample {
+                t_s: t.as_secs_f64(),
+                captures,
+                control: usage(control_pid),
+                learner: usage(me),
+                shm: shm_bytes(),
+            });
+            next += Duration::from_secs_f64(a.sample_s);
+        }
+        if t.as_secs_f64() >= a.seconds {
+            break;
+        }
+        let id = ids[captures as usize % ids.len()];
+        match client.move_and_capture(id) {
+            Ok(c) => {
+                assert_eq!(c.image.data.len(), 640 * 480 * 3, "a short capture");
+                captures += 1;
+            }
+            Err(e) => fail(&format!(
+                "move_and_capture {id} after {captures} captures: {e}"
+            )),
+        }
+    }
+    samples
+}
+
+/// Writes the CSV and the plot; each series' growth after the warm-up.
+fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
+    let csv = a.out.join(format!("soak-{}.csv", a.transport));
+    let mut f = std::fs::File::create(&csv).unwrap();
+    writeln!(
+        f,
+        "t_s,captures,control_rss_kb,control_fds,learner_rss_kb,learner_fds,shm_bytes"
+    )
+    .unwrap();
+    for s in samples {
+        writeln!(
+            f,
+            "{:.1},{},{},{},{},{},{}",
+            s.t_s, s.captures, s.control.0, s.control.1, s.learner.0, s.learner.1, s.shm
+        )
+        .unwrap();
+    }
+    let series: [(&'static str, fn(&Sample) -> u64); 5] = [
+        ("control_rss", |s| s.control.0),
+        ("control_fds", |s| s.control.1),
+        ("learner_rss", |s| s.learner.0),
+        ("learner_fds", |s| s.learner.1),
+        ("shm", |s| s.shm),
+    ];
+    let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= a.warmup_s).collect();
+    let growth: Vec<(&'static str, f64)> = series
+        .iter()
+        .map(|(name, get)| {
+            let (first, last) = (get(after[0]) as f64, get(after[after.len() - 1]) as f64);
+            (
+                *name,
+                if first > 0.0 {
+                    (last - first) / first
+                } else {
+                    0.0
+                },
+            )
+        })
+        .collect();
+    let last = samples.last().unwrap();
+    let json = serde_json::json!({
+        "transport": a.transport, "seconds": (last.t_s * 10.0).round() / 10.0, "captures": last.captures,
+        "captures_per_s": (last.captures as f64 / last.t_s * 10.0).round() / 10.0,
+        "warmup_s": a.warmup_s,
+        "growth_after_warmup_pct": growth.iter().map(|(n, g)| (n.to_string(), serde_json::json!((g * 1000.0).round() / 10.0))).collect::<serde_json::Map<_, _>>(),
+        "control_rss_mb": last.control.0 / 1024, "learner_rss_mb": last.learner.0 / 1024,
+        "fds": [last.control.1, last.learner.1], "shm_mb": last.shm >> 20,
+        "csv": csv.display().to_string(),
+    });
+    println!("{json}");
+    if let Err(e) = plot(&a.out.join(format!("soak-{}.png", a.transport)), samples, a) {
+        eprintln!("soak-link: no plot: {e:#}");
+    }
+    growth
+}
+
+fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    control_node::plot::register_font();
+    let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (top, bottom) = root.split_vertically(300);
+    let t_max = samples.last().map_or(1.0, |s| s.t_s).max(1.0);
+    let mb = |kb: u64| kb as f64 / 1024.0;
+    let y_max = samples
+        .iter()
+        .map(|s| {
+            mb(s.control.0)
+                .max(mb(s.learner.0))
+                .max(s.shm as f64 / 1048576.0)
+        })
+        .fold(1.0, f64::max)
+        * 1.15;
+    let mut c = ChartBuilder::on(&top)
+        .caption(
+            format!("soak over {}: memory", a.transport),
+            ("sans-serif", 18),
+        )
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..t_max, 0.0..y_max)?;
+    c.configure_mesh().x_desc("s").y_desc("MiB").draw()?;
+    for (name, colour, get) in [
+        (
+            "control-node RSS",
+            RED,
+            (|s: &Sample| s.control.0 as f64 / 1024.0) as fn(&Sample) -> f64,
+        ),
+        ("learner RSS", BLUE, |s: &Sample| {
+            s.learner.0 as f64 / 1024.0
+        }),
+        ("iceoryx2 /dev/shm", GREEN, |s: &Sample| {
+            s.shm as f64 / 1048576.0
+        }),
+    ] {
+        c.draw_series(LineSeries::new(
+            samples.iter().map(|s| (s.t_s, get(s))),
+            colour,
+        ))?
+        .label(name)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+    }
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    let fd_max = samples
+        .iter()
+        .map(|s| s.control.1.max(s.learner.1))
+        .max()
+        .unwrap_or(1) as f64
+        * 1.2;
+    let mut c = ChartBuilder::on(&bottom)
+        .caption("open file descriptors", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..t_max, 0.0..fd_max)?;
+    c.configure_mesh().x_desc("s").draw()?;
+    for (name, colour, get) in [
+        (
+            "control-node",
+            RED,
+            (|s: &Sample| s.control.1 as f64) as fn(&Sample) -> f64,
+        ),
+        ("learner", BLUE, |s: &Sample| s.learner.1 as f64),
+    ] {
+        c.draw_series(LineSeries::new(
+            samples.iter().map(|s| (s.t_s, get(s))),
+            colour,
+        ))?
+        .label(name)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+    }
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}

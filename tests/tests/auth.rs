@@ -1,0 +1,316 @@
+//! Authenticated requests over ROS 2: only a learner holding the cell's key
+//! makes the control node (a real `control-node serve` process, loopback)
+//! move. Unsigned, wrongly signed and replayed requests, sent on the DDS
+//! topics as any peer on the domain could, are refused with a logged reason,
+//! and the arm does not move: the served count in the heartbeat and the next
+//! capture's sequence number say so.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use protocol::auth::CellKeys;
+use protocol::ros2::{
+    ControlRequest, ControlResponse, Heartbeat, Ros2Client, Ros2Config, ServiceHeader,
+    ServiceSample,
+};
+use protocol::{ClientTransport, ControlError, MoveAndCapture, Reply, Request};
+use tests::{bin, small_control_config, tempdir, test_ros_domain, unique_namespace, Proc};
+
+fn key(dir: &Path, name: &str) -> PathBuf {
+    let p = dir.join(name);
+    let out = Command::new(bin("control-node"))
+        .args(["keygen", "--out"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    p
+}
+
+fn serve(dir: &Path, ns: &str, key_file: Option<&Path>) -> Proc {
+    let cfg = small_control_config(dir, 0.0);
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text.push_str(&format!(
+        "\n[ros2]\ndomain_id = {}\nnamespace = \"{ns}\"\ninterfaces = [\"127.0.0.1\"]\n",
+        test_ros_domain()
+    ));
+    if let Some(k) = key_file {
+        text.push_str(&format!("key_file = \"{}\"\n", k.display()));
+    }
+    std::fs::write(&cfg, text).unwrap();
+    let mut c = Command::new(bin("control-node"));
+    c.args(["serve", "--transport", "ros2", "--config"])
+        .arg(&cfg);
+    Proc::spawn(c)
+}
+
+fn config(ns: &str, key_file: Option<&Path>) -> Ros2Config {
+    Ros2Config {
+        key_file: key_file.map(Path::to_path_buf),
+        ..Ros2Config::loopback(test_ros_domain(), ns)
+    }
+}
+
+fn capture(c: &mut Ros2Client, viewpoint_id: u32) -> Result<u64, ControlError> {
+    let r = c.call(
+        &Request::MoveAndCapture(MoveAndCapture {
+            viewpoint_id,
+            timeout_ms: 20_000,
+        }),
+        Duration::from_secs(20),
+    )?;
+    match r.reply? {
+        Reply::Captured(m) => Ok(m.sequence),
+        other => panic!("{other:?}"),
+    }
+}
+
+/// A peer on the domain that writes `Control` requests itself, as anyone
+/// on the arm LAN can, and reads the heartbeat and the replies.
+struct Peer {
+    requests: ros2_client::Publisher<ServiceSample<ControlRequest>>,
+    replies: ros2_client::Subscription<ServiceSample<ControlResponse>>,
+    heartbeat: ros2_client::Subscription<Heartbeat>,
+    _node: ros2_client::Node,
+    sequence: u32,
+}
+
+impl Peer {
+    fn join(config: &Ros2Config) -> Peer {
+        let (context, mut node) = protocol::ros2::join(config, "peer").unwrap();
+        let (rq, rr) = protocol::ros2::service_topics(&context, config).unwrap();
+        let qos = protocol::ros2::reliable(8);
+        let requests = node.create_publisher(&rq, Some(qos.clone())).unwrap();
+        let replies = node.create_subscription(&rr, Some(qos)).unwrap();
+        let heartbeat = protocol::ros2::subscription(
+            &mut node,
+            &format!("{}/heartbeat", config.namespace),
+            ("prefview_interfaces", "Heartbeat"),
+            protocol::ros2::best_effort(),
+        )
+        .unwrap();
+        Peer {
+            requests,
+            replies,
+            heartbeat,
+            _node: node,
+            sequence: 0,
+        }
+    }
+
+    /// The first heartbeat heard from now on that `ok` accepts (10 s at most).
+    fn beat(&mut self, ok: impl Fn(&Heartbeat) -> bool) -> Heartbeat {
+        while let Ok(Some(_)) = self.heartbeat.take() {}
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            while let Ok(Some((b, _))) = self.heartbeat.take() {
+                if ok(&b) {
+                    return b;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        panic!("no such heartbeat within 10 s");
+    }
+
+    /// Sends `r` (resending it until the control node has matched us, as a
+    /// learner does) and returns the reply, or `None` when none comes in `wait`.
+    fn send(&mut self, r: &ControlRequest, wait: Duration) -> Option<ControlResponse> {
+        self.sequence += 1;
+        let sample = ServiceSample {
+            header: ServiceHeader {
+                guid_second_half: [9; 8],
+                sequence_number_high: 0,
+                sequence_number_low: self.sequence,
+            },
+            body: r.clone(),
+        };
+        let deadline = Instant::now() + wait;
+        let mut sent = Instant::now() - Duration::from_secs(1);
+        while Instant::now() < deadline {
+            // Until the control node has matched us a sample can be lost:
+            // say it again each second, as a learner does (a resend is not served twice).
+            if sent.elapsed() >= Duration::from_secs(1) {
+                self.requests.publish(sample.clone()).unwrap();
+                sent = Instant::now();
+            }
+            while let Ok(Some((s, _))) = self.replies.take() {
+                if s.body.client_id == r.client_id && s.body.request_id == r.request_id {
+                    return Some(s.body);
+                }
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        None
+    }
+}
+
+fn request(client_id: u64, request_id: u64, what: &str, viewpoint_id: u32) -> ControlRequest {
+    ControlRequest {
+        client_id,
+        request_id,
+        request: what.into(),
+        viewpoint_id,
+        timeout_ms: 20_000,
+        auth: vec![],
+    }
+}
+
+fn unauthorized(r: &ControlResponse) -> String {
+    assert!(!r.ok, "{r:?}");
+    let e: ControlError = postcard::from_bytes(&r.reply).unwrap();
+    assert!(matches!(e, ControlError::Unauthorized { .. }), "{e:?}");
+    e.to_string()
+}
+
+#[test]
+fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
+    let dir = tempdir("auth");
+    let cell = key(&dir, "cell.key");
+    let other = key(&dir, "other.key");
+    let ns = unique_namespace("auth");
+    let mut control = serve(&dir, &ns, Some(&cell));
+    control.wait_for_line(
+        "only requests signed with the cell's key",
+        Duration::from_secs(30),
+    );
+
+    // The learner with the key: served.
+    let mut learner =
+        Ros2Client::connect(&config(&ns, Some(&cell)), Duration::from_secs(20)).unwrap();
+    // Sequence numbers count the control node's captures from 0.
+    assert_eq!(capture(&mut learner, 0).unwrap(), 0);
+
+    // A learner without a key, and one with another cell's key: refused, named.
+    for (who, key_file, says) in [
+        ("no key", None, "it is not signed"),
+        (
+            "another cell's key",
+            Some(other.as_path()),
+            "does not verify",
+        ),
+    ] {
+        let mut c = Ros2Client::connect(&config(&ns, key_file), Duration::from_secs(20)).unwrap();
+        let e = capture(&mut c, 1).expect_err(who).to_string();
+        assert!(
+            e.contains("not authorised") && e.contains(says),
+            "{who}: {e}"
+        );
+    }
+    // Nothing moved: the next capture is the second.
+    assert_eq!(capture(&mut learner, 2).unwrap(), 1);
+
+    // The learner lets go of the arm, so another key holder may take it.
+    let released = learner
+        .call(&Request::Release, Duration::from_secs(10))
+        .unwrap();
+    assert!(matches!(released.reply, Ok(Reply::Released { held: true })));
+
+    // A peer writing its own requests, signed with the key, for this instance.
+    let keys = CellKeys::load(&cell).unwrap();
+    let mut peer = Peer::join(&config(&ns, None));
+    let beat = peer.beat(|_| true);
+    let served = beat.requests_received;
+    let sign = |mut r: ControlRequest, instance: u64| {
+        r.auth = keys.sign(instance, &r.fields());
+        r
+    };
+    let recorded = sign(request(77, 1, "move_and_capture", 3), beat.instance_id);
+    let reply = peer
+        .send(&recorded, Duration::from_secs(20))
+        .expect("a signed request is served");
+    assert!(reply.ok, "{reply:?}");
+
+    // The same bytes again (a replay of what was seen on the wire): not served.
+    assert!(peer.send(&recorded, Duration::from_secs(2)).is_none());
+    // A changed field under the recorded tag: refused.
+    let mut changed = recorded.clone();
+    changed.viewpoint_id = 4;
+    changed.request_id = 2;
+    let e = unauthorized(&peer.send(&changed, Duration::from_secs(10)).unwrap());
+    assert!(e.contains("does not verify"), "{e}");
+    // Ids far ahead, then one from below the window: refused.
+    let width = protocol::auth::ReplayWindow::WIDTH;
+    for id in 100..=100 + width {
+        let r = sign(request(77, id, "ping", 0), beat.instance_id);
+        assert!(peer.send(&r, Duration::from_secs(10)).unwrap().ok);
+    }
+    let old = sign(request(77, 5, "move_and_capture", 4), beat.instance_id);
+    assert!(peer.send(&old, Duration::from_secs(2)).is_none());
+    control.wait_for_line("older than the last 64", Duration::from_secs(5));
+    let r = sign(request(77, 1000, "release", 0), beat.instance_id);
+    assert!(peer.send(&r, Duration::from_secs(10)).unwrap().ok);
+
+    // Served: the recorded move once, the pings, the release; nothing else.
+    let expected = served + 1 + (width + 1) + 1;
+    let after = peer.beat(|b| b.requests_received >= expected);
+    assert_eq!(after.requests_received, expected);
+    assert_eq!(
+        capture(&mut learner, 5).unwrap(),
+        3,
+        "the replays moved the arm"
+    );
+
+    // After a restart the recorded request is refused: another instance.
+    drop(learner);
+    let (_, out) = {
+        control.signal(libc::SIGTERM);
+        control.finish(Duration::from_secs(20))
+    };
+    assert!(out.contains("refused"), "{out}");
+    let mut control = serve(&dir, &ns, Some(&cell));
+    control.wait_for_line(
+        "only requests signed with the cell's key",
+        Duration::from_secs(30),
+    );
+    peer.beat(|b| b.instance_id != beat.instance_id);
+    let e = unauthorized(
+        &peer
+            .send(&recorded, Duration::from_secs(20))
+            .expect("refused, not dropped"),
+    );
+    assert!(
+        e.contains("recorded before this control node started"),
+        "{e}"
+    );
+    let now = peer.beat(|b| b.instance_id != beat.instance_id);
+    assert_eq!(now.requests_received, 0, "the restarted node served it");
+    control.signal(libc::SIGTERM);
+    let (_, out) = control.finish(Duration::from_secs(20));
+    assert!(
+        out.contains("request 'move_and_capture' refused") && out.contains("the arm does not move"),
+        "{out}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_key_file_others_can_read_is_refused_at_start_naming_the_fix() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempdir("auth-mode");
+    let cell = key(&dir, "cell.key");
+    std::fs::set_permissions(&cell, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let (status, out) =
+        serve(&dir, &unique_namespace("authmode"), Some(&cell)).finish(Duration::from_secs(30));
+    assert_eq!(status.code(), Some(2), "{out}");
+    assert!(
+        out.contains("can be read by everyone") && out.contains("chmod 600"),
+        "{out}"
+    );
+    // keygen never overwrites a key.
+    let again = Command::new(bin("control-node"))
+        .args(["keygen", "--out"])
+        .arg(&cell)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    // Without a key the control node warns that anyone may move the arm.
+    let mut open = serve(&dir, &unique_namespace("authnone"), None);
+    open.wait_for_line("WITHOUT authentication", Duration::from_secs(30));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,302 @@
+//! The fault matrix, bounded: both nodes as real processes over iceoryx2
+//! (`learner-node session` + `control-node serve`), hit by hangs (SIGSTOP of
+//! either node, shorter and longer than `link.move_timeout_s`) and by SIGKILL
+//! of the learner, the control node or both at seeded random moments of a
+//! session, restarted each time. After every case:
+//!
+//! - the session completes, with exactly the configured questions answered;
+//! - every answer in the store is in the recording once, and no other;
+//! - no PrefView process of the case is left running;
+//! - no iceoryx2 resource is left in /dev/shm or /tmp/iceoryx2 once both
+//!   nodes have exited.
+//!
+//! The seed is printed; `PREFVIEW_FAULT_SEED=N` replays a run and
+//! `PREFVIEW_FAULT_KILLS=N` sets how many kills the random case makes
+//! (default 4; `scripts/faults` runs the long matrix).
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use tests::{bin, small_control_config, small_learner_config, tempdir, unique_prefix, Proc};
+
+/// One case at a time: the leftover check compares iceoryx2's files before and after.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// iceoryx2's files: its shared memory in /dev/shm and its state under /tmp/iceoryx2.
+fn iceoryx2_files() -> BTreeSet<PathBuf> {
+    let mut out = BTreeSet::new();
+    if let Ok(d) = std::fs::read_dir("/dev/shm") {
+        out.extend(d.flatten().map(|e| e.path()).filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("iox2"))
+        }));
+    }
+    let mut todo = vec![PathBuf::from("/tmp/iceoryx2")];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                todo.push(p);
+            } else {
+                out.insert(p);
+            }
+        }
+    }
+    out
+}
+
+struct Case {
+    name: String,
+    dir: PathBuf,
+    prefix: String,
+    control_cfg: PathBuf,
+    learner_cfg: PathBuf,
+    before: BTreeSet<PathBuf>,
+    /// What each learner run printed, for the failure message.
+    log: Vec<String>,
+}
+
+impl Case {
+    fn new(name: &str, time_scale: f64, extra_learner: &str) -> Case {
+        let dir = tempdir(&format!("faults-{name}"));
+        let learner_cfg = small_learner_config(&dir, 3);
+        let mut text = std::fs::read_to_string(&learner_cfg).unwrap();
+        text = text.replace("[link]\n", &format!("[link]\n{extra_learner}"));
+        std::fs::write(&learner_cfg, text).unwrap();
+        Case {
+            name: name.into(),
+            prefix: unique_prefix(&format!("faults-{name}")),
+            control_cfg: small_control_config(&dir, time_scale),
+            learner_cfg,
+            before: iceoryx2_files(),
+            log: vec![],
+            dir,
+        }
+    }
+
+    fn session(&self) -> PathBuf {
+        self.dir.join("s")
+    }
+
+    fn control(&self) -> Proc {
+        let mut c = Command::new(bin("control-node"));
+        c.args(["serve", "--prefix", &self.prefix, "--config"])
+            .arg(&self.control_cfg);
+        let mut p = Proc::spawn(c);
+        p.wait_for_line("control-node serving", Duration::from_secs(30));
+        p
+    }
+
+    fn learner(&self) -> Proc {
+        let mut c = Command::new(bin("learner-node"));
+        c.args(["session", "--prefix", &self.prefix, "--session-dir"])
+            .arg(self.session())
+            .arg("--config")
+            .arg(&self.learner_cfg);
+        Proc::spawn(c)
+    }
+
+    /// Runs the learner to its end (restarting it once if a fault made it
+    /// give up) and checks everything the matrix promises.
+    fn complete(&mut self, learner: Proc, control: Proc) {
+        let (status, out) = learner.finish(Duration::from_secs(300));
+        self.log.push(out);
+        if !status.success() {
+            let (status, out) = self.learner().finish(Duration::from_secs(300));
+            self.log.push(out);
+            assert!(
+                status.success(),
+                "{}: the restarted session failed:\n{}",
+                self.name,
+                self.log.join("\n----\n")
+            );
+        }
+        control.signal(libc::SIGTERM);
+        let (status, out) = control.finish(Duration::from_secs(30));
+        assert!(
+            status.success(),
+            "{}: the control node did not stop cleanly: {out}",
+            self.name
+        );
+        self.check();
+    }
+
+    fn check(&self) {
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(self.session().join("report.json")).unwrap(),
+        )
+        .unwrap();
+        // small_learner_config: 4 initial questions, then 2 in its one round.
+        assert_eq!(report["preference_queries"], 6, "{}: {report}", self.name);
+        let store =
+            learner_node::store::Store::open(&self.session().join("preferences.sqlite")).unwrap();
+        let stored: Vec<String> = store
+            .preferences()
+            .unwrap()
+            .into_iter()
+            .map(|p| p.pair)
+            .collect();
+        assert_eq!(stored.len(), 6, "{}: {stored:?}", self.name);
+        let rec = learner_node::record::read(&self.session().join("session.mcap")).unwrap();
+        assert!(rec.complete, "{}: {:?}", self.name, rec.damage);
+        let recorded: Vec<String> = rec
+            .messages
+            .iter()
+            .filter(|m| m.channel.topic == learner_node::record::PREFERENCE_TOPIC)
+            .map(|m| {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                v["preference"]["pair"].as_str().unwrap().to_string()
+            })
+            .collect();
+        let unique: BTreeSet<_> = recorded.iter().collect();
+        assert_eq!(
+            unique.len(),
+            recorded.len(),
+            "{}: an answer recorded twice: {recorded:?}",
+            self.name
+        );
+        assert_eq!(
+            unique,
+            stored.iter().collect::<BTreeSet<_>>(),
+            "{}: the store and the recording disagree",
+            self.name
+        );
+        // No process of this case left.
+        let left = Command::new("pgrep")
+            .args(["-f", &self.prefix])
+            .output()
+            .unwrap();
+        assert!(
+            left.stdout.is_empty(),
+            "{}: still running: {}",
+            self.name,
+            String::from_utf8_lossy(&left.stdout)
+        );
+        // Nothing of iceoryx2's left behind once both nodes are gone.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let new: Vec<_> = iceoryx2_files().difference(&self.before).cloned().collect();
+            if new.is_empty() {
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{}: iceoryx2 resources left after both nodes exited: {new:?}",
+                self.name
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn stop(p: &Proc, sig: i32) {
+    unsafe {
+        libc::kill(p.child.id() as i32, sig);
+    }
+}
+
+#[test]
+fn a_control_node_stopped_shorter_than_the_move_timeout_delays_the_session_only() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut case = Case::new("stop-short", 1.0, "");
+    let control = case.control();
+    let learner = case.learner();
+    tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
+    stop(&control, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(5));
+    stop(&control, libc::SIGCONT);
+    case.complete(learner, control);
+}
+
+#[test]
+fn a_control_node_stopped_past_the_move_timeout_pauses_the_session_until_it_continues() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut case = Case::new("stop-long", 1.0, "move_timeout_s = 2.0\n");
+    let control = case.control();
+    let mut learner = case.learner();
+    tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
+    stop(&control, libc::SIGSTOP);
+    learner.wait_for_line(
+        "session is paused until it is back",
+        Duration::from_secs(20),
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    stop(&control, libc::SIGCONT);
+    learner.wait_for_line("control node is back", Duration::from_secs(30));
+    case.complete(learner, control);
+}
+
+#[test]
+fn a_learner_stopped_mid_move_carries_on_when_continued() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut case = Case::new("stop-learner", 1.0, "");
+    let control = case.control();
+    let learner = case.learner();
+    tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
+    stop(&learner, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(4));
+    stop(&learner, libc::SIGCONT);
+    case.complete(learner, control);
+}
+
+/// SIGKILL of the learner, the control node or both at seeded random moments
+/// (whatever stage the session is in then: exploring, reconstructing,
+/// training, evaluating, writing), each restarted, until the session is done.
+#[test]
+fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let seed: u64 = std::env::var("PREFVIEW_FAULT_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| rand::rng().random());
+    let kills: usize = std::env::var("PREFVIEW_FAULT_KILLS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(4);
+    println!("fault matrix: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it), {kills} kills");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut case = Case::new("kills", 0.0, "");
+    let mut control = case.control();
+    let mut learner = case.learner();
+    let mut done = 0;
+    let mut plan = vec![];
+    while done < kills {
+        let after = Duration::from_millis(rng.random_range(1_000..12_000));
+        let who = ["learner", "control node", "both"][rng.random_range(0..3)];
+        plan.push(format!("{who} at {:.1} s", after.as_secs_f64()));
+        let started = Instant::now();
+        while started.elapsed() < after {
+            if learner.child.try_wait().unwrap().is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        if learner.child.try_wait().unwrap().is_some() {
+            // The session ended before this kill: it is complete.
+            break;
+        }
+        let kill_learner = who != "control node";
+        if kill_learner {
+            learner.signal(libc::SIGKILL);
+            let _ = learner.child.wait();
+        }
+        if who != "learner" {
+            control.signal(libc::SIGKILL);
+            let _ = control.finish(Duration::from_secs(10));
+            control = case.control();
+        }
+        if kill_learner {
+            let dead = std::mem::replace(&mut learner, case.learner());
+            let (_, out) = dead.finish(Duration::from_secs(10));
+            case.log.push(out);
+        }
+        done += 1;
+    }
+    println!("fault matrix: seed {seed}: {}", plan.join(", "));
+    case.complete(learner, control);
+}
