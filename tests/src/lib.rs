@@ -117,6 +117,13 @@ impl Proc {
         }
     }
 
+    /// Takes in the lines printed so far, without waiting.
+    pub fn poll_lines(&mut self) {
+        while let Ok(line) = self.lines.try_recv() {
+            self.seen.push(line);
+        }
+    }
+
     /// Waits for the process to exit (killing it after `timeout`) and returns its status and all output.
     pub fn finish(mut self, timeout: Duration) -> (std::process::ExitStatus, String) {
         let deadline = Instant::now() + timeout;

@@ -12,7 +12,7 @@
 //!
 //! The seed is printed; `PREFVIEW_FAULT_SEED=N` replays a run and
 //! `PREFVIEW_FAULT_KILLS=N` sets how many kills the random case makes
-//! (default 4; `scripts/faults` runs the long matrix).
+//! (default 6).
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -216,7 +216,9 @@ fn a_control_node_stopped_shorter_than_the_move_timeout_delays_the_session_only(
 #[test]
 fn a_control_node_stopped_past_the_move_timeout_pauses_the_session_until_it_continues() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let mut case = Case::new("stop-long", 1.0, "move_timeout_s = 2.0\n");
+    // Moves of the real-time simulated arm take a few seconds: 10 s is past
+    // any of them, and the stop lasts longer than that.
+    let mut case = Case::new("stop-long", 1.0, "move_timeout_s = 10.0\n");
     let control = case.control();
     let mut learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
@@ -257,16 +259,17 @@ fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
     let kills: usize = std::env::var("PREFVIEW_FAULT_KILLS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(4);
+        .unwrap_or(6);
     println!("fault matrix: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it), {kills} kills");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut case = Case::new("kills", 0.0, "");
+    // Moves at a third of real time: a session long enough for every kill.
+    let mut case = Case::new("kills", 0.3, "");
     let mut control = case.control();
     let mut learner = case.learner();
     let mut done = 0;
     let mut plan = vec![];
     while done < kills {
-        let after = Duration::from_millis(rng.random_range(1_000..12_000));
+        let after = Duration::from_millis(rng.random_range(300..6_000));
         let who = ["learner", "control node", "both"][rng.random_range(0..3)];
         plan.push(format!("{who} at {:.1} s", after.as_secs_f64()));
         let started = Instant::now();
@@ -280,6 +283,20 @@ fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
             // The session ended before this kill: it is complete.
             break;
         }
+        // Where the session was: its last line (exploring, training, ...).
+        learner.poll_lines();
+        let stage = learner
+            .seen
+            .last()
+            .map(|l| {
+                let msg = ["INFO ", "WARN ", "ERROR "]
+                    .iter()
+                    .find_map(|lvl| l.split_once(lvl).map(|(_, m)| m))
+                    .unwrap_or(l);
+                msg.chars().take(60).collect::<String>()
+            })
+            .unwrap_or_else(|| "starting".into());
+        plan.last_mut().unwrap().push_str(&format!(" ({stage})"));
         let kill_learner = who != "control node";
         if kill_learner {
             learner.signal(libc::SIGKILL);
