@@ -494,25 +494,41 @@ pub fn service_topics(
 ) -> Result<(rustdds::Topic, rustdds::Topic), ControlError> {
     let types = expected_types(config);
     Ok((
-        dds_topic(context, &types[0].0, &types[0].1, &reliable(8))?,
-        dds_topic(context, &types[1].0, &types[1].1, &reliable(8))?,
+        dds_topic(context, &types[0].0, &types[0].1, SERVICE_DEPTH)?,
+        dds_topic(context, &types[1].0, &types[1].1, SERVICE_DEPTH)?,
     ))
 }
 
+/// Samples the service's topics keep (history and cache).
+const SERVICE_DEPTH: i32 = 8;
+
 /// A topic by its DDS name and DDS type name (services' `rq`/`rr` topics,
-/// whose `srv` type names ros2-client's `MessageTypeName` cannot spell).
+/// whose `srv` type names ros2-client's `MessageTypeName` cannot spell):
+/// reliable, keep-last `depth`, and at most `depth` samples in RustDDS's
+/// cache. Without that limit RustDDS keeps 64 samples per topic whatever the
+/// history (its default resource limit): 64 capture replies, 77 MB at
+/// 640×480 and 300 MB at 1280×720, held by each end (seen in `soak-link`:
+/// the learner's memory grew by a frame per capture up to the 64th).
 fn dds_topic(
     context: &Context,
     dds_name: &str,
     dds_type: &str,
-    qos: &QosProfile,
+    depth: i32,
 ) -> Result<rustdds::Topic, ControlError> {
+    let limits = rustdds::QosPolicyBuilder::new()
+        .resource_limits(rustdds::policy::ResourceLimits {
+            max_samples: depth,
+            max_instances: 1,
+            max_samples_per_instance: depth,
+        })
+        .build();
+    let qos = rustdds::QosPolicies::from(reliable(depth as usize)).modify_by(&limits);
     context
         .domain_participant()
         .create_topic(
             dds_name.to_string(),
             dds_type.to_string(),
-            &qos.into(),
+            &qos,
             rustdds::TopicKind::NoKey,
         )
         .map_err(ros_err(format!("cannot create DDS topic {dds_name}")))
@@ -762,13 +778,19 @@ impl Ros2Client {
         )?;
         let (rq, rr) = service_topics(&context, config)?;
         let requests = node
-            .create_publisher::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
+            .create_publisher::<ServiceSample<ControlRequest>>(
+                &rq,
+                Some(reliable(SERVICE_DEPTH as usize)),
+            )
             .map_err(ros_err(format!(
                 "cannot create the client of {}",
                 config.topic("control")
             )))?;
         let replies = node
-            .create_subscription::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
+            .create_subscription::<ServiceSample<ControlResponse>>(
+                &rr,
+                Some(reliable(SERVICE_DEPTH as usize)),
+            )
             .map_err(ros_err(format!(
                 "cannot create the client of {}",
                 config.topic("control")
@@ -1216,10 +1238,16 @@ impl ServerEndpoints {
         let (rq, rr) = service_topics(&context, config)?;
         let what = || format!("cannot create the service {}", config.topic("control"));
         let requests = node
-            .create_subscription::<ServiceSample<ControlRequest>>(&rq, Some(reliable(8)))
+            .create_subscription::<ServiceSample<ControlRequest>>(
+                &rq,
+                Some(reliable(SERVICE_DEPTH as usize)),
+            )
             .map_err(ros_err(what()))?;
         let replies = node
-            .create_publisher::<ServiceSample<ControlResponse>>(&rr, Some(reliable(8)))
+            .create_publisher::<ServiceSample<ControlResponse>>(
+                &rr,
+                Some(reliable(SERVICE_DEPTH as usize)),
+            )
             .map_err(ros_err(what()))?;
         let camera_pose = publisher(
             &mut node,
