@@ -475,6 +475,13 @@ fn main() {
         _ => {}
     }
     // `cargo bench` passes --bench; nothing else to parse.
+    // PREFVIEW_LINK_ONLY=auth: only the authentication rows (a minute).
+    if std::env::var("PREFVIEW_LINK_ONLY").as_deref() == Ok("auth") {
+        for row in bench_auth() {
+            println!("{row}");
+        }
+        return;
+    }
     let shm = bench_shm();
     let tcp = bench_tcp();
     let ros = bench_ros2();

@@ -23,12 +23,25 @@ pub(super) fn safe_prefix(buf: &[u8]) -> (usize, Option<String>) {
         let opcode = head[0];
         let len = u64::from_le_bytes(head[1..9].try_into().unwrap());
         let start = at + 9;
-        let Some(end) = usize::try_from(len).ok().and_then(|l| start.checked_add(l)) else {
+        let body = usize::try_from(len)
+            .ok()
+            .and_then(|l| start.checked_add(l))
+            .and_then(|end| buf.get(start..end));
+        let Some(body) = body else {
+            // The reader streams a chunk's records before the chunk is whole:
+            // a chunk that runs past the end is not handed to it at all.
+            if opcode == 0x06 {
+                return (
+                    at,
+                    Some(format!(
+                        "record {} (a chunk) at byte {at} claims {len} bytes, past the end of the file; the records before it are read",
+                        n + 1
+                    )),
+                );
+            }
             break;
         };
-        let Some(body) = buf.get(start..end) else {
-            break;
-        };
+        let end = start + body.len();
         if let Err(why) = check_record(opcode, body, 0) {
             return (
                 at,
@@ -250,6 +263,21 @@ mod tests {
         let c = channel(None);
         file.extend_from_slice(&c[..c.len() - 2]);
         assert_eq!(safe_prefix(&file), (file.len(), None));
+    }
+
+    #[test]
+    fn a_chunk_that_runs_past_the_end_is_not_read_at_all() {
+        // What the fuzzer found: mcap reads a chunk's records as they stream
+        // in, so a cut-off chunk's Channel claiming a huge topic was reserved.
+        let mut file = b"\x89MCAP0\r\n".to_vec();
+        file.extend(record(0x01, &[string("ros2"), string("prefview")].concat()));
+        let at = file.len();
+        file.push(0x06);
+        file.extend_from_slice(&(u64::MAX / 4).to_le_bytes());
+        file.extend(channel(Some(u32::MAX)));
+        let (end, why) = safe_prefix(&file);
+        assert_eq!(end, at);
+        assert!(why.unwrap().contains("(a chunk) at byte"));
     }
 
     #[test]
