@@ -326,8 +326,11 @@ pub fn record_check(data: &[u8]) {
     }
 }
 
+/// A target's body.
+pub type Target = fn(&[u8]);
+
 /// Every target by name, for the replay test.
-pub const TARGETS: [(&str, fn(&[u8])); 9] = [
+pub const TARGETS: [(&str, Target); 9] = [
     ("shm_request", shm_request),
     ("shm_response", shm_response),
     ("ros2_request", ros2_request),

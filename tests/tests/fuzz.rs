@@ -586,7 +586,7 @@ fn mutation_run(target: &str) {
             break;
         }
         // Keep a few mutants as parents too, so the run walks away from the seeds.
-        if runs % 64 == 0 && pool.len() < 4096 {
+        if runs.is_multiple_of(64) && pool.len() < 4096 {
             pool.push(input);
         }
     }

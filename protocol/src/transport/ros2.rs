@@ -1157,7 +1157,7 @@ impl Ros2Server {
     /// at once. Nothing is done with it.
     fn refuse(&mut self, header: ServiceHeader, message: &ControlRequest, why: String) {
         self.refused += 1;
-        if self.refused <= 10 || self.refused % 100 == 0 {
+        if self.refused <= 10 || self.refused.is_multiple_of(100) {
             tracing::warn!(
                 client = format!("{:016x}", message.client_id),
                 request = message.request_id,

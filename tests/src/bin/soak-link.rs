@@ -235,7 +235,8 @@ fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
         )
         .unwrap();
     }
-    let series: [(&'static str, fn(&Sample) -> u64); 5] = [
+    type Series = (&'static str, fn(&Sample) -> u64);
+    let series: [Series; 5] = [
         ("control_rss", |s| s.control.0),
         ("control_fds", |s| s.control.1),
         ("learner_rss", |s| s.learner.0),
