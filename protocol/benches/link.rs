@@ -337,14 +337,14 @@ fn ros2_config_from_args() -> Ros2Config {
 }
 
 const PINGS: usize = 2000;
+/// Rounds of each configuration, taken in turn (off, on, off, on, ...), so
+/// that a change in the machine's load falls on both alike.
+const AUTH_ROUNDS: usize = 5;
 
-/// Small requests back to back (`ping`): what signing and verifying each
-/// request costs shows here, not behind a 900 KB image.
-fn ping_rate(config: &Ros2Config, label: &str) -> serde_json::Value {
-    let mut client = ros2_client(config);
-    for _ in 0..100 {
-        client.liveness().expect("ping");
-    }
+/// `PINGS` small requests back to back (`ping`): what signing and verifying
+/// each request costs shows here, not behind a 900 KB image. Requests per
+/// second and the round trips (µs).
+fn ping_round(client: &mut ControlClient<Ros2Client>) -> (f64, Vec<f64>) {
     let mut rtt = Vec::with_capacity(PINGS);
     let wall = Instant::now();
     for _ in 0..PINGS {
@@ -352,15 +352,13 @@ fn ping_rate(config: &Ros2Config, label: &str) -> serde_json::Value {
         client.liveness().expect("ping");
         rtt.push(t.elapsed().as_secs_f64() * 1e6);
     }
-    let rate = PINGS as f64 / wall.elapsed().as_secs_f64();
-    rtt.sort_by(f64::total_cmp);
-    serde_json::json!({"transport": label, "request": "ping", "requests_per_s": rate.round(),
-        "p50_us": rtt[PINGS / 2].round(), "p99_us": rtt[PINGS * 99 / 100].round()})
+    (PINGS as f64 / wall.elapsed().as_secs_f64(), rtt)
 }
 
 /// Requests per second over ROS 2 loopback with authentication off and on
-/// (one control node each, measured in turn in this run), and the HMAC's own
-/// cost per request (sign on the learner plus verify on the control node).
+/// (a control node each, both running, measured in alternating rounds in
+/// this run), and the HMAC's own cost per request (sign on the learner plus
+/// verify on the control node).
 fn bench_auth() -> Vec<serde_json::Value> {
     let domain = (100 + std::process::id() % 100).to_string();
     let dir = std::env::temp_dir().join(format!("prefview-bench-key-{}", std::process::id()));
@@ -369,22 +367,55 @@ fn bench_auth() -> Vec<serde_json::Value> {
     let _ = std::fs::remove_file(&key);
     protocol::auth::CellKeys::generate(&key).unwrap();
     let key_arg = key.to_string_lossy().into_owned();
-    let mut rows = vec![];
-    for (label, with_key) in [
-        ("ros2-loopback-auth-off", false),
-        ("ros2-loopback-auth-on", true),
-    ] {
+    let mut peers = vec![];
+    let mut clients = vec![];
+    for with_key in [false, true] {
         let ns = format!("/prefview_bench_auth_{}_{with_key}", std::process::id());
         let mut args = vec![domain.as_str(), ns.as_str(), "127.0.0.1"];
         if with_key {
             args.push(&key_arg);
         }
-        let (_peer, ready) = spawn_peer_in(None, "ros2", &args);
+        let (peer, ready) = spawn_peer_in(None, "ros2", &args);
         assert_eq!(ready, "ready");
+        peers.push(peer);
         let mut config = Ros2Config::loopback(domain.parse().unwrap(), ns.as_str());
         config.key_file = with_key.then(|| key.clone());
-        rows.push(ping_rate(&config, label));
+        let mut client = ros2_client(&config);
+        for _ in 0..200 {
+            client.liveness().expect("ping");
+        }
+        clients.push(client);
     }
+    let mut rates = [vec![], vec![]];
+    let mut rtts = [vec![], vec![]];
+    for _ in 0..AUTH_ROUNDS {
+        for (i, client) in clients.iter_mut().enumerate() {
+            let (rate, rtt) = ping_round(client);
+            rates[i].push(rate);
+            rtts[i].extend(rtt);
+        }
+    }
+    let mut rows = vec![];
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    for (i, label) in ["ros2-loopback-auth-off", "ros2-loopback-auth-on"]
+        .iter()
+        .enumerate()
+    {
+        let rate = median(&mut rates[i]);
+        let r = &mut rtts[i];
+        r.sort_by(f64::total_cmp);
+        rows.push(
+            serde_json::json!({"transport": label, "request": "ping", "rounds": AUTH_ROUNDS,
+            "requests_per_s_median": rate.round(),
+            "requests_per_s_rounds": rates[i].iter().map(|x| x.round()).collect::<Vec<_>>(),
+            "p50_us": r[r.len() / 2].round(), "p99_us": r[r.len() * 99 / 100].round()}),
+        );
+    }
+    drop(clients);
+    drop(peers);
     let keys = protocol::auth::CellKeys::load(&key).unwrap();
     let request = protocol::ros2::ControlRequest {
         client_id: 1,
@@ -403,9 +434,9 @@ fn bench_auth() -> Vec<serde_json::Value> {
     }
     assert_eq!(ok, n as usize);
     rows.push(serde_json::json!({"hmac_sign_and_verify_us": (t.elapsed().as_secs_f64() * 1e6 / n as f64 * 100.0).round() / 100.0}));
-    let rate = |i: usize| rows[i]["requests_per_s"].as_f64().unwrap();
+    let rate = |i: usize| rows[i]["requests_per_s_median"].as_f64().unwrap();
     let ratio = rate(1) / rate(0);
-    rows.push(serde_json::json!({"ratio": "ping requests/s, auth on / off", "value": (ratio * 100.0).round() / 100.0}));
+    rows.push(serde_json::json!({"ratio": "ping requests/s (medians), auth on / off", "value": (ratio * 100.0).round() / 100.0}));
     let _ = std::fs::remove_dir_all(&dir);
     rows
 }

@@ -91,15 +91,31 @@ impl<'a> Body<'a> {
         let n = self.u32(what)?;
         self.take(n, what)
     }
-    /// A map of string to string: u32 byte length, then the pairs.
-    fn string_map(&mut self, what: &str) -> Result<(), String> {
-        let inner = self.bytes32(what)?;
-        let mut m = Body { b: inner, at: 0 };
-        while m.at < inner.len() {
-            m.bytes32(what)?;
-            m.bytes32(what)?;
+    /// A map or array as mcap 0.26 reads it: a u32 byte length, then
+    /// entries read while fewer than that many bytes were consumed, from the
+    /// record itself. An entry may run past the declared length, and the
+    /// fields after it are then read from where it ended, as mcap does.
+    fn entries(
+        &mut self,
+        what: &str,
+        mut entry: impl FnMut(&mut Self) -> Result<(), String>,
+    ) -> Result<(), String> {
+        let declared = self.u32(what)?;
+        let start = self.at;
+        while ((self.at - start) as u64) < declared {
+            entry(self)?;
         }
         Ok(())
+    }
+    fn string_map(&mut self, what: &str) -> Result<(), String> {
+        self.entries(what, |m| {
+            m.bytes32(what)?;
+            m.bytes32(what).map(|_| ())
+        })
+    }
+    /// A map or array of fixed-size entries (`size` bytes each).
+    fn fixed_entries(&mut self, what: &str, size: u64) -> Result<(), String> {
+        self.entries(what, |m| m.take(size, what).map(|_| ()))
     }
 }
 
@@ -161,12 +177,12 @@ fn check_record(opcode: u8, body: &[u8], depth: u8) -> Result<(), String> {
         // Message index: channel, then (time, offset) pairs.
         0x07 => {
             r.fixed(2)?;
-            r.bytes32("message index")?;
+            r.fixed_entries("message index", 16)?;
         }
         // Chunk index: times, offsets, index offsets, compression, sizes.
         0x08 => {
             r.fixed(32)?;
-            r.bytes32("message index offsets")?;
+            r.fixed_entries("message index offsets", 10)?;
             r.fixed(8)?;
             r.bytes32("compression")?;
             r.fixed(16)?;
@@ -189,7 +205,7 @@ fn check_record(opcode: u8, body: &[u8], depth: u8) -> Result<(), String> {
         // Statistics: counts and times, then per-channel counts.
         0x0b => {
             r.fixed(42)?;
-            r.bytes32("channel message counts")?;
+            r.fixed_entries("channel message counts", 10)?;
         }
         // Metadata: name, map.
         0x0c => {
@@ -278,6 +294,24 @@ mod tests {
         let (end, why) = safe_prefix(&file);
         assert_eq!(end, at);
         assert!(why.unwrap().contains("(a chunk) at byte"));
+    }
+
+    #[test]
+    fn a_map_is_read_as_mcap_reads_it_past_its_declared_length() {
+        // What the fuzzer found next: a chunk index whose offsets map claims
+        // 1 byte; mcap reads one 10-byte entry, so the compression string
+        // that follows starts 9 bytes later than the declared length says.
+        let mut b = vec![0u8; 32];
+        b.extend_from_slice(&1u32.to_le_bytes());
+        b.extend_from_slice(&[0u8; 10]);
+        b.extend_from_slice(&[0u8; 8]);
+        b.extend_from_slice(&u32::MAX.to_le_bytes());
+        b.extend_from_slice(&[0u8; 16]);
+        let mut file = b"\x89MCAP0\r\n".to_vec();
+        file.extend(record(0x08, &b));
+        let (end, why) = safe_prefix(&file);
+        assert_eq!(end, 8);
+        assert!(why.unwrap().contains("compression claims 4294967295"));
     }
 
     #[test]
