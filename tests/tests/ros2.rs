@@ -202,6 +202,66 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The control node's cable flapping: down and up at seeded random
+/// intervals of 0.5–2 s for 30 s mid-session. The session rides it out
+/// (pausing and resuming as often as it must) and completes with every answer
+/// in the store recorded once.
+#[test]
+fn a_flapping_link_mid_session_loses_nothing() {
+    use rand::{Rng, SeedableRng};
+    let Some(pair) = pair_or_skip("f") else {
+        return;
+    };
+    let seed: u64 = std::env::var("PREFVIEW_FAULT_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| rand::rng().random());
+    println!("link flap: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it)");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let dir = tempdir("ros2-flap");
+    let control_cfg = small_control_config(&dir, 1.0);
+    let (learner, _control, session) = start_two_hosts(&pair, &dir, &control_cfg, 3);
+    tests::wait_for_captures(&session, 2, Duration::from_secs(60));
+    let started = std::time::Instant::now();
+    let mut flaps = 0;
+    let mut up = true;
+    while started.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(rng.random_range(500..2_000)));
+        up = !up;
+        pair.set_link_a(up).unwrap();
+        flaps += 1;
+    }
+    pair.set_link_a(true).unwrap();
+    println!("link flap: seed {seed}: {flaps} changes in 30 s");
+    let (status, out) = learner.finish(Duration::from_secs(600));
+    assert!(status.success(), "{out}");
+    let r = report(&session);
+    assert_eq!(r["preference_queries"], 6, "{r}");
+    let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
+    let mut stored: Vec<String> = store
+        .preferences()
+        .unwrap()
+        .into_iter()
+        .map(|p| p.pair)
+        .collect();
+    let rec = learner_node::record::read(&session.join("session.mcap")).unwrap();
+    assert!(rec.complete, "{:?}", rec.damage);
+    let mut recorded: Vec<String> = rec
+        .messages
+        .iter()
+        .filter(|m| m.channel.topic == learner_node::record::PREFERENCE_TOPIC)
+        .map(|m| {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            v["preference"]["pair"].as_str().unwrap().to_string()
+        })
+        .collect();
+    stored.sort();
+    recorded.sort();
+    assert_eq!(stored, recorded, "the store and the recording disagree");
+    assert_eq!(stored.len(), 6);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A control config for the UR backend against `sim-arm` on loopback.
 fn ur_control_config(dir: &Path, domain: u16, connect_timeout_s: f64) -> PathBuf {
     let p = small_control_config(dir, 0.2);
