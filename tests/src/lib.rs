@@ -358,3 +358,28 @@ pub fn latency_summary(latencies: &serde_json::Value) -> (usize, f64, f64) {
     l.sort_by(f64::total_cmp);
     (l.len(), l[l.len() / 2], l[l.len() - 1])
 }
+
+/// The pairs a session's store holds answers for, and the pairs its
+/// recording carries on /prefview/preference (in file order, repeats kept),
+/// after checking the recording is complete.
+pub fn answers_stored_and_recorded(session: &std::path::Path) -> (Vec<String>, Vec<String>) {
+    let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
+    let stored = store
+        .preferences()
+        .unwrap()
+        .into_iter()
+        .map(|p| p.pair)
+        .collect();
+    let rec = learner_node::record::read(&session.join("session.mcap")).unwrap();
+    assert!(rec.complete, "{}: {:?}", session.display(), rec.damage);
+    let recorded = rec
+        .messages
+        .iter()
+        .filter(|m| m.channel.topic == learner_node::record::PREFERENCE_TOPIC)
+        .map(|m| {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            v["preference"]["pair"].as_str().unwrap().to_string()
+        })
+        .collect();
+    (stored, recorded)
+}

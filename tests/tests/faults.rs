@@ -132,26 +132,8 @@ impl Case {
         .unwrap();
         // small_learner_config: 4 initial questions, then 2 in its one round.
         assert_eq!(report["preference_queries"], 6, "{}: {report}", self.name);
-        let store =
-            learner_node::store::Store::open(&self.session().join("preferences.sqlite")).unwrap();
-        let stored: Vec<String> = store
-            .preferences()
-            .unwrap()
-            .into_iter()
-            .map(|p| p.pair)
-            .collect();
+        let (stored, recorded) = tests::answers_stored_and_recorded(&self.session());
         assert_eq!(stored.len(), 6, "{}: {stored:?}", self.name);
-        let rec = learner_node::record::read(&self.session().join("session.mcap")).unwrap();
-        assert!(rec.complete, "{}: {:?}", self.name, rec.damage);
-        let recorded: Vec<String> = rec
-            .messages
-            .iter()
-            .filter(|m| m.channel.topic == learner_node::record::PREFERENCE_TOPIC)
-            .map(|m| {
-                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-                v["preference"]["pair"].as_str().unwrap().to_string()
-            })
-            .collect();
         let unique: BTreeSet<_> = recorded.iter().collect();
         assert_eq!(
             unique.len(),

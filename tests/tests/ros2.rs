@@ -237,24 +237,7 @@ fn a_flapping_link_mid_session_loses_nothing() {
     assert!(status.success(), "{out}");
     let r = report(&session);
     assert_eq!(r["preference_queries"], 6, "{r}");
-    let store = learner_node::store::Store::open(&session.join("preferences.sqlite")).unwrap();
-    let mut stored: Vec<String> = store
-        .preferences()
-        .unwrap()
-        .into_iter()
-        .map(|p| p.pair)
-        .collect();
-    let rec = learner_node::record::read(&session.join("session.mcap")).unwrap();
-    assert!(rec.complete, "{:?}", rec.damage);
-    let mut recorded: Vec<String> = rec
-        .messages
-        .iter()
-        .filter(|m| m.channel.topic == learner_node::record::PREFERENCE_TOPIC)
-        .map(|m| {
-            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-            v["preference"]["pair"].as_str().unwrap().to_string()
-        })
-        .collect();
+    let (mut stored, mut recorded) = tests::answers_stored_and_recorded(&session);
     stored.sort();
     recorded.sort();
     assert_eq!(stored, recorded, "the store and the recording disagree");
