@@ -152,6 +152,7 @@ enum ConfigAction {
 }
 
 fn main() {
+    protocol::app::tune_allocator();
     let cli = Cli::parse();
     protocol::app::init_logging(cli.verbose);
     if let Err(e) = run(cli) {

@@ -39,6 +39,22 @@ pub trait TomlConfig: DeserializeOwned + Default {
     }
 }
 
+/// Frames (a 640×480 capture is 0.9 MB, a 1280×720 one 2.8 MB) are made
+/// and freed by the thousand in a session. glibc's malloc raises its mmap
+/// threshold to the size of the last large block freed (up to 32 MB), after
+/// which every frame comes from the heap arenas of whichever thread made it,
+/// and the arenas fragment: `soak-link` over ROS 2 saw the control node creep
+/// from 46 to 50 MB in 160 s and keep climbing. A fixed threshold keeps every
+/// block over 256 KiB in its own mapping, returned to the system when freed:
+/// the same soak then held flat at 28 to 33 MB. Call it first in `main`.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets a malloc parameter; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 10);
+    }
+}
+
 /// Logs to stderr: `info` by default, `-v` debug, `-vv` trace; `RUST_LOG` overrides.
 pub fn init_logging(verbose: u8) {
     let default = match verbose {
@@ -48,7 +64,8 @@ pub fn init_logging(verbose: u8) {
     };
     // RustDDS narrates discovery at info and warns on every datagram the
     // kernel defers: keep its errors only, unless RUST_LOG asks for more.
-    let default = format!("{default},rustdds=error,ros2_client=error");
+    // Foxglove's server logs each client at info: the learner says what matters.
+    let default = format!("{default},rustdds=error,ros2_client=error,foxglove=warn");
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     // Colours only on a terminal: not in a journal, a container's log or a file.

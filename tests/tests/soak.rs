@@ -1,6 +1,8 @@
 //! The link's soak (`soak-link`): continuous 640×480 move-and-capture over
 //! iceoryx2 and over ROS 2, with memory, file descriptors and /dev/shm
-//! sampled; flat within 5 % after the warm-up. 100 s per transport here (60 s of warm-up: RustDDS and the allocator settle by then);
+//! sampled; flat within 5 % after the warm-up. 100 s per transport here,
+//! sampled every 2 s after 30 s of warm-up (RustDDS's 8-sample caches are
+//! full after 8 captures, 15 s at CI's 0.8 captures a second);
 //! `cargo test -p tests --test soak -- --ignored` runs the 10-minute version
 //! and `scripts/soak-link` the hour.
 
@@ -45,12 +47,12 @@ fn soak(transport: &str, seconds: u32, warmup: u32, sample: u32) {
 
 #[test]
 fn captures_over_iceoryx2_for_100_s_leak_nothing() {
-    soak("shm", 100, 60, 5);
+    soak("shm", 100, 30, 2);
 }
 
 #[test]
 fn captures_over_ros2_for_100_s_leak_nothing() {
-    soak("ros2", 100, 60, 5);
+    soak("ros2", 100, 30, 2);
 }
 
 #[test]

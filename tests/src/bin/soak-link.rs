@@ -3,15 +3,20 @@
 //! set time over iceoryx2 or ROS 2 (loopback), while this process, the
 //! learner's end, samples every few seconds:
 //!
-//! - resident memory (VmRSS) and open file descriptors of both processes;
+//! - resident memory (VmRSS, the lowest read after each capture since the
+//!   last sample: the floor that a leak raises, not the frames in flight)
+//!   and open file descriptors of both processes;
 //! - iceoryx2's use of /dev/shm (blocks of its `iox2*` files).
 //!
 //! It writes `<out>/soak-<transport>.csv` and `.png` and prints one JSON line
-//! per transport; each series' growth is its last sample over its first
-//! after the warm-up. Exit 1 when a growth is over `--max-growth` (5 %).
+//! per transport. Each series' growth is its lowest value in the second
+//! half of the window after the warm-up over its lowest in the first half,
+//! doubled to span the window: the floor a leak raises, which the frames in
+//! flight (±3 MB at 640×480) do not move as a last-over-first comparison
+//! would. Exit 1 when a growth is over `--max-growth` (5 %).
 //!
 //! `soak-link --transport shm --seconds 3600 --out DIR` (scripts/soak-link
-//! runs both transports for an hour; a test runs them for a minute).
+//! runs both transports for an hour; a test runs them for 100 s).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -117,6 +122,7 @@ struct Sample {
 }
 
 fn main() {
+    protocol::app::tune_allocator();
     let a = args();
     std::fs::create_dir_all(&a.out)
         .unwrap_or_else(|e| fail(&format!("cannot create {}: {e}", a.out.display())));
@@ -189,16 +195,22 @@ fn soak<T: ClientTransport>(
     let mut samples = vec![];
     let mut captures = 0u64;
     let me = std::process::id();
+    // The lowest RSS of each process since the last sample, read after every
+    // capture: the floor a leak raises, without the frames in flight.
+    let mut floor = (u64::MAX, u64::MAX);
     loop {
         let t = started.elapsed();
+        let (control, learner) = (usage(control_pid), usage(me));
+        floor = (floor.0.min(control.0), floor.1.min(learner.0));
         if t >= next {
             samples.push(Sample {
                 t_s: t.as_secs_f64(),
                 captures,
-                control: usage(control_pid),
-                learner: usage(me),
+                control: (floor.0, control.1),
+                learner: (floor.1, learner.1),
                 shm: shm_bytes(),
             });
+            floor = (u64::MAX, u64::MAX);
             next += Duration::from_secs_f64(a.sample_s);
         }
         if t.as_secs_f64() >= a.seconds {
@@ -224,7 +236,7 @@ fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
     let mut f = std::fs::File::create(&csv).unwrap();
     writeln!(
         f,
-        "t_s,captures,control_rss_kb,control_fds,learner_rss_kb,learner_fds,shm_bytes"
+        "t_s,captures,control_rss_min_kb,control_fds,learner_rss_min_kb,learner_fds,shm_bytes"
     )
     .unwrap();
     for s in samples {
@@ -247,15 +259,8 @@ fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
     let growth: Vec<(&'static str, f64)> = series
         .iter()
         .map(|(name, get)| {
-            let (first, last) = (get(after[0]) as f64, get(after[after.len() - 1]) as f64);
-            (
-                *name,
-                if first > 0.0 {
-                    (last - first) / first
-                } else {
-                    0.0
-                },
-            )
+            let values: Vec<f64> = after.iter().map(|s| get(s) as f64).collect();
+            (*name, halves_growth(&values))
         })
         .collect();
     let last = samples.last().unwrap();
@@ -273,6 +278,47 @@ fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
         eprintln!("soak-link: no plot: {e:#}");
     }
     growth
+}
+
+/// Growth of a series over the window: its lowest value in the second half
+/// over its lowest in the first half, doubled (each half's lowest falls near
+/// its start, so the two lie half a window apart). The lowest values are the
+/// floor a leak raises; frames in flight, and a sample that caught one, do
+/// not move them. 0.05 is 5 %.
+fn halves_growth(values: &[f64]) -> f64 {
+    if values.len() < 2 {
+        return 0.0;
+    }
+    let (first, second) = values.split_at(values.len() / 2);
+    let low = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let (a, b) = (low(first), low(second));
+    if a <= 0.0 {
+        return 0.0;
+    }
+    2.0 * (b - a) / a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::halves_growth;
+
+    #[test]
+    fn frames_in_flight_are_flat_and_a_ramp_is_growth() {
+        // A floor of 28 with frames on top at random samples, the last one
+        // high: its last over its first would say 8 %.
+        let saw: Vec<f64> = (0..20)
+            .map(|i| if i % 3 == 2 || i == 19 { 30.3 } else { 28.0 })
+            .collect();
+        assert_eq!(halves_growth(&saw), 0.0);
+        // 40 → 44 over the window, sampled evenly: about 10 %.
+        let ramp: Vec<f64> = (0..=20).map(|i| 40.0 + 0.2 * i as f64).collect();
+        assert!(
+            (halves_growth(&ramp) - 0.10).abs() < 0.01,
+            "{}",
+            halves_growth(&ramp)
+        );
+        assert_eq!(halves_growth(&[0.0, 0.0]), 0.0);
+    }
 }
 
 fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
