@@ -32,6 +32,8 @@ pub struct Config {
     pub ui: crate::web::UiConfig,
     /// Regions of interest: the scene's ground truth or the inspector's marks.
     pub roi: crate::roi::RoiConfig,
+    /// The live Foxglove view (off unless `foxglove = true` or `--live`).
+    pub live: crate::live::LiveConfig,
 }
 
 /// `[models]`: user-supplied ONNX files (nothing is downloaded).
@@ -281,6 +283,7 @@ impl Config {
             );
         }
         self.ui.check()?;
+        self.live.check()?;
         match (self.recon.backend.as_str(), &self.recon.external) {
             ("grid" | "gaussians", _) | ("external", Some(_)) => {}
             ("external", None) => bail!("recon.backend = \"external\" needs a [recon.external] table with name, train, render, work_dir, timeout_s"),

@@ -43,6 +43,9 @@ enum Command {
         /// Session directory (default: a new one under ./sessions/).
         #[arg(long)]
         session_dir: Option<PathBuf>,
+        /// Serve the session live to Foxglove (sets `live.foxglove`).
+        #[arg(long)]
+        live: bool,
     },
     /// Run a session against a control node that is already serving.
     Session {
@@ -65,6 +68,9 @@ enum Command {
         /// Session directory (default: a new one under ./sessions/).
         #[arg(long)]
         session_dir: Option<PathBuf>,
+        /// Serve the session live to Foxglove (sets `live.foxglove`).
+        #[arg(long)]
+        live: bool,
     },
     /// Whether a learner is running the session in DIR (a container
     /// healthcheck): exit status 0 when its liveness file is fresh.
@@ -175,6 +181,7 @@ enum ConfigAction {
 }
 
 fn main() {
+    protocol::app::tune_allocator();
     let cli = Cli::parse();
     protocol::app::init_logging(cli.verbose);
     let stop = Arc::new(AtomicBool::new(false));
@@ -286,11 +293,13 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             control_config,
             control_bin,
             session_dir,
+            live,
         } => {
-            let config = match config {
+            let mut config = match config {
                 Some(p) => Config::load(Some(&p))?,
                 None => learner_node::demo::demo_config()?,
             };
+            config.live.foxglove |= live;
             let session_dir =
                 session_dir.unwrap_or_else(|| new_session_dir(default_session_root()));
             let report = run_demo(
@@ -330,8 +339,10 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             namespace,
             interfaces,
             session_dir,
+            live,
         } => {
             let mut config = Config::load(config.as_deref())?;
+            config.live.foxglove |= live;
             if let Some(p) = prefix {
                 config.link.prefix = p;
             }

@@ -11,6 +11,7 @@ its cached bytes byte for byte. Prints a JSON summary; exits 1 on any mismatch.
 
 import json
 import os
+import struct
 import sys
 from collections import Counter
 
@@ -66,6 +67,27 @@ def main(path, expected_dir):
             elif schema.name == "sensor_msgs/msg/JointState":
                 if len(decoded.name) != 6 or len(decoded.position) != 6:
                     errors.append(f"{topic}: {len(decoded.name)} names, {len(decoded.position)} positions")
+            elif schema.name == "visualization_msgs/msg/MarkerArray":
+                for m in decoded.markers:
+                    if m.header.frame_id != "base_link":
+                        errors.append(f"{topic}: marker {m.ns}/{m.id} in frame {m.header.frame_id}")
+                    if m.type == 5 and len(m.points) % 2:
+                        errors.append(f"{topic}: line list {m.ns}/{m.id} with {len(m.points)} points")
+                    if m.ns in ("candidates", "evaluation") and len(m.points) != 16:
+                        errors.append(f"{topic}: frustum {m.ns}/{m.id} with {len(m.points)} points")
+                    counts[f"{topic}#{m.ns}"] += 1
+            elif schema.name == "sensor_msgs/msg/PointCloud2":
+                names = [f.name for f in decoded.fields]
+                if names != ["x", "y", "z", "rgb"] or decoded.point_step != 16:
+                    errors.append(f"{topic}: fields {names}, point step {decoded.point_step}")
+                if len(decoded.data) != decoded.row_step * decoded.height:
+                    errors.append(f"{topic}: {len(decoded.data)} bytes for row_step*height")
+                for i in range(decoded.width * decoded.height):
+                    x, y, z = struct.unpack_from("<fff", decoded.data, i * 16)
+                    if not (abs(x) < 3 and abs(y) < 3 and -1 < z < 3):
+                        errors.append(f"{topic}: point {i} at {(x, y, z)} is outside the cell")
+                        break
+                counts[f"{topic}#points"] += decoded.width * decoded.height
             elif topic == "/prefview/action":
                 actions[decoded["index"]] = decoded["meta"]["viewpoint_id"]
     compared = 0

@@ -76,6 +76,12 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
         session_report["preference_queries"].as_u64().unwrap()
     );
     assert_eq!(count(&report, "/prefview/report"), 1);
+    // The scene: a cloud per reconstruction, the viewpoints at the start and after each segment capture.
+    assert_eq!(
+        count(&report, "/prefview/reconstruction/points"),
+        count(&report, "/prefview/reconstruction")
+    );
+    assert!(count(&report, "/prefview/viewpoints") > 1, "{report}");
 
     // The independent reader: every channel decodes, images equal the cache byte for byte.
     let expected = dir.join("expected");
@@ -95,6 +101,20 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
         }
     }
     let py = tests::python_check("check_mcap.py", &[file.as_os_str(), expected.as_os_str()]);
+    assert!(
+        py["counts"]["/prefview/reconstruction/points#points"]
+            .as_u64()
+            .unwrap()
+            > 0,
+        "{py}"
+    );
+    assert!(
+        py["counts"]["/prefview/viewpoints#candidates"]
+            .as_u64()
+            .unwrap()
+            > 0,
+        "{py}"
+    );
     for c in report["channels"].as_array().unwrap() {
         let topic = c["topic"].as_str().unwrap();
         assert_eq!(py["counts"][topic], c["messages"], "{topic}: {py}");

@@ -377,8 +377,9 @@ impl GridModel {
         (rgb, depth, 1.0 - trans)
     }
 
-    /// Exports occupied voxels (opacity of one step ≥ `min_alpha`) as an ASCII coloured point-cloud PLY.
-    pub fn export_ply(&self, path: &Path, min_alpha: f32) -> Result<usize, ReconError> {
+    /// Occupied voxels (opacity of one step ≥ `min_alpha`): centre in
+    /// `base_link` metres and colour.
+    pub fn occupied(&self, min_alpha: f32) -> Vec<([f32; 3], [u8; 3])> {
         let g = &self.grid;
         let b = &self.bounds;
         let uncontract = |c: f64| {
@@ -410,10 +411,16 @@ impl GridModel {
                         sigmoid(g.data[i + 3]),
                     ]
                     .map(|v| (v * 255.0).round() as u8);
-                    points.push((p, c));
+                    points.push((p.map(|v| v as f32), c));
                 }
             }
         }
+        points
+    }
+
+    /// Exports occupied voxels (opacity of one step ≥ `min_alpha`) as an ASCII coloured point-cloud PLY.
+    pub fn export_ply(&self, path: &Path, min_alpha: f32) -> Result<usize, ReconError> {
+        let points = self.occupied(min_alpha);
         let mut text = format!(
             "ply\nformat ascii 1.0\ncomment PrefView grid reconstruction, base_link metres\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
             points.len()
@@ -435,6 +442,19 @@ impl GridModel {
 impl SceneModel for GridModel {
     fn backend(&self) -> &str {
         "grid"
+    }
+
+    /// Occupied voxels of the inner box (the contracted shell beyond it is
+    /// the background, hundreds of metres away once uncontracted).
+    fn points(&self) -> Vec<([f32; 3], [u8; 3])> {
+        let b = &self.bounds;
+        let inside = |v: f32, c: f64, h: f64| (v as f64 - c).abs() <= h * 1.0001;
+        self.occupied(0.3)
+            .into_iter()
+            .filter(|(p, _)| {
+                inside(p[0], b.center[0], b.half[0]) && inside(p[1], b.center[1], b.half[1])
+            })
+            .collect()
     }
 
     fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered {

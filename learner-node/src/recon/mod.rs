@@ -223,6 +223,12 @@ pub trait SceneModel: Send + Sync {
     fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered;
     /// Saves to `path`; [`Reconstructor::load`] of the same backend reads it back.
     fn save(&self, path: &Path) -> Result<(), ReconError>;
+    /// The model's surface as coloured points in `base_link` metres (the
+    /// grid's occupied voxels, the Gaussians' centres) for the live view and
+    /// the recording; none from a backend that cannot say (external).
+    fn points(&self) -> Vec<([f32; 3], [u8; 3])> {
+        vec![]
+    }
 }
 
 /// Progress (0..=1000) and cancellation shared with a running fit.

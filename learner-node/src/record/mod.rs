@@ -30,6 +30,7 @@ use protocol::{CameraIntrinsics, Capture, CaptureMeta, Description};
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::Scores;
+use crate::scene;
 use crate::store::Preference;
 
 /// File name of the recording inside a session directory.
@@ -43,6 +44,8 @@ pub const RECONSTRUCTION_TOPIC: &str = "/prefview/reconstruction";
 pub const PREFERENCE_TOPIC: &str = "/prefview/preference";
 pub const ROUND_TOPIC: &str = "/prefview/round";
 pub const REPORT_TOPIC: &str = "/prefview/report";
+/// `/prefview/learning`: one round's scalars to plot (reward-model accuracy, PPO return).
+pub const LEARNING_TOPIC: &str = "/prefview/learning";
 /// The inspector's mask of one marked image, `sensor_msgs/Image` mono8.
 pub const ROI_MARKS_TOPIC: &str = "/prefview/roi/marks";
 /// The clicks behind it, JSON (`prefview.RoiClicks`).
@@ -114,6 +117,18 @@ pub struct ReconstructionRecord {
     pub backend: String,
     pub model_path: String,
     pub scores: Scores,
+}
+
+/// `/prefview/learning`: what a plot of the learning shows, per round.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LearningRecord {
+    pub round: u32,
+    /// Fraction of the answers the reward model orders as the operator did.
+    pub reward_train_accuracy: f64,
+    /// The same on the held-out answers, when any were held out.
+    pub reward_holdout_accuracy: Option<f64>,
+    /// Mean episode return of the round's last PPO rollout.
+    pub ppo_return: Option<f64>,
 }
 
 /// `/prefview/preference`: one stored answer with the camera poses of both sides.
@@ -214,6 +229,18 @@ fn json_channels() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             ),
         ),
         (
+            LEARNING_TOPIC,
+            "prefview.Learning",
+            json_schema(
+                "prefview.Learning",
+                &[
+                    ("round", "integer"),
+                    ("reward_train_accuracy", "number"),
+                    ("ppo_return", "number"),
+                ],
+            ),
+        ),
+        (
             ROI_CLICKS_TOPIC,
             "prefview.RoiClicks",
             json_schema(
@@ -274,7 +301,58 @@ fn ros_channels() -> Vec<(&'static str, &'static str, String)> {
             ros::PoseStamped::NAME,
             ros::PoseStamped::definition(),
         ),
+        (
+            scene::VIEWPOINTS_TOPIC,
+            ros::MarkerArray::NAME,
+            ros::MarkerArray::definition(),
+        ),
+        (
+            scene::ROI_TOPIC,
+            ros::MarkerArray::NAME,
+            ros::MarkerArray::definition(),
+        ),
+        (
+            scene::CLOUD_TOPIC,
+            ros::PointCloud2::NAME,
+            ros::PointCloud2::definition(),
+        ),
     ]
+}
+
+/// One channel of the recording and of the live view: its topic, message
+/// encoding and schema.
+#[derive(Debug, Clone)]
+pub struct ChannelSpec {
+    pub topic: &'static str,
+    /// `cdr` (ROS 2 messages) or `json` (the session's records).
+    pub message_encoding: &'static str,
+    pub schema_name: &'static str,
+    /// `ros2msg` or `jsonschema`.
+    pub schema_encoding: &'static str,
+    pub schema: Vec<u8>,
+}
+
+/// Every channel a live session writes, in the order the file declares them.
+pub fn channels() -> Vec<ChannelSpec> {
+    let ros = ros_channels()
+        .into_iter()
+        .map(|(topic, name, def)| ChannelSpec {
+            topic,
+            message_encoding: "cdr",
+            schema_name: name,
+            schema_encoding: "ros2msg",
+            schema: def.into_bytes(),
+        });
+    let json = json_channels()
+        .into_iter()
+        .map(|(topic, name, schema)| ChannelSpec {
+            topic,
+            message_encoding: "json",
+            schema_name: name,
+            schema_encoding: "jsonschema",
+            schema,
+        });
+    ros.chain(json).collect()
 }
 
 fn unix_ns() -> u64 {
@@ -295,6 +373,8 @@ pub struct Recorder {
     answers: std::collections::HashSet<String>,
     /// Bytes handed to the file so far (for the overhead figures).
     pub bytes_written: u64,
+    /// The live view, which gets every new message too.
+    live: Option<std::sync::Arc<crate::live::Live>>,
 }
 
 impl Recorder {
@@ -365,6 +445,7 @@ impl Recorder {
             next_index: 0,
             answers: Default::default(),
             bytes_written: 0,
+            live: None,
         };
         if !channels {
             return Ok(rec);
@@ -464,7 +545,27 @@ impl Recorder {
         data: &[u8],
     ) -> Result<(), RecordError> {
         let id = self.channels[topic];
-        self.put_raw(id, sequence, time, time, data)
+        self.put_raw(id, sequence, time, time, data)?;
+        if let Some(live) = &self.live {
+            live.publish(topic, time, data);
+        }
+        Ok(())
+    }
+
+    /// Sends every message recorded from now on to the live view as well.
+    pub fn set_live(&mut self, live: std::sync::Arc<crate::live::Live>) {
+        self.live = Some(live);
+    }
+
+    /// Records a ROS message on one of the scene's channels ([`crate::scene`]).
+    pub fn ros<M: RosMessage>(
+        &mut self,
+        topic: &'static str,
+        time_ns: u64,
+        msg: &M,
+    ) -> Result<(), RecordError> {
+        self.put(topic, 0, time_ns, &ros::to_cdr(msg))?;
+        self.flush()
     }
 
     /// Hands everything written so far to the OS (a kill -9 keeps it).
@@ -745,7 +846,10 @@ pub struct CheckReport {
 
 /// Whether a payload decodes as its schema (ROS messages this project knows, or JSON).
 pub fn decodes(schema: &str, encoding: &str, data: &[u8]) -> bool {
-    use protocol::ros::{from_cdr, CameraInfo, JointState, PoseStamped, RosImage, TfMessage};
+    use protocol::ros::{
+        from_cdr, CameraInfo, JointState, MarkerArray, PointCloud2, PoseStamped, RosImage,
+        TfMessage,
+    };
     match (encoding, schema) {
         ("json", _) => serde_json::from_slice::<serde_json::Value>(data).is_ok(),
         ("cdr", RosImage::NAME) => from_cdr::<RosImage>(data)
@@ -754,6 +858,11 @@ pub fn decodes(schema: &str, encoding: &str, data: &[u8]) -> bool {
         ("cdr", JointState::NAME) => from_cdr::<JointState>(data).is_ok(),
         ("cdr", PoseStamped::NAME) => from_cdr::<PoseStamped>(data).is_ok(),
         ("cdr", TfMessage::NAME) => from_cdr::<TfMessage>(data).is_ok(),
+        ("cdr", MarkerArray::NAME) => from_cdr::<MarkerArray>(data).is_ok(),
+        ("cdr", PointCloud2::NAME) => from_cdr::<PointCloud2>(data).is_ok_and(|m| {
+            m.data.len() == m.row_step as usize * m.height as usize
+                && m.row_step == m.point_step * m.width
+        }),
         // A schema this project does not know: not judged.
         _ => true,
     }

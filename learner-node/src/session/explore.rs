@@ -82,6 +82,9 @@ impl<T: ClientTransport> Session<'_, T> {
         self.store
             .set_reconstruction(seg, &path.display().to_string(), &scores)?;
         if let Some(r) = &mut self.recorder {
+            let now = protocol::ros::now_ns();
+            let cloud = crate::scene::cloud(&model.points(), protocol::ros::Time::from_ns(now));
+            r.ros(crate::scene::CLOUD_TOPIC, now, &cloud)?;
             r.json(
                 record::RECONSTRUCTION_TOPIC,
                 &record::ReconstructionRecord {
@@ -109,8 +112,11 @@ impl<T: ClientTransport> Session<'_, T> {
         );
         self.round = round;
         for ids in trajectories {
+            self.visited.clear();
             for &id in &ids {
                 self.capture(id)?;
+                self.visited.push(id);
+                self.publish_viewpoints()?;
             }
             let length = self.path_length(&ids);
             let seg = self.store.add_segment(round, &ids, length)?;

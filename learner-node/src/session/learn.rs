@@ -78,6 +78,15 @@ impl<T: ClientTransport> Session<'_, T> {
         tracing::info!(round, preferences = rec.preferences, holdout_accuracy = %holdout, train_accuracy = %format!("{:.2}", rec.reward_train_accuracy), "reward model and policy trained");
         if let Some(r) = &mut self.recorder {
             r.json(record::ROUND_TOPIC, &rec)?;
+            r.json(
+                record::LEARNING_TOPIC,
+                &record::LearningRecord {
+                    round,
+                    reward_train_accuracy: rec.reward_train_accuracy,
+                    reward_holdout_accuracy: rec.reward_holdout_accuracy,
+                    ppo_return: rec.ppo_returns.last().copied(),
+                },
+            )?;
         }
         self.rounds.retain(|r| r.round != round);
         self.rounds.push(rec);

@@ -172,6 +172,11 @@ impl<T: ClientTransport> Session<'_, T> {
         }
         let set = RoiSet::build(&marked, &depth, &self.cfg.roi.lift);
         crate::files::write_json(&self.dir.join(roi::SET_FILE), &set)?;
+        if let Some(r) = &mut self.recorder {
+            let now = protocol::ros::now_ns();
+            let cells = crate::scene::roi_cells(&set, protocol::ros::Time::from_ns(now));
+            r.ros(crate::scene::ROI_TOPIC, now, &cells)?;
+        }
         let (mut cand, mut eval) = (vec![], vec![]);
         let marked_ids: Vec<u32> = marks.iter().map(|m| m.viewpoint).collect();
         for (i, id) in all.iter().enumerate() {

@@ -75,6 +75,9 @@ pub struct Session<'a, T: ClientTransport> {
     recorder: Option<Recorder>,
     /// The round whose captures are being taken.
     round: u32,
+    /// The current segment's viewpoints captured so far, in order (the live
+    /// view's highlighted frustums and path).
+    visited: Vec<u32>,
 }
 
 /// Whether a session drives the arm or learns again from what a recording holds.
@@ -116,6 +119,21 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 }
             })
             .collect()
+    }
+
+    /// Records (and so shows live) the viewpoints' frustums, the current
+    /// segment's visited ones highlighted.
+    fn publish_viewpoints(&mut self) -> anyhow::Result<()> {
+        if let Some(r) = &mut self.recorder {
+            let now = protocol::ros::now_ns();
+            let markers = crate::scene::viewpoints(
+                &self.description,
+                &self.visited,
+                protocol::ros::Time::from_ns(now),
+            );
+            r.ros(crate::scene::VIEWPOINTS_TOPIC, now, &markers)?;
+        }
+        Ok(())
     }
 
     fn path_length(&self, ids: &[u32]) -> f64 {
@@ -252,6 +270,11 @@ fn session_in<T: ClientTransport>(
     mode: Mode,
 ) -> anyhow::Result<Report> {
     let started = Instant::now();
+    // The live view first, so a client that connects sees the session from its start.
+    let live = match (cfg.live.foxglove, mode) {
+        (true, Mode::Live) => Some(crate::live::Live::start(&cfg.live)?),
+        _ => None,
+    };
     fs::create_dir_all(dir.join("recon"))
         .with_context(|| format!("cannot create session directory {}", dir.display()))?;
     write_json(&dir.join("config.json"), cfg)?;
@@ -290,6 +313,9 @@ fn session_in<T: ClientTransport>(
             let path = dir.join(record::FILE_NAME);
             let resumed = path.exists();
             let mut r = Recorder::open(&path)?;
+            if let Some(l) = &live {
+                r.set_live(l.clone());
+            }
             r.json(
                 record::SESSION_TOPIC,
                 &record::SessionRecord {
@@ -306,6 +332,7 @@ fn session_in<T: ClientTransport>(
     let mut s = Session {
         recorder,
         round: 0,
+        visited: vec![],
         client,
         cfg: cfg.clone(),
         dir: dir.to_path_buf(),
@@ -336,6 +363,7 @@ fn session_in<T: ClientTransport>(
         description,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.session.seed);
+    s.publish_viewpoints()?;
 
     // Ground truth at the held-out evaluation viewpoints.
     let eval_ids: Vec<u32> = s.description.evaluation.iter().map(|v| v.id).collect();

@@ -3,12 +3,20 @@
 //! `CameraInfo`, `JointState`, `geometry_msgs/msg/PoseStamped`,
 //! `tf2_msgs/msg/TFMessage`), with their full `.msg` definitions in the form
 //! MCAP's `ros2msg` schema encoding and rosbag2 use (the message, then each
-//! dependency after a `MSG: pkg/Type` separator).
+//! dependency after a `MSG: pkg/Type` separator). [`scene`] adds the
+//! visualization messages (markers, point clouds) of the live view.
 //!
 //! Field order and types follow the ROS 2 (Humble/Jazzy) interface files; a
 //! change here is a wire change.
 
+mod scene;
+
 use serde::{Deserialize, Serialize};
+
+pub use scene::{
+    ColorRgba, CompressedImage, Marker, MarkerArray, MeshFile, PointCloud2, PointField,
+    RosDuration, UvCoordinate,
+};
 
 use crate::{CameraIntrinsics, Image, Pose};
 
@@ -189,6 +197,29 @@ pub struct RosPose {
     pub orientation: Quaternion,
 }
 
+impl RosPose {
+    /// At the origin, unrotated.
+    pub const IDENTITY: Self = Self {
+        position: Vector3 {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+        },
+        orientation: Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        },
+    };
+}
+
+impl Default for RosPose {
+    fn default() -> Self {
+        Self::IDENTITY
+    }
+}
+
 impl From<&Pose> for RosPose {
     fn from(p: &Pose) -> Self {
         let [x, y, z] = p.translation;
@@ -275,7 +306,7 @@ pub trait RosMessage: Serialize + for<'de> Deserialize<'de> {
 const SEPARATOR: &str =
     "================================================================================\n";
 
-fn with_deps(main: &str, deps: &[(&str, &str)]) -> String {
+pub(crate) fn with_deps(main: &str, deps: &[(&str, &str)]) -> String {
     let mut s = main.to_string();
     for (name, text) in deps {
         s.push_str(SEPARATOR);
@@ -289,11 +320,11 @@ fn with_deps(main: &str, deps: &[(&str, &str)]) -> String {
 
 const TIME_MSG: &str = "int32 sec\nuint32 nanosec\n";
 const HEADER_MSG: &str = "builtin_interfaces/Time stamp\nstring frame_id\n";
-const POINT_MSG: &str = "float64 x\nfloat64 y\nfloat64 z\n";
-const QUATERNION_MSG: &str = "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
-const POSE_MSG: &str = "Point position\nQuaternion orientation\n";
+pub(crate) const POINT_MSG: &str = "float64 x\nfloat64 y\nfloat64 z\n";
+pub(crate) const QUATERNION_MSG: &str = "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
+pub(crate) const POSE_MSG: &str = "Point position\nQuaternion orientation\n";
 const TRANSFORM_MSG: &str = "Vector3 translation\nQuaternion rotation\n";
-const HEADER_DEPS: [(&str, &str); 2] = [
+pub(crate) const HEADER_DEPS: [(&str, &str); 2] = [
     ("std_msgs/Header", HEADER_MSG),
     ("builtin_interfaces/Time", TIME_MSG),
 ];

@@ -298,29 +298,6 @@ fn halves_growth(values: &[f64]) -> f64 {
     2.0 * (b - a) / a
 }
 
-#[cfg(test)]
-mod tests {
-    use super::halves_growth;
-
-    #[test]
-    fn frames_in_flight_are_flat_and_a_ramp_is_growth() {
-        // A floor of 28 with frames on top at random samples, the last one
-        // high: its last over its first would say 8 %.
-        let saw: Vec<f64> = (0..20)
-            .map(|i| if i % 3 == 2 || i == 19 { 30.3 } else { 28.0 })
-            .collect();
-        assert_eq!(halves_growth(&saw), 0.0);
-        // 40 → 44 over the window, sampled evenly: about 10 %.
-        let ramp: Vec<f64> = (0..=20).map(|i| 40.0 + 0.2 * i as f64).collect();
-        assert!(
-            (halves_growth(&ramp) - 0.10).abs() < 0.01,
-            "{}",
-            halves_growth(&ramp)
-        );
-        assert_eq!(halves_growth(&[0.0, 0.0]), 0.0);
-    }
-}
-
 fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
     use plotters::prelude::*;
     control_node::plot::register_font();
@@ -406,4 +383,27 @@ fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::halves_growth;
+
+    #[test]
+    fn frames_in_flight_are_flat_and_a_ramp_is_growth() {
+        // A floor of 28 with frames on top at random samples, the last one
+        // high: its last over its first would say 8 %.
+        let saw: Vec<f64> = (0..20)
+            .map(|i| if i % 3 == 2 || i == 19 { 30.3 } else { 28.0 })
+            .collect();
+        assert_eq!(halves_growth(&saw), 0.0);
+        // 40 → 44 over the window, sampled evenly: about 10 %.
+        let ramp: Vec<f64> = (0..=20).map(|i| 40.0 + 0.2 * i as f64).collect();
+        assert!(
+            (halves_growth(&ramp) - 0.10).abs() < 0.01,
+            "{}",
+            halves_growth(&ramp)
+        );
+        assert_eq!(halves_growth(&[0.0, 0.0]), 0.0);
+    }
 }

@@ -155,6 +155,20 @@ impl SceneModel for GaussianModel {
         "gaussians"
     }
 
+    /// Centres of the Gaussians at least 10 % opaque, coloured by their
+    /// degree-0 harmonic (the colour seen from every side).
+    fn points(&self) -> Vec<([f32; 3], [u8; 3])> {
+        self.gaussians
+            .iter()
+            .filter(|g| super::sigmoid(g[OPACITY]) >= 0.1)
+            .map(|g| {
+                let c =
+                    |a: usize| ((0.5 + SH_C0 * g[SH + a]).clamp(0.0, 1.0) * 255.0).round() as u8;
+                ([g[MEAN], g[MEAN + 1], g[MEAN + 2]], [c(0), c(1), c(2)])
+            })
+            .collect()
+    }
+
     fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered {
         let cam = Camera::new(world_from_camera, k);
         let (_, _, f) = self.frame(&cam, None, None);

@@ -1,0 +1,180 @@
+//! The live view: a Foxglove WebSocket server in the learner (the Foxglove
+//! SDK's, protocol `foxglove.sdk.v1`) that carries every message the session
+//! records, on the same topics with the same encodings and schemas as
+//! `session.mcap`, so one Foxglove layout serves a running session and its
+//! replay (`deploy/foxglove/prefview.json`).
+//!
+//! Off by default (`[live] foxglove = true`, or `--live`). The recorder hands
+//! each message to [`Live::publish`] after writing it, so the live view adds
+//! no serialisation of its own: a message is copied to the server only while
+//! a client subscribes to its channel, and images (the capture, its ROI mask,
+//! the inspector's marks) at most `image_hz` times a second each.
+
+use std::collections::HashMap;
+use std::net::IpAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use foxglove::{ChannelBuilder, Context, RawChannel, Schema, WebSocketServer};
+use serde::{Deserialize, Serialize};
+
+use crate::record;
+
+/// `[live]`: the live Foxglove view.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LiveConfig {
+    /// Serve the session live to Foxglove (`--live` sets it).
+    pub foxglove: bool,
+    /// Address to bind; 127.0.0.1 keeps the feed on this host. The server has
+    /// no access token (clients can only watch): bind a LAN address only on
+    /// the cell's own network.
+    pub bind: String,
+    /// TCP port; 0 picks a free one (printed at start). 8765 is the page's.
+    pub port: u16,
+    /// Images sent per second at most, per image channel (the capture, its
+    /// ROI mask, the marks); the rest of a channel's messages all go.
+    pub image_hz: f64,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        Self {
+            foxglove: false,
+            bind: "127.0.0.1".into(),
+            port: 8766,
+            image_hz: 2.0,
+        }
+    }
+}
+
+impl LiveConfig {
+    /// Checks the values, naming the key.
+    pub fn check(&self) -> anyhow::Result<()> {
+        self.bind.parse::<IpAddr>().map_err(|_| {
+            anyhow::anyhow!(
+                "live.bind = {:?} is not an IP address; use 127.0.0.1 (this host only) or the learner's address on the cell's network",
+                self.bind
+            )
+        })?;
+        if !(self.image_hz.is_finite() && self.image_hz > 0.0) {
+            anyhow::bail!(
+                "live.image_hz = {} must be a positive number of images per second (2 sends one every half second)",
+                self.image_hz
+            );
+        }
+        Ok(())
+    }
+}
+
+/// A running live view.
+pub struct Live {
+    /// Keeps the channels (dropping a context closes them).
+    _context: Arc<Context>,
+    server: Mutex<Option<foxglove::WebSocketServerHandle>>,
+    channels: HashMap<&'static str, Arc<RawChannel>>,
+    /// Image channels and when each last sent one.
+    last_image: Mutex<HashMap<&'static str, Instant>>,
+    image_period: Duration,
+    port: u16,
+    sent: AtomicU64,
+}
+
+const IMAGE_TOPICS: [&str; 3] = [
+    protocol::ros::IMAGE_TOPIC,
+    protocol::ros::ROI_MASK_TOPIC,
+    record::ROI_MARKS_TOPIC,
+];
+
+impl Live {
+    /// Starts the server with every channel of the recording advertised.
+    pub fn start(cfg: &LiveConfig) -> anyhow::Result<Arc<Self>> {
+        cfg.check()?;
+        let context = Context::new();
+        let mut channels = HashMap::new();
+        for c in record::channels() {
+            let ch = ChannelBuilder::new(c.topic)
+                .context(&context)
+                .message_encoding(c.message_encoding)
+                .schema(Schema::new(c.schema_name, c.schema_encoding, c.schema))
+                .build_raw()
+                .with_context(|| format!("cannot make the live channel {}", c.topic))?;
+            channels.insert(c.topic, ch);
+        }
+        let server = WebSocketServer::new()
+            .context(&context)
+            .name(concat!("PrefView learner-node ", env!("CARGO_PKG_VERSION")))
+            .bind(cfg.bind.clone(), cfg.port)
+            .start_blocking()
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "cannot serve the live view on {}:{}: {e}; set live.port to a free port (0 picks one)",
+                    cfg.bind,
+                    cfg.port
+                )
+            })?;
+        let port = server.port();
+        let last_image = IMAGE_TOPICS
+            .iter()
+            .map(|t| (*t, Instant::now() - Duration::from_secs(3600)))
+            .collect();
+        tracing::info!(
+            "live view at ws://{}:{port} ; open it in Foxglove (Open connection, Foxglove WebSocket) with the layout deploy/foxglove/prefview.json",
+            cfg.bind
+        );
+        Ok(Arc::new(Self {
+            _context: context,
+            server: Mutex::new(Some(server)),
+            channels,
+            last_image: Mutex::new(last_image),
+            image_period: Duration::from_secs_f64(1.0 / cfg.image_hz),
+            port,
+            sent: AtomicU64::new(0),
+        }))
+    }
+
+    /// The bound TCP port.
+    pub fn port(&self) -> u16 {
+        self.port
+    }
+
+    /// Messages handed to at least one client so far.
+    pub fn sent(&self) -> u64 {
+        self.sent.load(Ordering::Relaxed)
+    }
+
+    /// Hands one recorded message to the clients subscribed to `topic`, if any.
+    pub fn publish(&self, topic: &str, log_time_ns: u64, data: &[u8]) {
+        let Some(ch) = self.channels.get(topic) else {
+            return;
+        };
+        if !ch.has_sinks() {
+            return;
+        }
+        if let Some(last) = self.last_image.lock().expect("live").get_mut(topic) {
+            let now = Instant::now();
+            if now.duration_since(*last) < self.image_period {
+                return;
+            }
+            *last = now;
+        }
+        ch.log_with_meta(data, foxglove::PartialMetadata::with_log_time(log_time_ns));
+        self.sent.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Closes the clients' connections and stops serving.
+    pub fn stop(&self) {
+        if let Some(s) = self.server.lock().expect("live").take() {
+            s.stop().wait_blocking();
+            tracing::info!(messages = self.sent(), "live view stopped");
+        }
+    }
+}
+
+impl Drop for Live {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}

@@ -1,0 +1,140 @@
+//! The live view: `learner-node demo --live` serves the session over the
+//! Foxglove WebSocket protocol, and an independent client (Python's
+//! `websockets`, written from the protocol spec, decoding CDR with the PyPI
+//! ROS 2 decoders from the schemas the server advertises) receives every
+//! channel's advertisement and the session's messages on them.
+
+use std::time::{Duration, Instant};
+
+use tests::{demo_command, python, small_control_config, small_learner_config, tempdir, Proc};
+
+#[test]
+fn an_independent_foxglove_client_sees_the_session_live() {
+    let dir = tempdir("live");
+    let learner = small_learner_config(&dir, 4);
+    // A free port, and the images at most 4 a second.
+    let mut text = std::fs::read_to_string(&learner).unwrap();
+    text.push_str("\n[live]\nport = 0\nimage_hz = 4\n");
+    std::fs::write(&learner, text).unwrap();
+    // Moves that take time, so the session lasts long enough to rate-limit its images.
+    let control = small_control_config(&dir, 0.05);
+    let mut cmd = demo_command(&dir.join("session"), &learner, &control);
+    cmd.arg("--live");
+    let mut demo = Proc::spawn(cmd);
+    let started = Instant::now();
+    let line = demo.wait_for_line("live view at ws://", Duration::from_secs(30));
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("ws://"))
+        .unwrap()
+        .to_string();
+    let client = std::process::Command::new(python())
+        .arg(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python/foxglove_client.py"))
+        .args([&url, "--seconds", "280"])
+        .output()
+        .unwrap();
+    let since_start = started.elapsed();
+    let (status, out) = demo.finish(Duration::from_secs(60));
+    assert!(status.success(), "demo failed:\n{out}");
+    let stdout = String::from_utf8_lossy(&client.stdout);
+    assert!(
+        client.status.success(),
+        "client: {stdout}\n{}",
+        String::from_utf8_lossy(&client.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    println!("{v}");
+    assert_eq!(v["server"], "PrefView learner-node 0.1.0");
+    let ch = &v["channels"];
+    // Every channel of the recording is advertised, with its encoding and
+    // schema, within 5 s of the session starting.
+    for spec in learner_node::record::channels() {
+        let c = &ch[spec.topic];
+        assert_eq!(c["encoding"], spec.message_encoding, "{}: {c}", spec.topic);
+        assert_eq!(c["schema_name"], spec.schema_name, "{}: {c}", spec.topic);
+        assert_eq!(
+            c["schema_encoding"], spec.schema_encoding,
+            "{}: {c}",
+            spec.topic
+        );
+        assert!(
+            c["advertised_s"].as_f64().unwrap() < 5.0,
+            "{}: {c}",
+            spec.topic
+        );
+    }
+    let first = |t: &str| ch[t]["first_message_s"].as_f64();
+    let count = |t: &str| ch[t]["messages"].as_u64().unwrap();
+    // The feed of the arm and camera, and the scene, within 5 s.
+    for t in [
+        "/camera/camera/color/image_raw",
+        "/camera/camera/color/camera_info",
+        "/camera/camera/color/roi_mask",
+        "/tf",
+        "/joint_states",
+        "/prefview/camera_pose",
+        "/prefview/viewpoints",
+        "/prefview/session",
+        "/prefview/action",
+    ] {
+        let s = first(t).unwrap_or_else(|| panic!("{t}: no message: {v}"));
+        assert!(s < 5.0, "{t}: first message after {s} s: {v}");
+    }
+    // What the session makes later: reconstructions, answers, learning, the report.
+    for t in [
+        "/prefview/reconstruction/points",
+        "/prefview/reconstruction",
+        "/prefview/segment",
+        "/prefview/preference",
+        "/prefview/round",
+        "/prefview/learning",
+        "/prefview/report",
+    ] {
+        assert!(count(t) >= 1, "{t}: no message: {v}");
+    }
+    // Every capture's pose and camera info went out; its images at most 4 a second.
+    let captures = count("/prefview/action");
+    assert_eq!(count("/tf"), captures, "{v}");
+    assert_eq!(count("/camera/camera/color/camera_info"), captures, "{v}");
+    let seconds = v["seconds"].as_f64().unwrap();
+    let images = count("/camera/camera/color/image_raw");
+    assert!(
+        images as f64 <= 4.0 * seconds + 1.0 && images < captures,
+        "{images} images of {captures} captures in {seconds:.1} s: {v}"
+    );
+    // The recording holds at least what was sent live.
+    let rec = learner_node::record::read(&dir.join("session/session.mcap")).unwrap();
+    let recorded = |t: &str| rec.messages.iter().filter(|m| m.channel.topic == t).count() as u64;
+    assert_eq!(recorded("/prefview/action"), captures);
+    assert_eq!(
+        recorded("/prefview/reconstruction/points"),
+        count("/prefview/reconstruction/points")
+    );
+    assert!(since_start < Duration::from_secs(300));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_taken_port_is_refused_with_the_fix() {
+    let dir = tempdir("live-port");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let learner = small_learner_config(&dir, 4);
+    let mut text = std::fs::read_to_string(&learner).unwrap();
+    text.push_str(&format!("\n[live]\nport = {port}\n"));
+    std::fs::write(&learner, text).unwrap();
+    let mut cmd = demo_command(
+        &dir.join("session"),
+        &learner,
+        &small_control_config(&dir, 0.0),
+    );
+    cmd.arg("--live");
+    let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(60));
+    assert!(!status.success(), "{out}");
+    assert!(
+        out.contains(&format!("cannot serve the live view on 127.0.0.1:{port}"))
+            && out.contains("live.port"),
+        "{out}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
