@@ -7,6 +7,8 @@
 //!   path through them as a line strip;
 //! - [`ROI_TOPIC`] (`MarkerArray`): the regions of interest lifted to 3D (the
 //!   ROI set's voxels as a cube list), when the inspector marks them;
+//! - `ROI_OUTLINE_TOPIC` (`visualization_msgs/msg/ImageMarker`): each
+//!   capture's ROI mask outlined on its colour image;
 //! - [`CLOUD_TOPIC`] (`sensor_msgs/msg/PointCloud2`): a segment's
 //!   reconstruction when its fit finishes: occupied voxels (grid) or
 //!   Gaussian centres, coloured.
@@ -15,7 +17,7 @@
 
 use nalgebra::{Isometry3, Point3};
 use protocol::ros::{
-    ColorRgba, Header, Marker, MarkerArray, PointCloud2, Time, Vector3, WORLD_FRAME,
+    ColorRgba, Header, ImageMarker, Marker, MarkerArray, PointCloud2, Time, Vector3, WORLD_FRAME,
 };
 use protocol::{CameraIntrinsics, Description, Viewpoint};
 
@@ -136,6 +138,47 @@ pub fn roi_cells(set: &RoiSet, stamp: Time) -> MarkerArray {
     MarkerArray { markers: vec![m] }
 }
 
+/// The outline of a mono8 mask (255 inside) as image points: the inside
+/// pixels with a 4-neighbour outside or on the image's edge, at pixel centres.
+pub fn roi_outline(mask: &protocol::Image, header: Header) -> ImageMarker {
+    let (w, h, step) = (
+        mask.width as usize,
+        mask.height as usize,
+        mask.step as usize,
+    );
+    let inside = |x: usize, y: usize| mask.data[y * step + x] > 127;
+    let mut points = vec![];
+    for y in 0..h {
+        for x in 0..w {
+            if inside(x, y)
+                && (x == 0
+                    || y == 0
+                    || x + 1 == w
+                    || y + 1 == h
+                    || !inside(x - 1, y)
+                    || !inside(x + 1, y)
+                    || !inside(x, y - 1)
+                    || !inside(x, y + 1))
+            {
+                points.push(Vector3 {
+                    x: x as f64 + 0.5,
+                    y: y as f64 + 0.5,
+                    z: 0.0,
+                });
+            }
+        }
+    }
+    ImageMarker {
+        header,
+        ns: "roi".into(),
+        r#type: ImageMarker::POINTS,
+        scale: (w as f32 / 320.0).max(1.0),
+        outline_color: ROI,
+        points,
+        ..Default::default()
+    }
+}
+
 /// A reconstruction's coloured points as a cloud.
 pub fn cloud(points: &[([f32; 3], [u8; 3])], stamp: Time) -> PointCloud2 {
     PointCloud2::xyz_rgb(header(stamp), points)
@@ -205,6 +248,27 @@ mod tests {
         );
         let back: MarkerArray = from_cdr(&to_cdr(&a)).unwrap();
         assert_eq!(back, a);
+    }
+
+    #[test]
+    fn an_outline_keeps_the_edge_of_the_mask_only() {
+        // A 3×3 square inside a 5×5 image: its 8 border pixels, not its centre.
+        let mut data = vec![0u8; 25];
+        for y in 1..4 {
+            for x in 1..4 {
+                data[y * 5 + x] = 255;
+            }
+        }
+        let layout = protocol::ImageLayout::packed(5, 5, protocol::Encoding::Mono8);
+        let m = roi_outline(
+            &protocol::Image::new(layout, data).unwrap(),
+            Header::default(),
+        );
+        assert_eq!(m.points.len(), 8);
+        assert!(!m.points.iter().any(|p| p.x == 2.5 && p.y == 2.5));
+        assert!(m.points.iter().any(|p| p.x == 1.5 && p.y == 1.5));
+        let back: ImageMarker = from_cdr(&to_cdr(&m)).unwrap();
+        assert_eq!(back, m);
     }
 
     #[test]

@@ -76,6 +76,12 @@ def main(path, expected_dir):
                     if m.ns in ("candidates", "evaluation") and len(m.points) != 16:
                         errors.append(f"{topic}: frustum {m.ns}/{m.id} with {len(m.points)} points")
                     counts[f"{topic}#{m.ns}"] += 1
+            elif schema.name == "visualization_msgs/msg/ImageMarker":
+                if decoded.header.frame_id != "camera_color_optical_frame":
+                    errors.append(f"{topic}: frame {decoded.header.frame_id}")
+                if not all(0 <= p.x < 4096 and 0 <= p.y < 4096 for p in decoded.points):
+                    errors.append(f"{topic}: a point outside the image")
+                counts[f"{topic}#points"] += len(decoded.points)
             elif schema.name == "sensor_msgs/msg/PointCloud2":
                 names = [f.name for f in decoded.fields]
                 if names != ["x", "y", "z", "rgb"] or decoded.point_step != 16:

@@ -70,6 +70,7 @@ fn an_independent_foxglove_client_sees_the_session_live() {
         "/camera/camera/color/image_raw",
         "/camera/camera/color/camera_info",
         "/camera/camera/color/roi_mask",
+        "/camera/camera/color/roi_outline",
         "/tf",
         "/joint_states",
         "/prefview/camera_pose",
@@ -137,4 +138,74 @@ fn a_taken_port_is_refused_with_the_fix() {
         "{out}"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The layout names only channels the session has (live and recorded), and
+/// fields its messages carry, and every panel it places is configured.
+#[test]
+fn the_foxglove_layout_shows_what_the_session_publishes() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/foxglove/prefview.json");
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let topics: Vec<&str> = learner_node::record::channels()
+        .iter()
+        .map(|c| c.topic)
+        .collect();
+    let panels = layout["configById"].as_object().unwrap();
+    let mut named = vec![];
+    for (id, cfg) in panels {
+        let m = &cfg["imageMode"];
+        for key in ["imageTopic", "calibrationTopic"] {
+            if let Some(t) = m[key].as_str() {
+                named.push((id.clone(), t.to_string()));
+            }
+        }
+        for group in [&cfg["topics"], &m["annotations"]] {
+            for t in group.as_object().into_iter().flatten().map(|(k, _)| k) {
+                named.push((id.clone(), t.clone()));
+            }
+        }
+        for p in cfg["paths"].as_array().into_iter().flatten() {
+            let (topic, field) = p["value"].as_str().unwrap().split_once('.').unwrap();
+            named.push((id.clone(), topic.to_string()));
+            assert_eq!(topic, learner_node::record::LEARNING_TOPIC, "{id}");
+            let rec = serde_json::to_value(learner_node::record::LearningRecord {
+                round: 1,
+                reward_train_accuracy: 0.5,
+                reward_holdout_accuracy: Some(0.5),
+                ppo_return: Some(1.0),
+            })
+            .unwrap();
+            assert!(rec.get(field).is_some(), "{id}: no field {field} in {rec}");
+        }
+        if let Some(t) = cfg["topicPath"].as_str() {
+            named.push((id.clone(), t.to_string()));
+        }
+    }
+    assert!(named.len() >= 10, "{named:?}");
+    for (id, t) in &named {
+        assert!(
+            topics.contains(&t.as_str()),
+            "{id} shows {t}, which no channel carries"
+        );
+    }
+    // Panels placed in the layout tree are all configured.
+    fn leaves(v: &serde_json::Value, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::String(s) => out.push(s.clone()),
+            serde_json::Value::Object(o) => {
+                for k in ["first", "second"] {
+                    leaves(&o[k], out);
+                }
+            }
+            _ => panic!("layout node {v}"),
+        }
+    }
+    let mut placed = vec![];
+    leaves(&layout["layout"], &mut placed);
+    assert_eq!(placed.len(), panels.len());
+    for p in &placed {
+        assert!(panels.contains_key(p), "{p} is placed but not configured");
+    }
 }

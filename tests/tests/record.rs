@@ -61,6 +61,7 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
     for topic in [
         "/camera/camera/color/image_raw",
         "/camera/camera/color/roi_mask",
+        "/camera/camera/color/roi_outline",
         "/camera/camera/color/camera_info",
         "/joint_states",
         "/tf",

@@ -282,6 +282,11 @@ fn ros_channels() -> Vec<(&'static str, &'static str, String)> {
             ros::RosImage::definition(),
         ),
         (
+            ros::ROI_OUTLINE_TOPIC,
+            ros::ImageMarker::NAME,
+            ros::ImageMarker::definition(),
+        ),
+        (
             ros::CAMERA_INFO_TOPIC,
             ros::CameraInfo::NAME,
             ros::CameraInfo::definition(),
@@ -663,6 +668,12 @@ impl Recorder {
                 t,
                 &ros::image_to_cdr(m, header(ros::CAMERA_FRAME)),
             )?;
+            self.put(
+                ros::ROI_OUTLINE_TOPIC,
+                index,
+                t,
+                &ros::to_cdr(&scene::roi_outline(m, header(ros::CAMERA_FRAME))),
+            )?;
         }
         self.put(
             ros::CAMERA_INFO_TOPIC,
@@ -847,8 +858,8 @@ pub struct CheckReport {
 /// Whether a payload decodes as its schema (ROS messages this project knows, or JSON).
 pub fn decodes(schema: &str, encoding: &str, data: &[u8]) -> bool {
     use protocol::ros::{
-        from_cdr, CameraInfo, JointState, MarkerArray, PointCloud2, PoseStamped, RosImage,
-        TfMessage,
+        from_cdr, CameraInfo, ImageMarker, JointState, MarkerArray, PointCloud2, PoseStamped,
+        RosImage, TfMessage,
     };
     match (encoding, schema) {
         ("json", _) => serde_json::from_slice::<serde_json::Value>(data).is_ok(),
@@ -859,6 +870,7 @@ pub fn decodes(schema: &str, encoding: &str, data: &[u8]) -> bool {
         ("cdr", PoseStamped::NAME) => from_cdr::<PoseStamped>(data).is_ok(),
         ("cdr", TfMessage::NAME) => from_cdr::<TfMessage>(data).is_ok(),
         ("cdr", MarkerArray::NAME) => from_cdr::<MarkerArray>(data).is_ok(),
+        ("cdr", ImageMarker::NAME) => from_cdr::<ImageMarker>(data).is_ok(),
         ("cdr", PointCloud2::NAME) => from_cdr::<PointCloud2>(data).is_ok_and(|m| {
             m.data.len() == m.row_step as usize * m.height as usize
                 && m.row_step == m.point_step * m.width

@@ -14,8 +14,8 @@ mod scene;
 use serde::{Deserialize, Serialize};
 
 pub use scene::{
-    ColorRgba, CompressedImage, Marker, MarkerArray, MeshFile, PointCloud2, PointField,
-    RosDuration, UvCoordinate,
+    ColorRgba, CompressedImage, ImageMarker, Marker, MarkerArray, MeshFile, PointCloud2,
+    PointField, RosDuration, UvCoordinate,
 };
 
 use crate::{CameraIntrinsics, Image, Pose};
@@ -29,6 +29,8 @@ pub const IMAGE_TOPIC: &str = "/camera/camera/color/image_raw";
 pub const CAMERA_INFO_TOPIC: &str = "/camera/camera/color/camera_info";
 /// ROI masks (mono8, 255 inside), aligned with the colour image.
 pub const ROI_MASK_TOPIC: &str = "/camera/camera/color/roi_mask";
+/// The ROI mask's outline as an `ImageMarker` on the colour image (the overlay Foxglove draws).
+pub const ROI_OUTLINE_TOPIC: &str = "/camera/camera/color/roi_outline";
 pub const JOINT_STATES_TOPIC: &str = "/joint_states";
 pub const TF_TOPIC: &str = "/tf";
 /// `world_from_camera` of each capture as a `PoseStamped`.

@@ -108,6 +108,29 @@ pub struct MarkerArray {
     pub markers: Vec<Marker>,
 }
 
+/// `visualization_msgs/msg/ImageMarker`: an annotation drawn on an image
+/// (points in pixels), which Foxglove's Image panel and RViz overlay.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ImageMarker {
+    pub header: Header,
+    pub ns: String,
+    pub id: i32,
+    pub r#type: i32,
+    pub action: i32,
+    pub position: Vector3,
+    pub scale: f32,
+    pub outline_color: ColorRgba,
+    pub filled: u8,
+    pub fill_color: ColorRgba,
+    pub lifetime: RosDuration,
+    pub points: Vec<Vector3>,
+    pub outline_colors: Vec<ColorRgba>,
+}
+
+impl ImageMarker {
+    pub const POINTS: i32 = 4;
+}
+
 /// `sensor_msgs/msg/PointField`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PointField {
@@ -202,6 +225,22 @@ impl RosMessage for MarkerArray {
             ),
         ]);
         with_deps("visualization_msgs/Marker[] markers\n", &deps)
+    }
+}
+
+impl RosMessage for ImageMarker {
+    const NAME: &'static str = "visualization_msgs/msg/ImageMarker";
+    fn definition() -> String {
+        let mut deps = HEADER_DEPS.to_vec();
+        deps.extend([
+            ("geometry_msgs/Point", POINT_MSG),
+            ("std_msgs/ColorRGBA", COLOR_MSG),
+            ("builtin_interfaces/Duration", DURATION_MSG),
+        ]);
+        with_deps(
+            "std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_msgs/Point position\nfloat32 scale\nstd_msgs/ColorRGBA outline_color\nuint8 filled\nstd_msgs/ColorRGBA fill_color\nbuiltin_interfaces/Duration lifetime\ngeometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] outline_colors\n",
+            &deps,
+        )
     }
 }
 
