@@ -80,6 +80,8 @@ pub struct Live {
     image_period: Duration,
     port: u16,
     sent: AtomicU64,
+    /// Nanoseconds the session spent in `publish` (the live view's cost on its thread).
+    publish_ns: AtomicU64,
 }
 
 const IMAGE_TOPICS: [&str; 3] = [
@@ -121,7 +123,7 @@ impl Live {
             .map(|t| (*t, Instant::now() - Duration::from_secs(3600)))
             .collect();
         tracing::info!(
-            "live view at ws://{}:{port} ; open it in Foxglove (Open connection, Foxglove WebSocket) with the layout deploy/foxglove/prefview.json",
+            "live view at ws://{}:{port} (in Foxglove: Open connection, Foxglove WebSocket; the layout is deploy/foxglove/prefview.json)",
             cfg.bind
         );
         Ok(Arc::new(Self {
@@ -132,6 +134,7 @@ impl Live {
             image_period: Duration::from_secs_f64(1.0 / cfg.image_hz),
             port,
             sent: AtomicU64::new(0),
+            publish_ns: AtomicU64::new(0),
         }))
     }
 
@@ -147,6 +150,13 @@ impl Live {
 
     /// Hands one recorded message to the clients subscribed to `topic`, if any.
     pub fn publish(&self, topic: &str, log_time_ns: u64, data: &[u8]) {
+        let started = Instant::now();
+        self.publish_now(topic, log_time_ns, data);
+        self.publish_ns
+            .fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+
+    fn publish_now(&self, topic: &str, log_time_ns: u64, data: &[u8]) {
         let Some(ch) = self.channels.get(topic) else {
             return;
         };
@@ -168,7 +178,11 @@ impl Live {
     pub fn stop(&self) {
         if let Some(s) = self.server.lock().expect("live").take() {
             s.stop().wait_blocking();
-            tracing::info!(messages = self.sent(), "live view stopped");
+            tracing::info!(
+                "live view stopped after sending {} messages; handing them over took the session {:.1} ms",
+                self.sent(),
+                self.publish_ns.load(Ordering::Relaxed) as f64 / 1e6
+            );
         }
     }
 }

@@ -23,6 +23,7 @@ def run(way, bin_dir, session):
            "--control-bin", os.path.join(bin_dir, "control-node")]
     if way != "off":
         cmd.append("--live")
+    row = {}
     t0 = time.monotonic()
     demo = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     client = None
@@ -36,8 +37,13 @@ def run(way, bin_dir, session):
                 [sys.executable, os.path.join(HERE, "foxglove_client.py"), url, "--seconds", "3600"],
                 stdout=subprocess.PIPE, text=True)
     rc = demo.wait()
+    for line in log:
+        if "live view stopped after sending" in line:
+            words = line.split()
+            row["live_messages"] = int(words[words.index("sending") + 1])
+            row["live_publish_ms"] = float(words[words.index("ms") - 1])
     wall = time.monotonic() - t0
-    row = {"way": way, "wall_s": round(wall, 2), "exit": rc}
+    row.update({"way": way, "wall_s": round(wall, 2), "exit": rc})
     if rc != 0:
         row["log_tail"] = "".join(log[-10:])
     if client is not None:
@@ -55,10 +61,14 @@ def main():
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--out", default="sessions/bench-live")
     ap.add_argument("--bin", default="target/debug")
+    ap.add_argument("--order", default="off,live,client", help="the first round's order (later rounds alternate)")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     walls = {"off": [], "live": [], "client": []}
-    order = ["off", "live", "client"]
+    order = a.order.split(",")
+    if sorted(order) != ["client", "live", "off"]:
+        print("--order must name off, live and client once each", file=sys.stderr)
+        return 2
     for r in range(a.rounds):
         ways = order if r % 2 == 0 else order[::-1]
         for way in ways:
