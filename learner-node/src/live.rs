@@ -192,3 +192,46 @@ impl Drop for Live {
         self.stop();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_values_are_refused_naming_the_key_and_the_fix() {
+        assert!(LiveConfig::default().check().is_ok());
+        let e = LiveConfig {
+            bind: "localhost".into(),
+            ..Default::default()
+        }
+        .check()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("live.bind") && e.contains("127.0.0.1"), "{e}");
+        for hz in [0.0, -1.0, f64::NAN] {
+            let e = LiveConfig {
+                image_hz: hz,
+                ..Default::default()
+            }
+            .check()
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains("live.image_hz"), "{e}");
+        }
+    }
+
+    #[test]
+    fn nothing_is_sent_without_a_client() {
+        let live = Live::start(&LiveConfig {
+            port: 0,
+            image_hz: 1.0,
+            ..Default::default()
+        })
+        .unwrap();
+        assert!(live.port() > 0);
+        live.publish(protocol::ros::TF_TOPIC, 1, b"x");
+        live.publish("/not/a/channel", 1, b"x");
+        assert_eq!(live.sent(), 0, "no client subscribes");
+        live.stop();
+    }
+}
