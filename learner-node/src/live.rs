@@ -76,7 +76,7 @@ pub struct Live {
     server: Mutex<Option<foxglove::WebSocketServerHandle>>,
     channels: HashMap<&'static str, Arc<RawChannel>>,
     /// Image channels and when each last sent one.
-    last_image: Mutex<HashMap<&'static str, Instant>>,
+    last_image: Mutex<HashMap<&'static str, Option<Instant>>>,
     image_period: Duration,
     port: u16,
     sent: AtomicU64,
@@ -118,10 +118,7 @@ impl Live {
                 )
             })?;
         let port = server.port();
-        let last_image = IMAGE_TOPICS
-            .iter()
-            .map(|t| (*t, Instant::now() - Duration::from_secs(3600)))
-            .collect();
+        let last_image = IMAGE_TOPICS.iter().map(|t| (*t, None)).collect();
         tracing::info!(
             "live view at ws://{}:{port} (in Foxglove: Open connection, Foxglove WebSocket; the layout is deploy/foxglove/prefview.json)",
             cfg.bind
@@ -165,10 +162,10 @@ impl Live {
         }
         if let Some(last) = self.last_image.lock().expect("live").get_mut(topic) {
             let now = Instant::now();
-            if now.duration_since(*last) < self.image_period {
+            if last.is_some_and(|l| now.duration_since(l) < self.image_period) {
                 return;
             }
-            *last = now;
+            *last = Some(now);
         }
         ch.log_with_meta(data, foxglove::PartialMetadata::with_log_time(log_time_ns));
         self.sent.fetch_add(1, Ordering::Relaxed);

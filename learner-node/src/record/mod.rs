@@ -427,7 +427,7 @@ impl Recorder {
         Ok(rec)
     }
 
-    fn create(file: &Path, name: &Path, channels: bool) -> Result<Self, RecordError> {
+    fn create(file: &Path, name: &Path, with_channels: bool) -> Result<Self, RecordError> {
         let werr = |source: mcap::McapError| RecordError::Write {
             path: name.into(),
             source,
@@ -452,30 +452,19 @@ impl Recorder {
             bytes_written: 0,
             live: None,
         };
-        if !channels {
+        if !with_channels {
             return Ok(rec);
         }
-        for (topic, schema, def) in ros_channels() {
+        for c in channels() {
             let s = rec
                 .writer
-                .add_schema(schema, "ros2msg", def.as_bytes())
+                .add_schema(c.schema_name, c.schema_encoding, &c.schema)
                 .map_err(werr)?;
-            let c = rec
+            let id = rec
                 .writer
-                .add_channel(s, topic, "cdr", &BTreeMap::new())
+                .add_channel(s, c.topic, c.message_encoding, &BTreeMap::new())
                 .map_err(werr)?;
-            rec.channels.insert(topic, c);
-        }
-        for (topic, schema, def) in json_channels() {
-            let s = rec
-                .writer
-                .add_schema(schema, "jsonschema", &def)
-                .map_err(werr)?;
-            let c = rec
-                .writer
-                .add_channel(s, topic, "json", &BTreeMap::new())
-                .map_err(werr)?;
-            rec.channels.insert(topic, c);
+            rec.channels.insert(c.topic, id);
         }
         Ok(rec)
     }
