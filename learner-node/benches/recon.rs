@@ -7,6 +7,15 @@
 //! grid at 128x96 and 320x240, gaussians at 320x240 and 640x480).
 //! `PREFVIEW_GRID` / `PREFVIEW_GAUSSIANS` take a backend's config as JSON
 //! (`{"iterations": 300}`): the levers measured on and off.
+//! `external` (default size 320x240) runs the trainer of the learner config
+//! `PREFVIEW_BENCH_CONFIG` names (its `[recon.external]`), so a real
+//! trainer is scored on the same views (`scripts/check-nerfstudio`).
+//! `PREFVIEW_BENCH_FLIPPED=1` also renders the near views with the camera's
+//! axes flipped (y and z, i.e. turned half about its x axis), the set
+//! `near-flipped`: a backend that takes poses as meant scores far lower there.
+//! `PREFVIEW_BENCH_HELD_OUT=N` scores at most N views of each set, spread
+//! evenly over it (the flipped set is the near one's), for a trainer whose renders
+//! take long; the same views for every backend of the run.
 
 use std::time::Instant;
 
@@ -15,6 +24,7 @@ use control_node::config::{CameraSection, Config};
 use control_node::rig;
 use control_node::viewpoints::ViewpointSet;
 use learner_node::metrics::score;
+use learner_node::recon::external::ExternalReconstructor;
 use learner_node::recon::gaussians::GaussianReconstructor;
 use learner_node::recon::grid::GridReconstructor;
 use learner_node::recon::{JobControl, Reconstructor, View};
@@ -42,16 +52,33 @@ fn config<T: serde::de::DeserializeOwned + Default>(var: &str) -> T {
         .unwrap_or_default()
 }
 
+/// The `[recon.external]` of the learner config `PREFVIEW_BENCH_CONFIG` names.
+fn external() -> ExternalReconstructor {
+    use protocol::app::TomlConfig;
+    let path = std::env::var("PREFVIEW_BENCH_CONFIG").expect(
+        "the external backend needs PREFVIEW_BENCH_CONFIG=<learner config with [recon.external]>",
+    );
+    let cfg = learner_node::config::Config::load(Some(std::path::Path::new(&path)))
+        .unwrap_or_else(|e| panic!("{e:#}"));
+    ExternalReconstructor {
+        config: cfg
+            .recon
+            .external
+            .unwrap_or_else(|| panic!("{path} has no [recon.external]")),
+    }
+}
+
 fn main() {
+    let flipped = std::env::var_os("PREFVIEW_BENCH_FLIPPED").is_some();
     let backends =
         std::env::var("PREFVIEW_BENCH_BACKENDS").unwrap_or_else(|_| "grid,gaussians".into());
     let runs: Vec<(Box<dyn Reconstructor>, (u32, u32))> = backends
         .split(',')
         .flat_map(|b| {
-            let default = if b == "grid" {
-                "128x96,320x240"
-            } else {
-                "320x240,640x480"
+            let default = match b {
+                "grid" => "128x96,320x240",
+                "external" => "320x240",
+                _ => "320x240,640x480",
             };
             let list = std::env::var("PREFVIEW_BENCH_SIZES").unwrap_or_else(|_| default.into());
             sizes(&list).into_iter().map(move |s| {
@@ -62,8 +89,9 @@ fn main() {
                     "gaussians" => Box::new(GaussianReconstructor {
                         config: config("PREFVIEW_GAUSSIANS"),
                     }),
+                    "external" => Box::new(external()),
                     other => panic!(
-                        "PREFVIEW_BENCH_BACKENDS: unknown backend {other:?} (grid, gaussians)"
+                        "PREFVIEW_BENCH_BACKENDS: unknown backend {other:?} (grid, gaussians, external)"
                     ),
                 };
                 (r, s)
@@ -122,28 +150,66 @@ fn main() {
         let t = Instant::now();
         let model = backend.fit(&views, &JobControl::default()).expect("fit");
         let wall_s = t.elapsed().as_secs_f64();
-        let mut render_s = Vec::new();
-        let mut sets: [(&str, Vec<learner_node::metrics::Scores>); 2] =
-            [("near", vec![]), ("far", vec![])];
-        for (i, p) in poses.iter().enumerate() {
-            if train.contains(&i) {
-                continue;
+        // The held-out views: index, set (0 near, 1 far), pose.
+        let held: Vec<(usize, usize, Isometry3<f64>)> = poses
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !train.contains(i))
+            .filter_map(|(i, p)| {
+                let angle = train
+                    .iter()
+                    .map(|&j| axis(p).angle(&axis(&poses[j])).to_degrees())
+                    .fold(f64::INFINITY, f64::min);
+                let which = if angle <= 15.0 {
+                    0
+                } else if angle >= 30.0 {
+                    1
+                } else {
+                    return None;
+                };
+                Some((i, which, *p))
+            })
+            .collect();
+        let held = match std::env::var("PREFVIEW_BENCH_HELD_OUT") {
+            Ok(n) => {
+                let n: usize = n
+                    .parse()
+                    .expect("PREFVIEW_BENCH_HELD_OUT is a count of views");
+                let spread = |set: usize| {
+                    let all: Vec<_> = held.iter().filter(|h| h.1 == set).copied().collect();
+                    let keep = n.min(all.len());
+                    (0..keep)
+                        .map(|i| all[i * all.len() / keep])
+                        .collect::<Vec<_>>()
+                };
+                let mut kept = spread(0);
+                kept.extend(spread(1));
+                kept
             }
-            let angle = train
-                .iter()
-                .map(|&j| axis(p).angle(&axis(&poses[j])).to_degrees())
-                .fold(f64::INFINITY, f64::min);
-            let which = if angle <= 15.0 {
-                0
-            } else if angle >= 30.0 {
-                1
-            } else {
-                continue;
-            };
-            let (truth, mask) = shoot(p);
-            let t = Instant::now();
-            let r = model.render(p, &k);
-            render_s.push(t.elapsed().as_secs_f64());
+            Err(_) => held,
+        };
+        // Turned half about the camera's x axis: y and z flipped.
+        let flip =
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let mut wanted: Vec<Isometry3<f64>> = held.iter().map(|h| h.2).collect();
+        let near: Vec<&(usize, usize, Isometry3<f64>)> = held
+            .iter()
+            .filter(|h| h.1 == 0)
+            .filter(|_| flipped)
+            .collect();
+        wanted.extend(near.iter().map(|h| h.2 * flip));
+        // All at once: an external trainer loads its model once per render call.
+        let t = Instant::now();
+        let renders = model.render_all(&wanted, &k);
+        let render_s = t.elapsed().as_secs_f64() / wanted.len().max(1) as f64;
+        let mut sets: [(&str, Vec<learner_node::metrics::Scores>); 3] =
+            [("near", vec![]), ("far", vec![]), ("near-flipped", vec![])];
+        let jobs = held
+            .iter()
+            .map(|&(i, which, p)| (i, which, p))
+            .chain(near.iter().map(|&&(i, _, p)| (i, 2, p)));
+        for ((i, which, p), r) in jobs.zip(&renders) {
+            let (truth, mask) = shoot(&p);
             if let Ok(dir) = std::env::var("PREFVIEW_BENCH_DUMP") {
                 // Side by side, truth | render, one file a view.
                 let mut both = vec![0u8; (w * h * 6) as usize];
@@ -154,11 +220,7 @@ fn main() {
                     both[y * 2 * row + row..(y + 1) * 2 * row]
                         .copy_from_slice(&r.rgb[y * row..(y + 1) * row]);
                 }
-                let name = format!(
-                    "{dir}/{}-{w}x{h}-{}-{i}.png",
-                    backend.name(),
-                    ["near", "far"][which]
-                );
+                let name = format!("{dir}/{}-{w}x{h}-{}-{i}.png", backend.name(), sets[which].0);
                 learner_node::imageio::write_raw_png(
                     std::path::Path::new(&name),
                     w * 2,
@@ -187,7 +249,7 @@ fn main() {
             println!(
                 "{}",
                 serde_json::json!({"backend": backend.name(), "width": w, "height": h, "views": views.len(), "wall_s": (wall_s * 100.0).round() / 100.0,
-                    "render_ms": (render_s.iter().sum::<f64>() / render_s.len().max(1) as f64 * 1e4).round() / 10.0,
+                    "render_ms": (render_s * 1e4).round() / 10.0,
                     "set": name, "held_out": scores.len(), "psnr": mean(&|s| Some(s.psnr)), "ssim": mean(&|s| Some(s.ssim)),
                     "roi_psnr": mean(&|s| s.roi_psnr), "roi_ssim": mean(&|s| s.roi_ssim)})
             );

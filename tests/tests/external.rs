@@ -206,6 +206,109 @@ fn an_export_without_the_opengl_axis_flip_gives_renders_that_miss() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The views of [`views`] with a region of interest: a box around the image
+/// centre, as the scene's masks are.
+fn views_with_roi() -> Vec<View> {
+    views()
+        .into_iter()
+        .map(|mut v| {
+            let mut m = vec![0u8; 64 * 48];
+            for y in 16..32 {
+                m[y * 64 + 20..y * 64 + 44].fill(255);
+            }
+            v.mask = Some(m);
+            v
+        })
+        .collect()
+}
+
+/// Found by running nerfstudio: the ROI masks went out as `mask_path`, which
+/// nerfstudio reads as the pixels to train on, so it fitted the ROI alone and
+/// rendered the rest as whatever its field held. The stand-in reads
+/// `mask_path` as nerfstudio does.
+#[test]
+fn roi_masks_do_not_become_the_trainers_training_masks() {
+    let dir = work("roi");
+    let model = backend(&dir, &[])
+        .fit_external(&views_with_roi(), &JobControl::default())
+        .unwrap();
+    let held_out = look(Point3::new(0.15, -0.12, 0.28));
+    let r = &model.render_many(&[held_out], &K).unwrap()[0];
+    let (share, covered) = agree(r, &truth(&held_out));
+    assert!(
+        covered > 0.7 && share > 0.85,
+        "with ROI masks only {covered:.2} of the held-out view was rendered ({share:.2} of it right): the trainer was told to learn the ROI alone"
+    );
+    let t: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            dir.read_dir()
+                .unwrap()
+                .next()
+                .unwrap()
+                .unwrap()
+                .path()
+                .join("data/transforms.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let f = &t["frames"][0];
+    assert!(f.get("mask_path").is_none(), "{f}");
+    assert_eq!(f["roi_mask_path"], "masks/frame_0000.png", "{f}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `camera_path.json` as `ns-render camera-path` reads it (the stand-in's
+/// `render-camera-path`): the same pictures as from `render_poses.json`.
+#[test]
+fn the_camera_path_renders_where_ns_render_puts_it() {
+    let dir = work("camera-path");
+    let mut b = backend(&dir, &[]);
+    let s = bin("recon-standin").display().to_string();
+    b.config.render = [
+        s.as_str(),
+        "render-camera-path",
+        "--work",
+        "{work}",
+        "--camera-path",
+        "{camera_path}",
+        "--renders",
+        "{renders}",
+        "--plane-z",
+        "0",
+    ]
+    .iter()
+    .map(|x| x.to_string())
+    .collect();
+    let model = b.fit_external(&views(), &JobControl::default()).unwrap();
+    let poses = [
+        look(Point3::new(0.15, -0.12, 0.28)),
+        look(Point3::new(-0.2, 0.05, 0.22)),
+    ];
+    let renders = model.render_many(&poses, &K).unwrap();
+    for (p, r) in poses.iter().zip(&renders) {
+        let (share, covered) = agree(r, &truth(p));
+        assert!(
+            covered > 0.7 && share > 0.85,
+            "through camera_path.json {covered:.2} of the view was rendered, {share:.2} of it right"
+        );
+    }
+    // In order: the second render is of the second pose, not the first.
+    assert!(
+        agree(&renders[1], &truth(&poses[0])).0 < agree(&renders[1], &truth(&poses[1])).0 - 0.2
+    );
+
+    // ns-render's default format is JPEG: the error says how to ask for PNG.
+    b.config.render.push("--jpeg".into());
+    let model = b.fit_external(&views(), &JobControl::default()).unwrap();
+    let err = model.render_many(&poses, &K).unwrap_err().to_string();
+    assert!(
+        err.contains("2 JPEGs") && err.contains("--image-format png"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn failing_external_command_reports_its_stderr() {
     let dir = work("fail");

@@ -69,8 +69,12 @@ pub fn pose_from_transform_matrix(t: &[[f64; 4]; 4]) -> Result<Isometry3<f64>, S
 pub struct Frame {
     pub file_path: String,
     pub transform_matrix: [[f64; 4]; 4],
+    /// The capture's region-of-interest mask (255 inside). Not `mask_path`:
+    /// nerfstudio reads that as the pixels to train on (0 = never sampled),
+    /// which would train on the ROI alone and leave the rest of the scene
+    /// unfitted; no trainer reads this key.
     #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub mask_path: Option<String>,
+    pub roi_mask_path: Option<String>,
 }
 
 /// `transforms.json` as nerfstudio and Instant-NGP read it.
@@ -126,7 +130,7 @@ pub fn export_dataset(views: &[View], dir: &Path) -> Result<Transforms, ReconErr
                 reason: format!("{e:#}"),
             }
         })?;
-        let mask_path = match &v.mask {
+        let roi_mask_path = match &v.mask {
             Some(m) => {
                 let p = dir.join("masks").join(&name);
                 crate::imageio::write_raw_png(&p, k.width, k.height, 1, m).map_err(|e| {
@@ -142,7 +146,7 @@ pub fn export_dataset(views: &[View], dir: &Path) -> Result<Transforms, ReconErr
         frames.push(Frame {
             file_path: format!("images/{name}"),
             transform_matrix: transform_matrix(&v.world_from_camera),
-            mask_path,
+            roi_mask_path,
         });
         let cw = v.world_from_camera.inverse();
         let q = cw.rotation.quaternion();
@@ -284,12 +288,13 @@ pub struct ExternalModel {
     name: String,
 }
 
-impl Reconstructor for ExternalReconstructor {
-    fn name(&self) -> &str {
-        &self.config.name
-    }
-
-    fn fit(&self, views: &[View], control: &JobControl) -> Result<Box<dyn SceneModel>, ReconError> {
+impl ExternalReconstructor {
+    /// [`Reconstructor::fit`], giving the model itself (for [`ExternalModel::render_many`]'s errors).
+    pub fn fit_external(
+        &self,
+        views: &[View],
+        control: &JobControl,
+    ) -> Result<ExternalModel, ReconError> {
         if views.len() < 2 {
             return Err(ReconError::TooFewCaptures { got: views.len() });
         }
@@ -310,12 +315,22 @@ impl Reconstructor for ExternalReconstructor {
             "train",
         )?;
         control.set_progress(1.0);
-        Ok(Box::new(ExternalModel {
+        Ok(ExternalModel {
             config: self.config.clone(),
             data,
             work,
             name: format!("external:{}", self.config.name),
-        }))
+        })
+    }
+}
+
+impl Reconstructor for ExternalReconstructor {
+    fn name(&self) -> &str {
+        &self.config.name
+    }
+
+    fn fit(&self, views: &[View], control: &JobControl) -> Result<Box<dyn SceneModel>, ReconError> {
+        Ok(Box::new(self.fit_external(views, control)?))
     }
 
     fn load(&self, path: &Path) -> Result<Box<dyn SceneModel>, ReconError> {
@@ -366,7 +381,7 @@ impl ExternalModel {
             .map(|(i, p)| Frame {
                 file_path: format!("renders/frame_{i:04}.png"),
                 transform_matrix: transform_matrix(p),
-                mask_path: None,
+                roi_mask_path: None,
             })
             .collect();
         let poses_file = req.join("render_poses.json");
@@ -376,6 +391,16 @@ impl ExternalModel {
         )
         .map_err(io(&poses_file))?;
         let vfov = 2.0 * (k.height as f64 / (2.0 * k.fy)).atan().to_degrees();
+        let (dx, dy) = (k.cx - k.width as f64 / 2.0, k.cy - k.height as f64 / 2.0);
+        if dx.abs() > 0.5 || dy.abs() > 0.5 || (k.fx - k.fy).abs() > 0.5 {
+            static SAID: std::sync::Once = std::sync::Once::new();
+            SAID.call_once(|| {
+                tracing::warn!(
+                    "camera_path.json carries only a vertical field of view: nerfstudio renders it with the principal point at the image centre and fx = fy, so its renders of this camera (principal point {dx:+.1}, {dy:+.1} px off centre, fx {:.1}, fy {:.1}) come out shifted; render_poses.json carries the full intrinsics",
+                    k.fx, k.fy
+                )
+            });
+        }
         let camera_path = serde_json::json!({
             "camera_type": "perspective", "render_height": k.height, "render_width": k.width, "fps": 1, "seconds": poses.len(),
             "camera_path": poses.iter().map(|p| serde_json::json!({"camera_to_world": transform_matrix(p).iter().flatten().collect::<Vec<_>>(), "fov": vfov, "aspect": k.width as f64 / k.height as f64})).collect::<Vec<_>>(),
@@ -404,9 +429,27 @@ impl ExternalModel {
             .collect();
         files.sort();
         if files.len() != poses.len() {
+            let jpegs = std::fs::read_dir(&renders)
+                .map(|d| {
+                    d.filter_map(|e| e.ok())
+                        .filter(|e| {
+                            e.path().extension().is_some_and(|x| {
+                                x.eq_ignore_ascii_case("jpg") || x.eq_ignore_ascii_case("jpeg")
+                            })
+                        })
+                        .count()
+                })
+                .unwrap_or(0);
+            let hint = if jpegs > 0 {
+                format!(
+                    "; it wrote {jpegs} JPEGs instead: ask it for PNG (ns-render: --image-format png), lossless like the captures they are scored against"
+                )
+            } else {
+                String::new()
+            };
             return Err(ReconError::External {
                 reason: format!(
-                    "the render command left {} PNGs in {} for {} poses",
+                    "the render command left {} PNGs in {} for {} poses{hint}",
                     files.len(),
                     renders.display(),
                     poses.len()
@@ -458,25 +501,37 @@ impl SceneModel for ExternalModel {
     }
 
     fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered {
+        self.render_all(std::slice::from_ref(world_from_camera), k)
+            .remove(0)
+    }
+
+    /// One run of the render command for all the poses.
+    fn render_all(&self, poses: &[Isometry3<f64>], k: &CameraIntrinsics) -> Vec<Rendered> {
         let n = (k.width * k.height) as usize;
-        match self.render_many(std::slice::from_ref(world_from_camera), k) {
-            Ok(mut v) => Rendered {
-                width: k.width,
-                height: k.height,
-                rgb: v.remove(0),
-                depth: vec![0.0; n],
-                opacity: vec![1.0; n],
-            },
+        match self.render_many(poses, k) {
+            Ok(images) => images
+                .into_iter()
+                .map(|rgb| Rendered {
+                    width: k.width,
+                    height: k.height,
+                    rgb,
+                    depth: vec![0.0; n],
+                    opacity: vec![1.0; n],
+                })
+                .collect(),
             Err(e) => {
                 // The trait has no error path for renders: say so loudly and return black, which scores as the failure it is.
                 tracing::error!(error = %e, "external render failed");
-                Rendered {
-                    width: k.width,
-                    height: k.height,
-                    rgb: vec![0; n * 3],
-                    depth: vec![0.0; n],
-                    opacity: vec![0.0; n],
-                }
+                poses
+                    .iter()
+                    .map(|_| Rendered {
+                        width: k.width,
+                        height: k.height,
+                        rgb: vec![0; n * 3],
+                        depth: vec![0.0; n],
+                        opacity: vec![0.0; n],
+                    })
+                    .collect()
             }
         }
     }

@@ -221,6 +221,11 @@ pub trait SceneModel: Send + Sync {
     fn backend(&self) -> &str;
     /// Renders the view at `world_from_camera` with intrinsics `k`.
     fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered;
+    /// Renders several views; a backend that pays per call (the external
+    /// trainer's render command loads its model each time) does them at once.
+    fn render_all(&self, poses: &[Isometry3<f64>], k: &CameraIntrinsics) -> Vec<Rendered> {
+        poses.iter().map(|p| self.render(p, k)).collect()
+    }
     /// Saves to `path`; [`Reconstructor::load`] of the same backend reads it back.
     fn save(&self, path: &Path) -> Result<(), ReconError>;
     /// The model's surface as coloured points in `base_link` metres (the

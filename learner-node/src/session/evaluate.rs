@@ -27,11 +27,13 @@ impl<T: ClientTransport> Session<'_, T> {
     /// Scores at 1/`downsample` of the camera's resolution (the quick fidelity at > 1).
     pub(super) fn score_model_at(&self, model: &dyn SceneModel, downsample: u32) -> Scores {
         let k = crate::recon::scaled_intrinsics(&self.k, downsample);
+        let poses: Vec<Isometry3<f64>> = self.eval.iter().map(|e| e.pose).collect();
+        let renders = model.render_all(&poses, &k);
         let per: Vec<Scores> = self
             .eval
             .iter()
-            .map(|e| {
-                let r = model.render(&e.pose, &k);
+            .zip(renders)
+            .map(|(e, r)| {
                 let (truth, mask) = if downsample > 1 {
                     let v = View {
                         rgb: e.rgb.clone(),
