@@ -479,3 +479,38 @@ fn gaussian_models_are_standard_3dgs_ply_files() {
     assert_eq!(ply::read(&known_path).unwrap(), (known, Some([0.5; 3])));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The trainer configs shipped in `deploy/recon/` load as learner configs and
+/// keep what running nerfstudio showed it needs: poses left where they are,
+/// every capture trained on, and PNG renders.
+#[test]
+fn shipped_trainer_configs_load_and_keep_what_nerfstudio_needs() {
+    use protocol::app::TomlConfig;
+    let dir = tests::docker::repo().join("deploy/recon");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        seen += 1;
+        let cfg = learner_node::config::Config::load(Some(&path)).unwrap();
+        assert_eq!(cfg.recon.backend, "external", "{}", path.display());
+        let ext = cfg.recon.external.expect("[recon.external]");
+        if ext.train.first().is_some_and(|p| p == "ns-train") {
+            let train = ext.train.join(" ");
+            for flag in [
+                "nerfstudio-data --orientation-method none --center-method none --auto-scale-poses False --eval-mode all",
+            ] {
+                assert!(train.contains(flag), "{}: {flag} missing from {train}", path.display());
+            }
+            let render = ext.render.join(" ");
+            assert!(
+                render.contains("--image-format png"),
+                "{}: {render}",
+                path.display()
+            );
+        }
+    }
+    assert_eq!(seen, 3, "nerfacto-cpu, splatfacto and instant-ngp");
+}
