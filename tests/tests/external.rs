@@ -499,11 +499,12 @@ fn shipped_trainer_configs_load_and_keep_what_nerfstudio_needs() {
         let ext = cfg.recon.external.expect("[recon.external]");
         if ext.train.first().is_some_and(|p| p == "ns-train") {
             let train = ext.train.join(" ");
-            for flag in [
-                "nerfstudio-data --orientation-method none --center-method none --auto-scale-poses False --eval-mode all",
-            ] {
-                assert!(train.contains(flag), "{}: {flag} missing from {train}", path.display());
-            }
+            let flag = "nerfstudio-data --orientation-method none --center-method none --auto-scale-poses False --eval-mode all";
+            assert!(
+                train.contains(flag),
+                "{}: {flag} missing from {train}",
+                path.display()
+            );
             let render = ext.render.join(" ");
             assert!(
                 render.contains("--image-format png"),
