@@ -206,7 +206,7 @@ fn main() {
             [("near", vec![]), ("far", vec![]), ("near-flipped", vec![])];
         let jobs = held
             .iter()
-            .map(|&(i, which, p)| (i, which, p))
+            .copied()
             .chain(near.iter().map(|&&(i, _, p)| (i, 2, p)));
         for ((i, which, p), r) in jobs.zip(&renders) {
             let (truth, mask) = shoot(&p);

@@ -92,19 +92,21 @@ fn work(name: &str) -> PathBuf {
     d
 }
 
+/// A command line of the stand-in trainer.
+fn standin(args: &[&str]) -> Vec<String> {
+    std::iter::once(bin("recon-standin").display().to_string())
+        .chain(args.iter().map(|a| a.to_string()))
+        .collect()
+}
+
 fn backend(dir: &std::path::Path, train_extra: &[&str]) -> ExternalReconstructor {
-    let s = bin("recon-standin").display().to_string();
-    let mut train: Vec<String> = [s.as_str(), "train", "--data", "{data}", "--work", "{work}"]
-        .iter()
-        .map(|x| x.to_string())
-        .collect();
+    let mut train = standin(&["train", "--data", "{data}", "--work", "{work}"]);
     train.extend(train_extra.iter().map(|x| x.to_string()));
     ExternalReconstructor {
         config: ExternalConfig {
             name: "standin".into(),
             train,
-            render: [
-                s.as_str(),
+            render: standin(&[
                 "render",
                 "--work",
                 "{work}",
@@ -114,10 +116,7 @@ fn backend(dir: &std::path::Path, train_extra: &[&str]) -> ExternalReconstructor
                 "{renders}",
                 "--plane-z",
                 "0",
-            ]
-            .iter()
-            .map(|x| x.to_string())
-            .collect(),
+            ]),
             work_dir: dir.to_path_buf(),
             timeout_s: 30.0,
         },
@@ -264,9 +263,7 @@ fn roi_masks_do_not_become_the_trainers_training_masks() {
 fn the_camera_path_renders_where_ns_render_puts_it() {
     let dir = work("camera-path");
     let mut b = backend(&dir, &[]);
-    let s = bin("recon-standin").display().to_string();
-    b.config.render = [
-        s.as_str(),
+    b.config.render = standin(&[
         "render-camera-path",
         "--work",
         "{work}",
@@ -276,10 +273,7 @@ fn the_camera_path_renders_where_ns_render_puts_it() {
         "{renders}",
         "--plane-z",
         "0",
-    ]
-    .iter()
-    .map(|x| x.to_string())
-    .collect();
+    ]);
     let model = b.fit_external(&views(), &JobControl::default()).unwrap();
     let poses = [
         look(Point3::new(0.15, -0.12, 0.28)),
@@ -334,12 +328,11 @@ fn failing_external_command_reports_its_stderr() {
 #[test]
 fn hanging_external_command_times_out() {
     let dir = work("hang");
-    let s = bin("recon-standin").display().to_string();
     let b = ExternalReconstructor {
         config: ExternalConfig {
             name: "hang".into(),
-            train: vec![s.clone(), "hang".into()],
-            render: vec![s, "hang".into()],
+            train: standin(&["hang"]),
+            render: standin(&["hang"]),
             work_dir: dir.clone(),
             timeout_s: 0.5,
         },
