@@ -9,6 +9,10 @@
 //! no serialisation of its own: a message is copied to the server only while
 //! a client subscribes to its channel, and images (the capture, its ROI mask,
 //! the inspector's marks) at most `image_hz` times a second each.
+//!
+//! The session record (config and cell) and the report are sent once per
+//! session, so the last of each is kept and handed to a client when it
+//! subscribes: Foxglove opened mid-session still shows what session it is.
 
 use std::collections::HashMap;
 use std::net::IpAddr;
@@ -79,9 +83,42 @@ pub struct Live {
     last_image: Mutex<HashMap<&'static str, Option<Instant>>>,
     image_period: Duration,
     port: u16,
+    latched: Arc<Latched>,
     sent: AtomicU64,
     /// Nanoseconds the session spent in `publish` (the live view's cost on its thread).
     publish_ns: AtomicU64,
+}
+
+/// The channels sent once per session, whose last message a client gets
+/// when it subscribes.
+const LATCHED_TOPICS: [&str; 2] = [record::SESSION_TOPIC, record::REPORT_TOPIC];
+
+/// The last message of each latched channel, handed to each new subscriber.
+struct Latched {
+    channels: HashMap<&'static str, Arc<RawChannel>>,
+    last: Mutex<HashMap<&'static str, (u64, Vec<u8>)>>,
+    sent: AtomicU64,
+}
+
+impl foxglove::websocket::ServerListener for Latched {
+    fn on_subscribe(
+        &self,
+        client: foxglove::websocket::Client,
+        channel: foxglove::websocket::ChannelView,
+    ) {
+        let Some((topic, ch)) = self.channels.get_key_value(channel.topic()) else {
+            return;
+        };
+        // Called once the client is a sink of the channel: the message goes to it alone.
+        if let Some((log_time_ns, data)) = self.last.lock().expect("live").get(topic) {
+            ch.log_with_meta_to_sink(
+                data,
+                foxglove::PartialMetadata::with_log_time(*log_time_ns),
+                client.sink_id(),
+            );
+            self.sent.fetch_add(1, Ordering::Relaxed);
+        }
+    }
 }
 
 const IMAGE_TOPICS: [&str; 3] = [
@@ -105,8 +142,17 @@ impl Live {
                 .with_context(|| format!("cannot make the live channel {}", c.topic))?;
             channels.insert(c.topic, ch);
         }
+        let latched = Arc::new(Latched {
+            channels: LATCHED_TOPICS
+                .iter()
+                .filter_map(|t| Some((*t, channels.get(t)?.clone())))
+                .collect(),
+            last: Mutex::new(HashMap::new()),
+            sent: AtomicU64::new(0),
+        });
         let server = WebSocketServer::new()
             .context(&context)
+            .listener(latched.clone())
             .name(concat!("PrefView learner-node ", env!("CARGO_PKG_VERSION")))
             .bind(cfg.bind.clone(), cfg.port)
             .start_blocking()
@@ -130,6 +176,7 @@ impl Live {
             last_image: Mutex::new(last_image),
             image_period: Duration::from_secs_f64(1.0 / cfg.image_hz),
             port,
+            latched,
             sent: AtomicU64::new(0),
             publish_ns: AtomicU64::new(0),
         }))
@@ -142,7 +189,7 @@ impl Live {
 
     /// Messages handed to at least one client so far.
     pub fn sent(&self) -> u64 {
-        self.sent.load(Ordering::Relaxed)
+        self.sent.load(Ordering::Relaxed) + self.latched.sent.load(Ordering::Relaxed)
     }
 
     /// Hands one recorded message to the clients subscribed to `topic`, if any.
@@ -154,9 +201,13 @@ impl Live {
     }
 
     fn publish_now(&self, topic: &str, log_time_ns: u64, data: &[u8]) {
-        let Some(ch) = self.channels.get(topic) else {
+        let Some((topic, ch)) = self.channels.get_key_value(topic) else {
             return;
         };
+        if LATCHED_TOPICS.contains(topic) {
+            let mut last = self.latched.last.lock().expect("live");
+            last.insert(topic, (log_time_ns, data.to_vec()));
+        }
         if !ch.has_sinks() {
             return;
         }

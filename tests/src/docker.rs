@@ -207,12 +207,8 @@ impl Project {
     /// to /var/lib/prefview) holds `n` colour captures.
     pub fn wait_for_captures(&self, service: &str, session: &str, n: usize, timeout: Duration) {
         let started = Instant::now();
-        let script = format!("ls {session}/captures 2>/dev/null | grep '\\.png$' | grep -vc -- '-roi\\.png$' || true");
         loop {
-            let count: usize = self
-                .exec(service, &["sh", "-c", &script])
-                .parse()
-                .unwrap_or(0);
+            let count = self.captures(service, session);
             if count >= n {
                 return;
             }
@@ -223,6 +219,15 @@ impl Project {
             );
             std::thread::sleep(Duration::from_millis(250));
         }
+    }
+
+    /// The colour captures `session` (a path in `service`'s working
+    /// directory) holds now.
+    pub fn captures(&self, service: &str, session: &str) -> usize {
+        let script = format!("ls {session}/captures 2>/dev/null | grep '\\.png$' | grep -vc -- '-roi\\.png$' || true");
+        self.exec(service, &["sh", "-c", &script])
+            .parse()
+            .unwrap_or(0)
     }
 
     /// `docker inspect -f <format>` of `service`'s container.

@@ -83,7 +83,9 @@ struct Peer {
 impl Peer {
     fn join(config: &Ros2Config) -> Peer {
         let (context, mut node) = protocol::ros2::join(config, "peer").unwrap();
-        let (rq, rr) = protocol::ros2::service_topics(&context, config).unwrap();
+        let (rq, rr) =
+            protocol::ros2::service_topics(&context, config, protocol::ros2::ServiceEnd::Client)
+                .unwrap();
         let qos = protocol::ros2::reliable(8);
         let requests = node.create_publisher(&rq, Some(qos.clone())).unwrap();
         let replies = node.create_subscription(&rr, Some(qos)).unwrap();

@@ -52,6 +52,15 @@ fn crash(project: &Project, service: &str) {
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
 }
 
+/// Waits for the two-host session's next new capture: the session is
+/// asking for moves, and asks for the next at once.
+fn next_capture(project: &Project) {
+    let session = "sessions/two-host";
+    let now = project.captures("learner-node", session);
+    project.wait_for_captures("learner-node", session, now + 1, Duration::from_secs(60));
+    println!("fault at capture {}", now + 1);
+}
+
 /// The learner's container exits 0 with its report printed.
 fn learner_finishes(project: &Project) {
     let code = project.wait_exit("learner-node", Duration::from_secs(600));
@@ -351,13 +360,30 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
         Duration::from_secs(5),
     );
 
-    // The learner's cable next: its own participant is made again too.
+    // Then the control node's process dies (killed from outside, as a crash
+    // or the OOM killer would): the restart policy brings it back. Each
+    // fault from here on waits for the session's next new capture, so it
+    // hits a session that is asking for moves: the session's captures are
+    // cached, and late in a session every viewpoint it asks for may be one
+    // it has, so a fault then would meet no request and never be noticed.
+    next_capture(&project);
+    crash(&project, "control-node");
+    project.wait_for_log(
+        "learner-node",
+        "control node is back",
+        2,
+        Duration::from_secs(120),
+    );
+    assert_eq!(project.inspect("control-node", "{{.RestartCount}}"), "1");
+
+    // The learner's cable last: its own participant is made again too.
+    next_capture(&project);
     let learner = project.container("learner-node");
     docker::docker(&["network", "disconnect", &lan, &learner]);
     project.wait_for_log(
         "learner-node",
         "session is paused until it is back",
-        2,
+        3,
         Duration::from_secs(10),
     );
     std::thread::sleep(Duration::from_secs(3));
@@ -365,7 +391,7 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     project.wait_for_log(
         "learner-node",
         "control node is back",
-        2,
+        3,
         Duration::from_secs(60),
     );
     project.wait_for_log(
@@ -374,17 +400,6 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
         1,
         Duration::from_secs(1),
     );
-
-    // Then the control node's process dies (killed from outside, as a crash
-    // or the OOM killer would): the restart policy brings it back.
-    crash(&project, "control-node");
-    project.wait_for_log(
-        "learner-node",
-        "control node is back",
-        3,
-        Duration::from_secs(120),
-    );
-    assert_eq!(project.inspect("control-node", "{{.RestartCount}}"), "1");
 
     learner_finishes(&project);
 

@@ -8,31 +8,43 @@ use std::time::{Duration, Instant};
 
 use tests::{demo_command, python, small_control_config, small_learner_config, tempdir, Proc};
 
-#[test]
-fn an_independent_foxglove_client_sees_the_session_live() {
-    let dir = tempdir("live");
-    let learner = small_learner_config(&dir, 4);
-    // A free port, and the images at most 4 a second.
+/// `learner-node demo --live` in `dir` (a free port, images at most 4 a
+/// second, moves that take time so the session lasts long enough to
+/// rate-limit its images); the demo and its live view's URL once it serves.
+fn live_demo(dir: &std::path::Path) -> (Proc, String) {
+    let learner = small_learner_config(dir, 4);
     let mut text = std::fs::read_to_string(&learner).unwrap();
     text.push_str("\n[live]\nport = 0\nimage_hz = 4\n");
     std::fs::write(&learner, text).unwrap();
-    // Moves that take time, so the session lasts long enough to rate-limit its images.
-    let control = small_control_config(&dir, 0.05);
+    let control = small_control_config(dir, 0.05);
     let mut cmd = demo_command(&dir.join("session"), &learner, &control);
     cmd.arg("--live");
     let mut demo = Proc::spawn(cmd);
-    let started = Instant::now();
     let line = demo.wait_for_line("live view at ws://", Duration::from_secs(30));
     let url = line
         .split_whitespace()
         .find(|w| w.starts_with("ws://"))
         .unwrap()
         .to_string();
-    let client = std::process::Command::new(python())
+    (demo, url)
+}
+
+/// The independent client (`python/foxglove_client.py`) on `url` until the
+/// server closes; what it printed.
+fn foxglove_client(url: &str) -> std::process::Output {
+    std::process::Command::new(python())
         .arg(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python/foxglove_client.py"))
-        .args([&url, "--seconds", "280"])
+        .args([url, "--seconds", "280"])
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+#[test]
+fn an_independent_foxglove_client_sees_the_session_live() {
+    let dir = tempdir("live");
+    let started = Instant::now();
+    let (demo, url) = live_demo(&dir);
+    let client = foxglove_client(&url);
     let since_start = started.elapsed();
     let (status, out) = demo.finish(Duration::from_secs(60));
     assert!(status.success(), "demo failed:\n{out}");
@@ -112,6 +124,37 @@ fn an_independent_foxglove_client_sees_the_session_live() {
         count("/prefview/reconstruction/points")
     );
     assert!(since_start < Duration::from_secs(300));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_client_that_joins_mid_session_still_gets_the_session_record() {
+    // The session record goes out once, before the first move: a client
+    // that connects after the first capture gets the server's copy.
+    let dir = tempdir("live-late");
+    let session = dir.join("session");
+    let (demo, url) = live_demo(&dir);
+    tests::wait_for_captures(&session, 1, Duration::from_secs(60));
+    let client = foxglove_client(&url);
+    let (status, out) = demo.finish(Duration::from_secs(60));
+    assert!(status.success(), "demo failed:\n{out}");
+    let stdout = String::from_utf8_lossy(&client.stdout);
+    let v: serde_json::Value =
+        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("client: {e}: {stdout}"));
+    let ch = &v["channels"];
+    // It joined late: it missed the first capture's pose.
+    let recorded = learner_node::record::read(&session.join("session.mcap")).unwrap();
+    let actions = recorded
+        .messages
+        .iter()
+        .filter(|m| m.channel.topic == "/prefview/action")
+        .count() as u64;
+    assert!(
+        ch["/prefview/action"]["messages"].as_u64().unwrap() < actions,
+        "{v}"
+    );
+    assert_eq!(ch["/prefview/session"]["messages"], 1, "{v}");
+    assert_eq!(ch["/prefview/report"]["messages"], 1, "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

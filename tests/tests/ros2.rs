@@ -897,3 +897,69 @@ fn second_control_node_in_the_same_namespace_is_refused() {
     other.args(["ros2", &domain, &format!("{ns}_other")]);
     Proc::spawn(other).wait_for_line("ready on", Duration::from_secs(20));
 }
+
+/// A control node killed and started again, over ROS 2 on loopback: the
+/// learner's end carries on at once. The dead node's request reader stays
+/// matched, never acknowledging, until its discovery lease ends (50 s in
+/// RustDDS), so every request after the restart stays unacknowledged by it:
+/// with a send window of 8 the 9th blocked and failed ("WouldBlock", seen in
+/// the two-host compose test). 20 captures must come within 40 s.
+#[test]
+fn a_restarted_control_node_serves_on_while_the_dead_one_is_still_matched() {
+    use protocol::ros2::{Ros2Client, Ros2Config};
+    use protocol::{ControlClient, ControlError, Timeouts};
+    let dir = tempdir("ros2-restart");
+    let namespace = unique_namespace("ros2-restart");
+    let domain = test_ros_domain();
+    let control = small_control_config(&dir, 0.0);
+    with_ros2(&control, domain, &namespace, "127.0.0.1");
+    let start = || {
+        let mut c = Command::new(bin("control-node"));
+        c.args(["serve", "--transport", "ros2", "--config"])
+            .arg(&control);
+        let mut p = Proc::spawn(c);
+        p.wait_for_line("serving over ROS 2", Duration::from_secs(30));
+        p
+    };
+    let mut first = start();
+    let t = Ros2Client::connect(
+        &Ros2Config::loopback(domain, namespace.clone()),
+        Duration::from_secs(30),
+    )
+    .unwrap();
+    let mut client = ControlClient::new(t, Timeouts::default());
+    let ids: Vec<u32> = client
+        .describe()
+        .unwrap()
+        .candidates
+        .iter()
+        .map(|c| c.id)
+        .collect();
+    client.move_and_capture(ids[0]).unwrap();
+    first.child.kill().unwrap();
+    first.child.wait().unwrap();
+    let mut second = start();
+    let started = std::time::Instant::now();
+    let mut done = 0;
+    let mut paused = 0;
+    while done < 20 {
+        assert!(
+            started.elapsed() < Duration::from_secs(40),
+            "{done} of 20 captures in 40 s after the restart ({paused} refused as gone)"
+        );
+        match client.move_and_capture(ids[(done + 1) % ids.len()]) {
+            Ok(_) => done += 1,
+            Err(ControlError::PeerGone { .. }) | Err(ControlError::Timeout { .. }) => {
+                paused += 1;
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            Err(e) => panic!("capture {done} after the restart: {e}"),
+        }
+    }
+    println!(
+        "20 captures {:.1} s after the restart ({paused} refused while it started)",
+        started.elapsed().as_secs_f64()
+    );
+    second.poll_lines();
+    let _ = std::fs::remove_dir_all(&dir);
+}

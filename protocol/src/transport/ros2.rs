@@ -485,44 +485,75 @@ pub fn block_on_timeout<F: std::future::Future>(f: F, timeout: Duration) -> Opti
     })
 }
 
+/// Which end of the control service a process is: the learner writes
+/// requests and reads replies, the control node the other way round.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ServiceEnd {
+    /// The learner's end (and a test peer's).
+    Client,
+    /// The control node's end.
+    Server,
+}
+
 /// The control service's request and reply topics (see the module docs).
 /// The DDS topics of `<ns>/control` (requests, replies) in rmw_cyclonedds'
-/// mapping, made on `context`.
+/// mapping, made on `context` for `end`: the topic this end writes gets the
+/// writer's window, the one it reads the reader's cache (see [`dds_topic`]).
 pub fn service_topics(
     context: &Context,
     config: &Ros2Config,
+    end: ServiceEnd,
 ) -> Result<(rustdds::Topic, rustdds::Topic), ControlError> {
     let types = expected_types(config);
+    let (rq, rr) = match end {
+        ServiceEnd::Client => (SERVICE_WINDOW, SERVICE_DEPTH),
+        ServiceEnd::Server => (SERVICE_DEPTH, SERVICE_WINDOW),
+    };
     Ok((
-        dds_topic(context, &types[0].0, &types[0].1, SERVICE_DEPTH)?,
-        dds_topic(context, &types[1].0, &types[1].1, SERVICE_DEPTH)?,
+        dds_topic(context, &types[0].0, &types[0].1, rq)?,
+        dds_topic(context, &types[1].0, &types[1].1, rr)?,
     ))
 }
 
-/// Samples the service's topics keep (history and cache).
+/// Samples the service's topics keep (history), and the most a reader's
+/// cache holds.
 const SERVICE_DEPTH: i32 = 8;
+
+/// The most samples a service writer has unacknowledged before a write
+/// waits (RustDDS takes its reliable send window from the resource limit).
+/// A peer that crashed stays matched, never acknowledging, until its
+/// discovery lease ends (50 s in RustDDS: 5 SPDP periods of 10 s), so the
+/// window must hold what is sent in that time: with a window of 8, the 9th
+/// request after a control node's restart blocked and failed the session
+/// (seen in the two-host compose test), and a control node's 9th reply to a
+/// restarted learner would have waited 10 s and been dropped. A writer holds
+/// at most this many unacknowledged replies (at 640×480, 58 MB) while a dead
+/// reader is matched; acknowledged ones beyond the depth are let go.
+pub const SERVICE_WINDOW: i32 = 64;
 
 /// A topic by its DDS name and DDS type name (services' `rq`/`rr` topics,
 /// whose `srv` type names ros2-client's `MessageTypeName` cannot spell):
-/// reliable, keep-last `depth`, and at most `depth` samples in RustDDS's
-/// cache. Without that limit RustDDS keeps 64 samples per topic whatever the
-/// history (its default resource limit): 64 capture replies, 77 MB at
-/// 640×480 and 300 MB at 1280×720, held by each end (seen in `soak-link`:
-/// the learner's memory grew by a frame per capture up to the 64th).
+/// reliable, keep-last [`SERVICE_DEPTH`], and a resource limit of `limit`
+/// samples. The limit is a reader's cache and a writer's send window, so
+/// the end that reads a topic makes it with the depth and the end that
+/// writes it with [`SERVICE_WINDOW`]. Without a limit RustDDS's readers
+/// keep 64 samples per topic whatever the history: 64 capture replies,
+/// 77 MB at 640×480 and 300 MB at 1280×720 (seen in `soak-link`: the
+/// learner's memory grew by a frame per capture up to the 64th).
 fn dds_topic(
     context: &Context,
     dds_name: &str,
     dds_type: &str,
-    depth: i32,
+    limit: i32,
 ) -> Result<rustdds::Topic, ControlError> {
     let limits = rustdds::QosPolicyBuilder::new()
         .resource_limits(rustdds::policy::ResourceLimits {
-            max_samples: depth,
+            max_samples: limit,
             max_instances: 1,
-            max_samples_per_instance: depth,
+            max_samples_per_instance: limit,
         })
         .build();
-    let qos = rustdds::QosPolicies::from(reliable(depth as usize)).modify_by(&limits);
+    let qos = rustdds::QosPolicies::from(reliable(SERVICE_DEPTH as usize)).modify_by(&limits);
     context
         .domain_participant()
         .create_topic(
@@ -776,7 +807,7 @@ impl Ros2Client {
             config,
             &format!("learner_{:08x}", crate::transport::random_id() as u32),
         )?;
-        let (rq, rr) = service_topics(&context, config)?;
+        let (rq, rr) = service_topics(&context, config, ServiceEnd::Client)?;
         let requests = node
             .create_publisher::<ServiceSample<ControlRequest>>(
                 &rq,
@@ -904,11 +935,19 @@ impl ClientTransport for Ros2Client {
                 },
                 body: message.clone(),
             };
-            me.requests.publish(sample).map_err(|e| {
-                ControlError::transport(format!(
+            me.requests.publish(sample).map_err(|e| match e {
+                // A matched reader that does not acknowledge: a control node
+                // that crashed, until its discovery lease ends. The session
+                // pauses and asks again, as for a silent heartbeat.
+                ros2_client::WriteError::WouldBlock { .. } => ControlError::peer_gone(format!(
+                    "'{}' not sent on {topic}: the last {SERVICE_WINDOW} requests are not acknowledged \
+                     (a control node that stopped stays matched until its DDS lease ends, up to 50 s)",
+                    request.name()
+                )),
+                e => ControlError::transport(format!(
                     "cannot send '{}' on {topic}: {e:?}",
                     request.name()
-                ))
+                )),
             })
         };
         send(self)?;
@@ -1235,7 +1274,7 @@ impl ServerEndpoints {
                 )));
             }
         }
-        let (rq, rr) = service_topics(&context, config)?;
+        let (rq, rr) = service_topics(&context, config, ServiceEnd::Server)?;
         let what = || format!("cannot create the service {}", config.topic("control"));
         let requests = node
             .create_subscription::<ServiceSample<ControlRequest>>(

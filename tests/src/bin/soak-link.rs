@@ -8,6 +8,12 @@
 //!   and open file descriptors of both processes;
 //! - iceoryx2's use of /dev/shm (blocks of its `iox2*` files).
 //!
+//! The warm-up lasts `--warmup-s` and at least `--warmup-captures` (8:
+//! RustDDS's keep-last caches are full after 8 captures). A leak is told by
+//! captures, not seconds, so the run goes on past `--seconds` until
+//! `--min-captures` (20) have followed the warm-up, up to twice `--seconds`,
+//! and fails naming the count when a slow machine gave fewer.
+//!
 //! It writes `<out>/soak-<transport>.csv` and `.png` and prints one JSON line
 //! per transport. Each series' growth is its lowest value in the second
 //! half of the window after the warm-up over its lowest in the first half,
@@ -32,6 +38,8 @@ struct Args {
     seconds: f64,
     sample_s: f64,
     warmup_s: f64,
+    warmup_captures: u64,
+    min_captures: u64,
     max_growth: f64,
     out: PathBuf,
 }
@@ -42,6 +50,8 @@ fn args() -> Args {
         seconds: 600.0,
         sample_s: 10.0,
         warmup_s: 60.0,
+        warmup_captures: 8,
+        min_captures: 20,
         max_growth: 0.05,
         out: PathBuf::from("."),
     };
@@ -57,15 +67,21 @@ fn args() -> Args {
                 .filter(|x| x.is_finite() && *x >= 0.0)
                 .unwrap_or_else(|| fail(&format!("{k} {s}: give a number of seconds")))
         };
+        let count = |s: String| {
+            s.parse::<u64>()
+                .unwrap_or_else(|_| fail(&format!("{k} {s}: give a whole number of captures")))
+        };
         match k.as_str() {
             "--transport" => a.transport = v(),
             "--seconds" => a.seconds = num(v()),
             "--sample-s" => a.sample_s = num(v()).max(0.5),
             "--warmup-s" => a.warmup_s = num(v()),
+            "--warmup-captures" => a.warmup_captures = count(v()),
+            "--min-captures" => a.min_captures = count(v()),
             "--max-growth" => a.max_growth = num(v()),
             "--out" => a.out = v().into(),
             "-h" | "--help" => {
-                println!("soak-link [--transport shm|ros2] [--seconds 600] [--sample-s 10] [--warmup-s 60] [--max-growth 0.05] [--out DIR]");
+                println!("soak-link [--transport shm|ros2] [--seconds 600] [--sample-s 10] [--warmup-s 60] [--warmup-captures 8] [--min-captures 20] [--max-growth 0.05] [--out DIR]");
                 std::process::exit(0);
             }
             other => fail(&format!("unknown argument {other} (see --help)")),
@@ -121,6 +137,14 @@ struct Sample {
     shm: u64,
 }
 
+/// What one soak gave: its samples and where the warm-up ended.
+struct Run {
+    samples: Vec<Sample>,
+    /// (seconds, captures) at the end of the warm-up; None when the run
+    /// never left it.
+    warm: Option<(f64, u64)>,
+}
+
 fn main() {
     protocol::app::tune_allocator();
     let a = args();
@@ -153,7 +177,7 @@ fn main() {
         });
     let wait = Duration::from_secs(30);
     let timeouts = Timeouts::default();
-    let samples = match a.transport.as_str() {
+    let run = match a.transport.as_str() {
         "shm" => {
             let t = ShmClient::connect(&ShmConfig::new(format!("prefview/{tag}")), wait)
                 .unwrap_or_else(|e| fail(&format!("no control node: {e}")));
@@ -170,7 +194,17 @@ fn main() {
     }
     let _ = control.wait();
     let _ = std::fs::remove_file(&cfg);
-    let growth = report(&samples, &a);
+    let growth = report(&run, &a);
+    let after = run.samples.last().map_or(0, |s| s.captures) - run.warm.map_or(0, |w| w.1);
+    if after < a.min_captures {
+        eprintln!(
+            "soak-link: only {after} captures after the warm-up in {:.0} s, fewer than the {} \
+             needed to tell a leak: the machine is slow or loaded; give it more --seconds",
+            run.samples.last().map_or(0.0, |s| s.t_s),
+            a.min_captures
+        );
+        std::process::exit(1);
+    }
     let over: Vec<_> = growth.iter().filter(|(_, g)| *g > a.max_growth).collect();
     if !over.is_empty() {
         eprintln!(
@@ -181,11 +215,7 @@ fn main() {
     }
 }
 
-fn soak<T: ClientTransport>(
-    mut client: ControlClient<T>,
-    control_pid: u32,
-    a: &Args,
-) -> Vec<Sample> {
+fn soak<T: ClientTransport>(mut client: ControlClient<T>, control_pid: u32, a: &Args) -> Run {
     let description = client
         .describe()
         .unwrap_or_else(|e| fail(&format!("describe: {e}")));
@@ -198,8 +228,12 @@ fn soak<T: ClientTransport>(
     // The lowest RSS of each process since the last sample, read after every
     // capture: the floor a leak raises, without the frames in flight.
     let mut floor = (u64::MAX, u64::MAX);
+    let mut warm: Option<(f64, u64)> = None;
     loop {
         let t = started.elapsed();
+        if warm.is_none() && t.as_secs_f64() >= a.warmup_s && captures >= a.warmup_captures {
+            warm = Some((t.as_secs_f64(), captures));
+        }
         let (control, learner) = (usage(control_pid), usage(me));
         floor = (floor.0.min(control.0), floor.1.min(learner.0));
         if t >= next {
@@ -213,7 +247,8 @@ fn soak<T: ClientTransport>(
             floor = (u64::MAX, u64::MAX);
             next += Duration::from_secs_f64(a.sample_s);
         }
-        if t.as_secs_f64() >= a.seconds {
+        let enough = warm.is_some_and(|w| captures - w.1 >= a.min_captures);
+        if (t.as_secs_f64() >= a.seconds && enough) || t.as_secs_f64() >= 2.0 * a.seconds {
             break;
         }
         let id = ids[captures as usize % ids.len()];
@@ -227,11 +262,12 @@ fn soak<T: ClientTransport>(
             )),
         }
     }
-    samples
+    Run { samples, warm }
 }
 
 /// Writes the CSV and the plot; each series' growth after the warm-up.
-fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
+fn report(run: &Run, a: &Args) -> Vec<(&'static str, f64)> {
+    let samples = &run.samples[..];
     let csv = a.out.join(format!("soak-{}.csv", a.transport));
     let mut f = std::fs::File::create(&csv).unwrap();
     writeln!(
@@ -248,14 +284,19 @@ fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
         .unwrap();
     }
     type Series = (&'static str, fn(&Sample) -> u64);
-    let series: [Series; 5] = [
+    let mut series: Vec<Series> = vec![
         ("control_rss", |s| s.control.0),
         ("control_fds", |s| s.control.1),
         ("learner_rss", |s| s.learner.0),
         ("learner_fds", |s| s.learner.1),
-        ("shm", |s| s.shm),
     ];
-    let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= a.warmup_s).collect();
+    // Over ROS 2 iceoryx2 is not used: /dev/shm holds other programs'
+    // files (the iceoryx2 soak beside it), not this link's.
+    if a.transport == "shm" {
+        series.push(("shm", |s| s.shm));
+    }
+    let warm_t = run.warm.map_or(f64::INFINITY, |w| w.0);
+    let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= warm_t).collect();
     let growth: Vec<(&'static str, f64)> = series
         .iter()
         .map(|(name, get)| {
@@ -267,10 +308,11 @@ fn report(samples: &[Sample], a: &Args) -> Vec<(&'static str, f64)> {
     let json = serde_json::json!({
         "transport": a.transport, "seconds": (last.t_s * 10.0).round() / 10.0, "captures": last.captures,
         "captures_per_s": (last.captures as f64 / last.t_s * 10.0).round() / 10.0,
-        "warmup_s": a.warmup_s,
+        "warmup_s": run.warm.map(|w| (w.0 * 10.0).round() / 10.0),
+        "captures_after_warmup": last.captures - run.warm.map_or(last.captures, |w| w.1),
         "growth_after_warmup_pct": growth.iter().map(|(n, g)| (n.to_string(), serde_json::json!((g * 1000.0).round() / 10.0))).collect::<serde_json::Map<_, _>>(),
         "control_rss_mb": last.control.0 / 1024, "learner_rss_mb": last.learner.0 / 1024,
-        "fds": [last.control.1, last.learner.1], "shm_mb": last.shm >> 20,
+        "fds": [last.control.1, last.learner.1], "shm_mb": (a.transport == "shm").then_some(last.shm >> 20),
         "csv": csv.display().to_string(),
     });
     println!("{json}");
@@ -311,7 +353,11 @@ fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
         .map(|s| {
             mb(s.control.0)
                 .max(mb(s.learner.0))
-                .max(s.shm as f64 / 1048576.0)
+                .max(if a.transport == "shm" {
+                    s.shm as f64 / 1048576.0
+                } else {
+                    0.0
+                })
         })
         .fold(1.0, f64::max)
         * 1.15;
@@ -338,6 +384,9 @@ fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
             s.shm as f64 / 1048576.0
         }),
     ] {
+        if name.starts_with("iceoryx2") && a.transport != "shm" {
+            continue;
+        }
         c.draw_series(LineSeries::new(
             samples.iter().map(|s| (s.t_s, get(s))),
             colour,
