@@ -34,12 +34,14 @@ fn json(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or_else(|e| panic!("not JSON ({e}): {text}"))
 }
 
-/// A small control config in `dir` moving in real time over 40 candidates,
-/// so a session is mid-move for long enough to cut or kill something.
-fn moving_control_config(dir: &Path) -> std::path::PathBuf {
-    let control = small_control_config(dir, 1.0);
+/// A small control config in `dir` moving at 0.3 of real time over
+/// `candidates` viewpoints: a move takes about half a second, so a fault sent right after
+/// a new capture lands mid-move, and the session takes a third of the time
+/// real-time motion would (about 100 s).
+fn moving_control_config(dir: &Path, candidates: u32) -> std::path::PathBuf {
+    let control = small_control_config(dir, 0.3);
     let text = std::fs::read_to_string(&control).unwrap();
-    std::fs::write(&control, text.replace("count = 20", "count = 40")).unwrap();
+    std::fs::write(&control, text.replace("count = 20", &format!("count = {candidates}"))).unwrap();
     control
 }
 
@@ -201,8 +203,8 @@ fn one_host_compose_brings_a_crashed_control_node_back_on_the_same_shared_memory
     let dir = tempdir("compose-one-host-crash");
     let configs = dir.join("configs");
     std::fs::create_dir_all(&configs).unwrap();
-    // Real-time motion over 40 candidates: mid-move when the node dies.
-    moving_control_config(&configs);
+    // Timed motion over 40 candidates: mid-move when the node dies.
+    moving_control_config(&configs, 40);
     small_learner_config(&configs, 3);
     readable(&configs);
     let project = Project::new(
@@ -276,9 +278,12 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     let dir = tempdir("compose-two-host");
     let configs = dir.join("configs");
     std::fs::create_dir_all(&configs).unwrap();
-    // Real-time motion over 40 candidates, so the session is mid-move at
-    // each cut and at the kill.
-    let control = moving_control_config(&configs);
+    // Timed motion, so the session is mid-move at each cut and at the kill,
+    // over 60 candidates: a session's captures are cached, and this one
+    // takes 54 new ones (35 with 40 candidates), so new captures go on well
+    // after the third fault (with 40 the learner's cut once came at capture
+    // 34 of 35).
+    let control = moving_control_config(&configs, 60);
     let learner = small_learner_config(&configs, 3);
     let ros = "\n[ros2]\nnamespace = \"/prefview\"\nheartbeat_ms = 100\npeer_timeout_ms = 1000\n";
     for (p, table) in [
