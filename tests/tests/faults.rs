@@ -185,7 +185,7 @@ fn stop(p: &Proc, sig: i32) {
 #[test]
 fn a_control_node_stopped_shorter_than_the_move_timeout_delays_the_session_only() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let mut case = Case::new("stop-short", 1.0, "");
+    let mut case = Case::new("stop-short", 0.3, "");
     let control = case.control();
     let learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
@@ -198,9 +198,9 @@ fn a_control_node_stopped_shorter_than_the_move_timeout_delays_the_session_only(
 #[test]
 fn a_control_node_stopped_past_the_move_timeout_pauses_the_session_until_it_continues() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    // Moves of the real-time simulated arm take a few seconds: 10 s is past
-    // any of them, and the stop lasts longer than that.
-    let mut case = Case::new("stop-long", 1.0, "move_timeout_s = 10.0\n");
+    // Moves of the simulated arm at 0.3 of real time take about a second:
+    // 10 s is past any of them, and the stop lasts longer than that.
+    let mut case = Case::new("stop-long", 0.3, "move_timeout_s = 10.0\n");
     let control = case.control();
     let mut learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
@@ -218,7 +218,7 @@ fn a_control_node_stopped_past_the_move_timeout_pauses_the_session_until_it_cont
 #[test]
 fn a_learner_stopped_mid_move_carries_on_when_continued() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let mut case = Case::new("stop-learner", 1.0, "");
+    let mut case = Case::new("stop-learner", 0.3, "");
     let control = case.control();
     let learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
