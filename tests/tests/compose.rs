@@ -41,7 +41,11 @@ fn json(text: &str) -> serde_json::Value {
 fn moving_control_config(dir: &Path, candidates: u32) -> std::path::PathBuf {
     let control = small_control_config(dir, 0.3);
     let text = std::fs::read_to_string(&control).unwrap();
-    std::fs::write(&control, text.replace("count = 20", &format!("count = {candidates}"))).unwrap();
+    std::fs::write(
+        &control,
+        text.replace("count = 20", &format!("count = {candidates}")),
+    )
+    .unwrap();
     control
 }
 
