@@ -109,7 +109,9 @@ impl foxglove::websocket::ServerListener for Latched {
         let Some((topic, ch)) = self.channels.get_key_value(channel.topic()) else {
             return;
         };
-        // Called once the client is a sink of the channel: the message goes to it alone.
+        // Called once the client is a sink of the channel: the message goes to
+        // it alone. A client that subscribes while that very message is being
+        // published may get it twice (once live); never not at all.
         if let Some((log_time_ns, data)) = self.last.lock().expect("live").get(topic) {
             ch.log_with_meta_to_sink(
                 data,
