@@ -145,6 +145,14 @@ struct Run {
     warm: Option<(f64, u64)>,
 }
 
+impl Run {
+    /// Captures after the warm-up (0 when it never ended).
+    fn captures_after_warmup(&self) -> u64 {
+        let last = self.samples.last().map_or(0, |s| s.captures);
+        last - self.warm.map_or(last, |w| w.1)
+    }
+}
+
 fn main() {
     protocol::app::tune_allocator();
     let a = args();
@@ -195,7 +203,7 @@ fn main() {
     let _ = control.wait();
     let _ = std::fs::remove_file(&cfg);
     let growth = report(&run, &a);
-    let after = run.samples.last().map_or(0, |s| s.captures) - run.warm.map_or(0, |w| w.1);
+    let after = run.captures_after_warmup();
     if after < a.min_captures {
         eprintln!(
             "soak-link: only {after} captures after the warm-up in {:.0} s, fewer than the {} \
@@ -309,7 +317,7 @@ fn report(run: &Run, a: &Args) -> Vec<(&'static str, f64)> {
         "transport": a.transport, "seconds": (last.t_s * 10.0).round() / 10.0, "captures": last.captures,
         "captures_per_s": (last.captures as f64 / last.t_s * 10.0).round() / 10.0,
         "warmup_s": run.warm.map(|w| (w.0 * 10.0).round() / 10.0),
-        "captures_after_warmup": last.captures - run.warm.map_or(last.captures, |w| w.1),
+        "captures_after_warmup": run.captures_after_warmup(),
         "growth_after_warmup_pct": growth.iter().map(|(n, g)| (n.to_string(), serde_json::json!((g * 1000.0).round() / 10.0))).collect::<serde_json::Map<_, _>>(),
         "control_rss_mb": last.control.0 / 1024, "learner_rss_mb": last.learner.0 / 1024,
         "fds": [last.control.1, last.learner.1], "shm_mb": (a.transport == "shm").then_some(last.shm >> 20),
