@@ -68,6 +68,62 @@ fn external() -> ExternalReconstructor {
     }
 }
 
+/// The machine's f32 peak for kernels `lanes` wide: cores × lanes × 2 (an
+/// FMA is two flops) × 2 FMA ports (Skylake and later) × clock, the clock
+/// read from /proc/cpuinfo (the model name's nominal "@ x.xxGHz", else "cpu MHz").
+fn peak_gflops(lanes: usize) -> (f64, f64) {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let nominal = info
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.rsplit_once('@'))
+        .and_then(|(_, f)| f.trim().trim_end_matches("GHz").parse::<f64>().ok());
+    let mhz = info
+        .lines()
+        .find(|l| l.starts_with("cpu MHz"))
+        .and_then(|l| l.split(':').nth(1))
+        .and_then(|f| f.trim().parse::<f64>().ok())
+        .map(|m| m / 1000.0);
+    let ghz = nominal.or(mhz).unwrap_or(2.0);
+    let cores = rayon::current_num_threads() as f64;
+    (cores * lanes as f64 * 2.0 * 2.0 * ghz, ghz)
+}
+
+/// One JSON line: the fit's stages and its kernels' pairs a second against peak.
+fn print_profile(p: &learner_node::recon::gaussians::FitProfile, w: u32, h: u32) {
+    use learner_node::recon::gaussians::tiled::{BACKWARD_FLOPS_PER_PAIR, FORWARD_FLOPS_PER_PAIR};
+    let (peak, ghz) = peak_gflops(p.lanes.max(1));
+    let rate = |pairs: u64, s: f64| pairs as f64 / s.max(1e-9);
+    let (fwd, bwd) = (
+        rate(p.forward_pairs, p.forward_s),
+        rate(p.backward_pairs, p.backward_s),
+    );
+    let frac = |pairs_s: f64, flops: f64| ((pairs_s * flops / 1e9 / peak) * 1e4).round() / 1e4;
+    let both = rate(
+        p.forward_pairs + p.backward_pairs,
+        p.forward_s + p.backward_s,
+    );
+    let both_flops = (p.forward_pairs as f64 * FORWARD_FLOPS_PER_PAIR
+        + p.backward_pairs as f64 * BACKWARD_FLOPS_PER_PAIR)
+        / (p.forward_s + p.backward_s).max(1e-9);
+    let r3 = |x: f64| (x * 1000.0).round() / 1000.0;
+    println!(
+        "{}",
+        serde_json::json!({"profile": "gaussians", "width": w, "height": h, "steps": p.steps,
+            "gaussians": p.gaussians, "lanes": p.lanes, "total_s": r3(p.total_s()),
+            "init_s": r3(p.init_s), "project_s": r3(p.project_s), "bin_s": r3(p.bin_s),
+            "forward_s": r3(p.forward_s), "loss_s": r3(p.loss_s), "backward_s": r3(p.backward_s),
+            "backward_project_s": r3(p.backward_project_s), "adam_s": r3(p.adam_s),
+            "densify_s": r3(p.densify_s), "other_s": r3(p.other_s),
+            "forward_pairs_per_s": fwd.round(), "backward_pairs_per_s": bwd.round(),
+            "forward_peak_fraction": frac(fwd, FORWARD_FLOPS_PER_PAIR),
+            "backward_peak_fraction": frac(bwd, BACKWARD_FLOPS_PER_PAIR),
+            "pairs_per_s": both.round(),
+            "peak_fraction": ((both_flops / 1e9 / peak) * 1e4).round() / 1e4,
+            "peak_gflops": peak, "clock_ghz": ghz})
+    );
+}
+
 fn main() {
     let flipped = std::env::var_os("PREFVIEW_BENCH_FLIPPED").is_some();
     let backends =
@@ -148,7 +204,17 @@ fn main() {
             })
             .collect();
         let t = Instant::now();
-        let model = backend.fit(&views, &JobControl::default()).expect("fit");
+        let model: Box<dyn learner_node::recon::SceneModel> = if backend.name() == "gaussians" {
+            // The same fit, with where its time went.
+            let g = GaussianReconstructor {
+                config: config("PREFVIEW_GAUSSIANS"),
+            };
+            let (model, profile) = g.fit_profiled(&views, &JobControl::default()).expect("fit");
+            print_profile(&profile, w, h);
+            Box::new(model)
+        } else {
+            backend.fit(&views, &JobControl::default()).expect("fit")
+        };
         let wall_s = t.elapsed().as_secs_f64();
         // The held-out views: index, set (0 near, 1 far), pose.
         let held: Vec<(usize, usize, Isometry3<f64>)> = poses

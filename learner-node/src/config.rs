@@ -151,6 +151,41 @@ impl ReconSection {
             }),
         }
     }
+
+    /// The quick reconstructions oracle-greedy searches with: the session's
+    /// own kind of fit (Gaussians for `gaussians`, the grid otherwise: an
+    /// external trainer is too slow to search with), `iterations` steps, on
+    /// views at 1/`downsample` of their size.
+    pub fn quick_backend(
+        &self,
+        downsample: u32,
+        iterations: u32,
+    ) -> std::sync::Arc<dyn crate::recon::Reconstructor> {
+        let f = downsample.max(1);
+        if self.backend == "gaussians" {
+            return std::sync::Arc::new(crate::recon::gaussians::GaussianReconstructor {
+                config: self.gaussians.quick(f, iterations),
+            });
+        }
+        std::sync::Arc::new(crate::recon::grid::GridReconstructor {
+            config: crate::recon::grid::GridConfig {
+                iterations,
+                coarse_iterations: iterations / 3,
+                // 1/f² of the rays: each step sees the same share of the views' pixels.
+                batch_rays: (self.grid.batch_rays / (f * f)).max(512),
+                ..self.grid.clone()
+            },
+        })
+    }
+
+    /// The kind of fit [`Self::quick_backend`] makes.
+    pub fn quick_kind(&self) -> &'static str {
+        if self.backend == "gaussians" {
+            "gaussians"
+        } else {
+            "grid"
+        }
+    }
 }
 
 /// `[evaluation]`

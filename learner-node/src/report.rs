@@ -47,8 +47,8 @@ pub fn markdown(r: &Report) -> String {
     );
     if let Some(f) = &r.fidelity {
         s += &format!(
-            "Fidelity: the segments the operator compares and every score below are reconstructed and rendered at {}×{} (full); oracle-greedy searches its candidates with {}-iteration grid reconstructions at {}×{} (quick).\n\n",
-            f.full[0], f.full[1], f.quick_iterations, f.quick[0], f.quick[1]
+            "Fidelity: the segments the operator compares and every score below are reconstructed and rendered at {}×{} (full); oracle-greedy searches its candidates with {}-iteration {} reconstructions at {}×{} (quick).\n\n",
+            f.full[0], f.full[1], f.quick_iterations, f.quick_backend, f.quick[0], f.quick[1]
         );
     }
     match &r.roi {

@@ -198,9 +198,17 @@ pub struct Report {
 pub struct Fidelity {
     /// Capture, reconstruction and scoring size, [width, height].
     pub full: [u32; 2],
-    /// Oracle-greedy's quick reconstructions: size and grid iterations.
+    /// Oracle-greedy's quick reconstructions: size, iterations, and their
+    /// kind (the session's own: `gaussians`, else `grid`; reports written
+    /// before it was recorded searched with the grid).
     pub quick: [u32; 2],
     pub quick_iterations: u32,
+    #[serde(default = "grid_kind")]
+    pub quick_backend: String,
+}
+
+fn grid_kind() -> String {
+    "grid".into()
 }
 
 /// The ROI of a session whose masks came from the inspector's marks.

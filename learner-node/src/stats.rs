@@ -189,6 +189,41 @@ pub fn bootstrap_ratio_of_means(
     Ok(e)
 }
 
+/// Spearman's rank correlation of paired samples (ties take their mean
+/// rank); `None` for fewer than 3 pairs or a constant sample.
+pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
+    if a.len() != b.len() || a.len() < 3 {
+        return None;
+    }
+    fn ranks(x: &[f64]) -> Vec<f64> {
+        let mut idx: Vec<usize> = (0..x.len()).collect();
+        idx.sort_by(|&i, &j| x[i].total_cmp(&x[j]));
+        let mut r = vec![0.0; x.len()];
+        let mut i = 0;
+        while i < idx.len() {
+            let mut j = i;
+            while j + 1 < idx.len() && x[idx[j + 1]] == x[idx[i]] {
+                j += 1;
+            }
+            for &k in &idx[i..=j] {
+                r[k] = (i + j) as f64 / 2.0 + 1.0;
+            }
+            i = j + 1;
+        }
+        r
+    }
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = ra.len() as f64;
+    let mean = (n + 1.0) / 2.0;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in ra.iter().zip(&rb) {
+        sab += (x - mean) * (y - mean);
+        saa += (x - mean) * (x - mean);
+        sbb += (y - mean) * (y - mean);
+    }
+    (saa > 0.0 && sbb > 0.0).then(|| sab / (saa * sbb).sqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -302,5 +337,19 @@ mod tests {
             matches!(e, StatsError::DenominatorNotPositive { resamples, .. } if resamples > 0),
             "{e}"
         );
+    }
+
+    #[test]
+    fn spearman_ranks_with_ties_and_refuses_what_has_no_ranking() {
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0];
+        assert!((spearman(&a, &[10.0, 20.0, 30.0, 40.0, 50.0]).unwrap() - 1.0).abs() < 1e-12);
+        assert!((spearman(&a, &[5.0, 4.0, 3.0, 2.0, 1.0]).unwrap() + 1.0).abs() < 1e-12);
+        // Monotone but not linear: still 1.
+        assert!((spearman(&a, &[1.0, 8.0, 27.0, 64.0, 125.0]).unwrap() - 1.0).abs() < 1e-12);
+        // Pearson of the ranks 1..5 and 2, 1, 3.5, 3.5, 5, by hand: 0.8720815992723809.
+        let r = spearman(&a, &[2.0, 1.0, 4.0, 4.0, 5.0]).unwrap();
+        assert!((r - 0.872_081_599_272_380_9).abs() < 1e-12, "{r}");
+        assert_eq!(spearman(&a, &[1.0; 5]), None);
+        assert_eq!(spearman(&a[..2], &a[..2]), None);
     }
 }

@@ -15,8 +15,7 @@ use crate::env::EnvData;
 use crate::metrics::{score, Scores};
 use crate::operator::SyntheticOperator;
 use crate::ppo::Policy;
-use crate::recon::grid::{GridConfig, GridReconstructor};
-use crate::recon::{JobControl, Reconstructor, SceneModel, View};
+use crate::recon::{JobControl, SceneModel, View};
 use crate::results::{MeanStd, PerStart, PolicyResult, VsRandom};
 
 impl<T: ClientTransport> Session<'_, T> {
@@ -78,19 +77,12 @@ impl<T: ClientTransport> Session<'_, T> {
         }
     }
 
-    /// The synthetic operator's score of a quick grid fit of `ids` (the quick
-    /// fidelity: 1/f of the camera's size, and 1/f² of the batch of rays, so
-    /// each step sees the same share of the views' pixels as a full fit).
+    /// The synthetic operator's score of a quick fit of `ids` of the
+    /// session's own kind ([`crate::config::ReconSection::quick_backend`]),
+    /// at the quick fidelity: 1/f of the camera's size.
     pub(super) fn quick_score(&self, ids: &[u32], iterations: u32) -> anyhow::Result<f64> {
         let f = self.cfg.evaluation.quick_downsample.max(1);
-        let quick = GridReconstructor {
-            config: GridConfig {
-                iterations,
-                coarse_iterations: iterations / 3,
-                batch_rays: (self.cfg.recon.grid.batch_rays / (f * f)).max(512),
-                ..self.cfg.recon.grid.clone()
-            },
-        };
+        let quick = self.cfg.recon.quick_backend(f, iterations);
         let views: Vec<View> = self.views(ids).iter().map(|v| v.downsampled(f)).collect();
         let m = quick.fit(&views, &JobControl::default())?;
         Ok(SyntheticOperator::score(

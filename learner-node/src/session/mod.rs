@@ -471,6 +471,7 @@ fn session_in<T: ClientTransport>(
                 [q.width, q.height]
             },
             quick_iterations: cfg.evaluation.oracle_iterations,
+            quick_backend: cfg.recon.quick_kind().into(),
         }),
         roi: std::fs::read_to_string(dir.join(mark::SUMMARY_FILE))
             .ok()

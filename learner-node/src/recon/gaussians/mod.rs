@@ -14,8 +14,10 @@
 
 pub mod ply;
 pub mod raster;
+pub mod tiled;
 
 use std::path::Path;
+use std::time::Instant;
 
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use protocol::CameraIntrinsics;
@@ -26,6 +28,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use raster::{Camera, Gaussian, MEAN, OPACITY, P, ROT, SCALE, SH, SH_C0};
+use tiled::{RasterLevers, TilePlanes, TiledFrame, TILE_PX};
 
 use super::{JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
 
@@ -78,9 +81,15 @@ pub struct GaussianConfig {
     /// of the same views gives each pixel (multi-view consistent, no COLMAP),
     /// `plane` on the horizontal plane through the look-at point.
     pub init: Init,
+    /// Steps of the initialising grid's fit (a third of them coarse).
+    pub init_grid_iterations: u32,
     /// Share of the image's tiles each step renders and learns from (a
     /// random subset; 1: the whole view).
     pub tile_fraction: f32,
+    /// The first this many steps render and learn at half the views' size (coarse to fine).
+    pub coarse_steps: u32,
+    /// The rasteriser's levers.
+    pub raster: RasterLevers,
     /// Seed of the view order and the drops.
     pub seed: u64,
 }
@@ -114,8 +123,31 @@ impl Default for GaussianConfig {
             l2_weight: 0.0,
             background: None,
             init: Init::Grid,
+            init_grid_iterations: 90,
             tile_fraction: 0.5,
+            coarse_steps: 0,
+            raster: RasterLevers::default(),
             seed: 0,
+        }
+    }
+}
+
+impl GaussianConfig {
+    /// The quick fit of the same kind (oracle-greedy's candidate scoring):
+    /// `steps` steps on views at 1/`downsample` of their size, as many
+    /// initial Gaussians a pixel, the densification and coarse schedule
+    /// scaled to the shorter fit.
+    pub fn quick(&self, downsample: u32, steps: u32) -> Self {
+        let f = downsample.max(1);
+        let scale = |x: u32| ((x as u64 * steps as u64) / self.iterations.max(1) as u64) as u32;
+        Self {
+            iterations: steps,
+            init_per_view: (self.init_per_view / (f * f)).max(64),
+            densify_from: scale(self.densify_from),
+            densify_until: scale(self.densify_until),
+            densify_every: scale(self.densify_every).max(1),
+            coarse_steps: scale(self.coarse_steps),
+            ..self.clone()
         }
     }
 }
@@ -136,17 +168,23 @@ pub struct GaussianModel {
 }
 
 impl GaussianModel {
-    /// Renders to linear float RGB (what training compares).
-    fn frame(
-        &self,
-        cam: &Camera,
-        opacity_scale: Option<&[f32]>,
-        active: Option<&[bool]>,
-    ) -> (Vec<raster::Splat>, raster::Bins, raster::Frame) {
-        let splats = raster::project(&self.gaussians, opacity_scale, cam);
-        let bins = raster::bin(&splats, cam);
-        let frame = raster::forward(&splats, &bins, cam, self.background, active);
-        (splats, bins, frame)
+    /// Renders to linear float RGB (what training compares), through the
+    /// fast path: colour, camera-z depth, transmittance, row-major.
+    fn frame(&self, cam: &Camera) -> (Vec<[f32; 3]>, Vec<f32>, Vec<f32>) {
+        let levers = RasterLevers::default();
+        let mut splats = Vec::new();
+        raster::project_into(&self.gaussians, None, cam, &mut splats, None);
+        let mut bins = raster::Bins::default();
+        tiled::bin_into(
+            &splats,
+            cam,
+            true,
+            &mut tiled::BinScratch::default(),
+            &mut bins,
+        );
+        let mut frame = TiledFrame::new(cam);
+        tiled::forward(&splats, &bins, self.background, None, &levers, &mut frame);
+        frame.to_rows()
     }
 }
 
@@ -171,25 +209,25 @@ impl SceneModel for GaussianModel {
 
     fn render(&self, world_from_camera: &Isometry3<f64>, k: &CameraIntrinsics) -> Rendered {
         let cam = Camera::new(world_from_camera, k);
-        let (_, _, f) = self.frame(&cam, None, None);
+        let (colour, z, trans) = self.frame(&cam);
         let (w, h) = (cam.width, cam.height);
         let mut rgb = vec![0u8; w * h * 3];
         let mut depth = vec![0f32; w * h];
-        for (i, c) in f.rgb.iter().enumerate() {
+        for (i, c) in colour.iter().enumerate() {
             for ch in 0..3 {
                 rgb[i * 3 + ch] = (c[ch].clamp(0.0, 1.0) * 255.0).round() as u8;
             }
             // Camera z to distance along the ray, as the other backends give it.
             let (u, v) = ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5);
             let (a, b) = ((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy);
-            depth[i] = f.depth[i] * (1.0 + a * a + b * b).sqrt();
+            depth[i] = z[i] * (1.0 + a * a + b * b).sqrt();
         }
         Rendered {
             width: k.width,
             height: k.height,
             rgb,
             depth,
-            opacity: f.trans.iter().map(|t| 1.0 - t).collect(),
+            opacity: trans.iter().map(|t| 1.0 - t).collect(),
         }
     }
 
@@ -246,8 +284,8 @@ fn initial_gaussians(
                 config: super::grid::GridConfig {
                     inner_voxels: 32,
                     z_voxels: 10,
-                    iterations: 90,
-                    coarse_iterations: 30,
+                    iterations: cfg.init_grid_iterations,
+                    coarse_iterations: cfg.init_grid_iterations / 3,
                     batch_rays: 2048,
                     // Measured: the floor prior pulls the damage's depth down
                     // (ROI 28.5 dB against 34.0 without it, recon bench).
@@ -430,8 +468,30 @@ impl GaussianReconstructor {
         (keep, added)
     }
 
-    fn train(&self, views: &[View], control: &JobControl) -> Result<GaussianModel, ReconError> {
+    /// Fits the model and says where the time went ([`FitProfile`]).
+    pub fn fit_profiled(
+        &self,
+        views: &[View],
+        control: &JobControl,
+    ) -> Result<(GaussianModel, FitProfile), ReconError> {
+        if views.len() < 2 {
+            return Err(ReconError::TooFewCaptures { got: views.len() });
+        }
+        self.train(views, control)
+    }
+
+    fn train(
+        &self,
+        views: &[View],
+        control: &JobControl,
+    ) -> Result<(GaussianModel, FitProfile), ReconError> {
         let c = &self.config;
+        let levers = c.raster;
+        let mut prof = FitProfile {
+            lanes: if levers.simd { tiled::simd_lanes() } else { 1 },
+            ..Default::default()
+        };
+        let mut clock = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(c.seed);
         let extent = scene_extent(views);
         let mut model = GaussianModel {
@@ -439,39 +499,27 @@ impl GaussianReconstructor {
             background: c.background.unwrap_or_else(|| mean_colour(views)),
         };
         let mut adam = Adam::new(model.gaussians.len());
-        let cams: Vec<Camera> = views
-            .iter()
-            .map(|v| Camera::new(&v.world_from_camera, &v.intrinsics))
-            .collect();
-        let targets: Vec<Vec<[f32; 3]>> = views
+        // Each view at full size and, for the coarse steps, at half.
+        let levels: Vec<[Level; 2]> = views
             .iter()
             .map(|v| {
-                v.rgb
-                    .chunks_exact(3)
-                    .map(|p| [p[0], p[1], p[2]].map(|x| x as f32 / 255.0))
-                    .collect()
+                [
+                    Level::new(v, c.roi_weight),
+                    Level::new(&v.downsampled(2), c.roi_weight),
+                ]
             })
             .collect();
-        let weights: Vec<Vec<f32>> = views
-            .iter()
-            .map(|v| {
-                let n = (v.intrinsics.width * v.intrinsics.height) as usize;
-                match &v.mask {
-                    Some(m) => m
-                        .iter()
-                        .map(|&x| if x > 0 { c.roi_weight } else { 1.0 })
-                        .collect(),
-                    None => vec![1.0; n],
-                }
-            })
-            .collect();
+        prof.add(Stage::Init, &mut clock);
         let mut order: Vec<usize> = Vec::new();
         let n = model.gaussians.len();
         let (mut grad_sum, mut seen) = (vec![0f32; n], vec![0u32; n]);
         let total = c.iterations.max(1);
         let trace = std::env::var_os("PREFVIEW_GAUSSIANS_TRACE").is_some();
+        let mut ws = Workspace::default();
+        let mut drops: Vec<f32> = Vec::new();
+        let mut active: Vec<bool> = Vec::new();
         for it in 0..c.iterations {
-            let step_started = std::time::Instant::now();
+            let step_started = Instant::now();
             if control.cancelled() {
                 return Err(ReconError::Cancelled);
             }
@@ -482,93 +530,71 @@ impl GaussianReconstructor {
                 }
             }
             let vi = order.pop().unwrap();
-            let cam = &cams[vi];
+            let level = &levels[vi][usize::from(it < c.coarse_steps)];
+            let cam = &level.cam;
             let progress = it as f32 / total as f32;
             let rate = c.drop_rate * progress;
-            let drops: Option<Vec<f32>> = (rate > 0.0).then(|| {
-                (0..model.gaussians.len())
-                    .map(|_| {
-                        if rng.random::<f32>() < rate {
-                            0.0
-                        } else {
-                            1.0 / (1.0 - rate)
-                        }
-                    })
-                    .collect()
-            });
-            let active: Option<Vec<bool>> = (c.tile_fraction < 1.0).then(|| {
-                let tiles = cam.width.div_ceil(raster::TILE) * cam.height.div_ceil(raster::TILE);
-                (0..tiles)
-                    .map(|_| rng.random::<f32>() < c.tile_fraction)
-                    .collect()
-            });
-            let (splats, bins, frame) = model.frame(cam, drops.as_deref(), active.as_deref());
-            let (tgt, wts) = (&targets[vi], &weights[vi]);
-            let tiles_x = cam.width.div_ceil(raster::TILE);
-            let on = |i: usize| {
-                active.as_ref().is_none_or(|a| {
-                    a[(i / cam.width / raster::TILE) * tiles_x + (i % cam.width) / raster::TILE]
-                })
-            };
-            let wsum: f32 = wts
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| on(*i))
-                .map(|(_, w)| w)
-                .sum::<f32>()
-                .max(1.0)
-                * 3.0;
-            let dl: Vec<[f32; 3]> = frame
-                .rgb
-                .iter()
-                .zip(tgt)
-                .zip(wts)
-                .enumerate()
-                .map(|(i, ((r, t), &w))| {
-                    let w = if on(i) { w } else { 0.0 };
-                    [0, 1, 2].map(|ch| {
-                        let e = r[ch] - t[ch];
-                        w * (e.signum() + 2.0 * c.l2_weight * e) / wsum
-                    })
-                })
-                .collect();
+            let use_drops = rate > 0.0;
+            if use_drops {
+                drops.clear();
+                drops.extend((0..model.gaussians.len()).map(|_| {
+                    if rng.random::<f32>() < rate {
+                        0.0
+                    } else {
+                        1.0 / (1.0 - rate)
+                    }
+                }));
+            }
+            let use_active = c.tile_fraction < 1.0;
+            if use_active {
+                active.clear();
+                active
+                    .extend((0..level.target.len()).map(|_| rng.random::<f32>() < c.tile_fraction));
+            }
+            let (drops_s, active_s) = (
+                use_drops.then_some(&drops[..]),
+                use_active.then_some(&active[..]),
+            );
+            prof.add(Stage::Other, &mut clock);
+            if levers.reference {
+                ws.reference_step(&model, drops_s, active_s, level, c, &mut prof, &mut clock);
+            } else {
+                ws.fast_step(&model, drops_s, active_s, level, c, &mut prof, &mut clock);
+            }
+            let sg = std::mem::take(&mut ws.sg);
             if trace && it % 50 == 0 {
-                let mse: f32 = frame
-                    .rgb
-                    .iter()
-                    .zip(tgt)
-                    .map(|(r, t)| (0..3).map(|ch| (r[ch] - t[ch]).powi(2)).sum::<f32>())
-                    .sum::<f32>()
-                    / (3 * frame.rgb.len()) as f32;
                 eprintln!(
-                    "iteration {it}: view {vi}, psnr {:.2} dB, {} Gaussians, {} tile entries, {:.0} ms a step",
-                    -10.0 * mse.log10(),
+                    "iteration {it}: view {vi}, {} Gaussians, {} tile entries, {:.0} ms a step",
                     model.gaussians.len(),
-                    bins.order.len(),
+                    ws.bins.order.len(),
                     step_started.elapsed().as_secs_f64() * 1e3
                 );
             }
-            let sg = raster::backward_composite(&splats, &bins, cam, &frame, model.background, &dl);
-            let mut grads = vec![[0.0f32; P]; model.gaussians.len()];
+            ws.grads.clear();
+            ws.grads.resize(model.gaussians.len(), [0.0f32; P]);
             raster::backward_project(
                 &model.gaussians,
-                &splats,
-                drops.as_deref(),
+                &ws.splats,
+                drops_s,
                 cam,
                 &sg,
-                &mut grads,
+                (levers.keep_projection && !levers.reference).then_some(&ws.kept[..]),
+                &mut ws.grads,
             );
-            for (i, s) in splats.iter().enumerate() {
+            prof.add(Stage::BackwardProject, &mut clock);
+            for (i, s) in ws.splats.iter().enumerate() {
                 if s.radius > 0.0 {
                     grad_sum[i] += raster::screen_grad_norm(&sg[i], cam);
                     seen[i] += 1;
                 }
             }
+            ws.sg = sg;
             adam.update(
                 &mut model.gaussians,
-                &grads,
+                &ws.grads,
                 &self.learning_rates(extent, progress),
             );
+            prof.add(Stage::Adam, &mut clock);
             let step = it + 1;
             if step >= c.densify_from
                 && step <= c.densify_until
@@ -597,9 +623,286 @@ impl GaussianReconstructor {
                     (m[OPACITY], v[OPACITY]) = (0.0, 0.0);
                 }
             }
+            prof.add(Stage::Densify, &mut clock);
             control.set_progress(step as f32 / total as f32);
         }
-        Ok(model)
+        prof.steps = c.iterations;
+        prof.gaussians = model.gaussians.len();
+        Ok((model, prof))
+    }
+}
+
+/// One view as the fit reads it: its camera, and its colours and loss
+/// weights in tile order (weight 0 on the padding beyond the image).
+struct Level {
+    cam: Camera,
+    target: Vec<TilePlanes>,
+    weight: Vec<[f32; TILE_PX]>,
+}
+
+impl Level {
+    fn new(v: &View, roi_weight: f32) -> Self {
+        let cam = Camera::new(&v.world_from_camera, &v.intrinsics);
+        let rows: Vec<[f32; 3]> = v
+            .rgb
+            .chunks_exact(3)
+            .map(|p| [p[0], p[1], p[2]].map(|x| x as f32 / 255.0))
+            .collect();
+        let target = tiled::to_tiles(&cam, &rows, 0.0);
+        let w: Vec<[f32; 3]> = match &v.mask {
+            Some(m) => m
+                .iter()
+                .map(|&x| [if x > 0 { roi_weight } else { 1.0 }; 3])
+                .collect(),
+            None => vec![[1.0; 3]; rows.len()],
+        };
+        let weight = tiled::to_tiles(&cam, &w, 0.0)
+            .into_iter()
+            .map(|p| p[0])
+            .collect();
+        Self {
+            cam,
+            target,
+            weight,
+        }
+    }
+}
+
+/// A step's buffers, kept from step to step (no allocation once sizes settle).
+#[derive(Default)]
+struct Workspace {
+    splats: Vec<raster::Splat>,
+    kept: Vec<Option<raster::Projection>>,
+    bins: raster::Bins,
+    bin_scratch: tiled::BinScratch,
+    frames: Vec<TiledFrame>,
+    dl: Vec<TilePlanes>,
+    entries: Vec<raster::SplatGrad>,
+    sg: Vec<raster::SplatGrad>,
+    grads: Vec<Gaussian>,
+}
+
+impl Workspace {
+    /// The frame buffer for `cam`'s size.
+    fn frame_index(&mut self, cam: &Camera) -> usize {
+        match self
+            .frames
+            .iter()
+            .position(|f| f.width == cam.width && f.height == cam.height)
+        {
+            Some(i) => i,
+            None => {
+                self.frames.push(TiledFrame::new(cam));
+                self.frames.len() - 1
+            }
+        }
+    }
+
+    /// L1 (+ `l2_weight`·L2) over the active tiles' pixels, weighted: its
+    /// gradient by pixel colour into `self.dl`, in tile order.
+    fn loss(&mut self, fi: usize, level: &Level, active: Option<&[bool]>, c: &GaussianConfig) {
+        let frame = &self.frames[fi];
+        let on = |t: usize| active.is_none_or(|a| a[t]);
+        let wsum: f32 = level
+            .weight
+            .iter()
+            .enumerate()
+            .filter(|(t, _)| on(*t))
+            .map(|(_, w)| w.iter().sum::<f32>())
+            .sum::<f32>()
+            .max(1.0)
+            * 3.0;
+        self.dl.resize(frame.tiles.len(), [[0.0; TILE_PX]; 3]);
+        let l2 = c.l2_weight;
+        self.dl.par_iter_mut().enumerate().for_each(|(t, dl)| {
+            if !on(t) {
+                *dl = [[0.0; TILE_PX]; 3];
+                return;
+            }
+            let (px, tgt, w) = (&frame.tiles[t], &level.target[t], &level.weight[t]);
+            for ch in 0..3 {
+                for p in 0..TILE_PX {
+                    let e = px.rgb[ch][p] - tgt[ch][p];
+                    dl[ch][p] = w[p] * (e.signum() + 2.0 * l2 * e) / wsum;
+                }
+            }
+        });
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn fast_step(
+        &mut self,
+        model: &GaussianModel,
+        drops: Option<&[f32]>,
+        active: Option<&[bool]>,
+        level: &Level,
+        c: &GaussianConfig,
+        prof: &mut FitProfile,
+        clock: &mut Instant,
+    ) {
+        let cam = &level.cam;
+        let lv = &c.raster;
+        raster::project_into(
+            &model.gaussians,
+            drops,
+            cam,
+            &mut self.splats,
+            lv.keep_projection.then_some(&mut self.kept),
+        );
+        prof.add(Stage::Project, clock);
+        tiled::bin_into(
+            &self.splats,
+            cam,
+            lv.depth_sort,
+            &mut self.bin_scratch,
+            &mut self.bins,
+        );
+        prof.add(Stage::Bin, clock);
+        let fi = self.frame_index(cam);
+        prof.forward_pairs += tiled::forward(
+            &self.splats,
+            &self.bins,
+            model.background,
+            active,
+            lv,
+            &mut self.frames[fi],
+        );
+        prof.add(Stage::Forward, clock);
+        self.loss(fi, level, active, c);
+        prof.add(Stage::Loss, clock);
+        prof.backward_pairs += tiled::backward(
+            &self.splats,
+            &self.bins,
+            &self.frames[fi],
+            model.background,
+            &self.dl,
+            lv,
+            &mut self.entries,
+            &mut self.sg,
+        );
+        prof.add(Stage::Backward, clock);
+    }
+
+    /// Today's reference rasteriser ([`raster`]), row-major, for the levers' baseline.
+    #[allow(clippy::too_many_arguments)]
+    fn reference_step(
+        &mut self,
+        model: &GaussianModel,
+        drops: Option<&[f32]>,
+        active: Option<&[bool]>,
+        level: &Level,
+        c: &GaussianConfig,
+        prof: &mut FitProfile,
+        clock: &mut Instant,
+    ) {
+        let cam = &level.cam;
+        self.splats = raster::project(&model.gaussians, drops, cam);
+        prof.add(Stage::Project, clock);
+        self.bins = raster::bin(&self.splats, cam);
+        prof.add(Stage::Bin, clock);
+        let f = raster::forward(&self.splats, &self.bins, cam, model.background, active);
+        prof.add(Stage::Forward, clock);
+        let fi = self.frame_index(cam);
+        let tiles = tiled::to_tiles(cam, &f.rgb, 0.0);
+        for (px, t) in self.frames[fi].tiles.iter_mut().zip(tiles) {
+            px.rgb = t;
+        }
+        self.loss(fi, level, active, c);
+        let frame = &self.frames[fi];
+        let mut dl_rows = vec![[0.0f32; 3]; cam.width * cam.height];
+        for y in 0..cam.height {
+            for x in 0..cam.width {
+                let (t, p) = frame.locate(x, y);
+                dl_rows[y * cam.width + x] = [0, 1, 2].map(|ch| self.dl[t][ch][p]);
+            }
+        }
+        prof.add(Stage::Loss, clock);
+        self.sg = raster::backward_composite(
+            &self.splats,
+            &self.bins,
+            cam,
+            &f,
+            model.background,
+            &dl_rows,
+        );
+        prof.add(Stage::Backward, clock);
+    }
+}
+
+/// The stages of a step that [`FitProfile`] times.
+#[derive(Debug, Clone, Copy)]
+enum Stage {
+    Init,
+    Project,
+    Bin,
+    Forward,
+    Loss,
+    Backward,
+    BackwardProject,
+    Adam,
+    Densify,
+    Other,
+}
+
+/// Where a fit's time went, stage by stage (seconds over the whole fit),
+/// and the Gaussian–pixel pairs its compositing kernels evaluated.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct FitProfile {
+    /// The initial Gaussians (the quick grid fit with `init = "grid"`) and the views' tile-order copies.
+    pub init_s: f64,
+    pub project_s: f64,
+    pub bin_s: f64,
+    pub forward_s: f64,
+    pub loss_s: f64,
+    /// Backward of the compositing.
+    pub backward_s: f64,
+    /// Backward of the projection, to the Gaussians' parameters.
+    pub backward_project_s: f64,
+    pub adam_s: f64,
+    /// Densification, pruning and opacity resets.
+    pub densify_s: f64,
+    /// Drops, the step's tiles, the view order.
+    pub other_s: f64,
+    pub steps: u32,
+    pub forward_pairs: u64,
+    pub backward_pairs: u64,
+    /// Gaussians at the end of the fit.
+    pub gaussians: usize,
+    /// SIMD lanes of the compositing kernels (1: scalar).
+    pub lanes: usize,
+}
+
+impl FitProfile {
+    fn add(&mut self, stage: Stage, clock: &mut Instant) {
+        let now = Instant::now();
+        let s = (now - *clock).as_secs_f64();
+        *clock = now;
+        *match stage {
+            Stage::Init => &mut self.init_s,
+            Stage::Project => &mut self.project_s,
+            Stage::Bin => &mut self.bin_s,
+            Stage::Forward => &mut self.forward_s,
+            Stage::Loss => &mut self.loss_s,
+            Stage::Backward => &mut self.backward_s,
+            Stage::BackwardProject => &mut self.backward_project_s,
+            Stage::Adam => &mut self.adam_s,
+            Stage::Densify => &mut self.densify_s,
+            Stage::Other => &mut self.other_s,
+        } += s;
+    }
+
+    /// The whole fit, seconds.
+    pub fn total_s(&self) -> f64 {
+        self.init_s
+            + self.project_s
+            + self.bin_s
+            + self.forward_s
+            + self.loss_s
+            + self.backward_s
+            + self.backward_project_s
+            + self.adam_s
+            + self.densify_s
+            + self.other_s
     }
 }
 
@@ -612,7 +915,7 @@ impl Reconstructor for GaussianReconstructor {
         if views.len() < 2 {
             return Err(ReconError::TooFewCaptures { got: views.len() });
         }
-        Ok(Box::new(self.train(views, control)?))
+        Ok(Box::new(self.train(views, control)?.0))
     }
 
     fn model_extension(&self) -> &str {

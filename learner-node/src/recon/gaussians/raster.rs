@@ -19,10 +19,10 @@ pub const TILE: usize = 16;
 pub const SH_C0: f32 = 0.282_094_8;
 pub const SH_C1: f32 = 0.488_602_5;
 /// A sample adds nothing below this alpha; alpha is capped at `ALPHA_MAX`.
-const ALPHA_MIN: f32 = 1.0 / 255.0;
-const ALPHA_MAX: f32 = 0.99;
+pub(crate) const ALPHA_MIN: f32 = 1.0 / 255.0;
+pub(crate) const ALPHA_MAX: f32 = 0.99;
 /// A pixel stops once its transmittance would fall below this.
-const T_MIN: f32 = 1e-4;
+pub(crate) const T_MIN: f32 = 1e-4;
 /// Gaussians nearer than this (metres, camera z) are not drawn.
 const NEAR: f32 = 0.01;
 /// Screen-space low-pass added to every 2D covariance (pixels²).
@@ -116,7 +116,8 @@ fn quat_rotation(q: [f32; 4]) -> ([f32; 4], f32, Matrix3<f32>) {
 }
 
 /// What the projection of one Gaussian needs again in its backward pass.
-struct Projection {
+#[derive(Clone, Copy)]
+pub struct Projection {
     t: Vector3<f32>,
     /// Clamped camera-space x and y used by the Jacobian, and whether clamped (±1, 0 if not).
     tj: [f32; 2],
@@ -210,61 +211,91 @@ fn view_dir(g: &Gaussian, cam: &Camera) -> (Vector3<f32>, f32) {
 /// Projects every Gaussian; `opacity_scale[i] == 0` leaves Gaussian i out
 /// (DropGaussian), otherwise its opacity is multiplied by it.
 pub fn project(gaussians: &[Gaussian], opacity_scale: Option<&[f32]>, cam: &Camera) -> Vec<Splat> {
+    let mut splats = Vec::new();
+    project_into(gaussians, opacity_scale, cam, &mut splats, None);
+    splats
+}
+
+/// [`project`] into `splats` (its buffer reused), and each drawn Gaussian's
+/// projection into `kept` for [`backward_project`] (so it need not project again).
+pub fn project_into(
+    gaussians: &[Gaussian],
+    opacity_scale: Option<&[f32]>,
+    cam: &Camera,
+    splats: &mut Vec<Splat>,
+    kept: Option<&mut Vec<Option<Projection>>>,
+) {
+    let one = |(i, g): (usize, &Gaussian)| -> (Splat, Option<Projection>) {
+        let s = opacity_scale.map_or(1.0, |o| o[i]);
+        if s == 0.0 {
+            return (Splat::default(), None);
+        }
+        let Some((p, xy)) = project_one(g, cam) else {
+            return (Splat::default(), None);
+        };
+        match splat_of(g, &p, xy, s, cam) {
+            Some(splat) => (splat, Some(p)),
+            None => (Splat::default(), None),
+        }
+    };
+    match kept {
+        Some(kept) => gaussians
+            .par_iter()
+            .enumerate()
+            .map(one)
+            .unzip_into_vecs(splats, kept),
+        None => gaussians
+            .par_iter()
+            .enumerate()
+            .map(|x| one(x).0)
+            .collect_into_vec(splats),
+    }
+}
+
+fn splat_of(g: &Gaussian, p: &Projection, xy: [f32; 2], s: f32, cam: &Camera) -> Option<Splat> {
     let (tx, ty) = cam.tiles();
-    gaussians
-        .par_iter()
-        .enumerate()
-        .map(|(i, g)| {
-            let s = opacity_scale.map_or(1.0, |o| o[i]);
-            if s == 0.0 {
-                return Splat::default();
-            }
-            let Some((p, xy)) = project_one(g, cam) else {
-                return Splat::default();
-            };
-            let cov2 = p.cov2;
-            let det = cov2.determinant();
-            if det <= 0.0 {
-                return Splat::default();
-            }
-            let (a, b, c) = (cov2[(0, 0)], cov2[(0, 1)], cov2[(1, 1)]);
-            let mid = 0.5 * (a + c);
-            let l1 = mid + (mid * mid - det).max(0.1).sqrt();
-            let radius = (3.0 * l1.sqrt()).ceil();
-            let rect = [
-                ((xy[0] - radius) / TILE as f32)
-                    .floor()
-                    .clamp(0.0, tx as f32) as u32,
-                ((xy[1] - radius) / TILE as f32)
-                    .floor()
-                    .clamp(0.0, ty as f32) as u32,
-                ((xy[0] + radius) / TILE as f32 + 1.0)
-                    .floor()
-                    .clamp(0.0, tx as f32) as u32,
-                ((xy[1] + radius) / TILE as f32 + 1.0)
-                    .floor()
-                    .clamp(0.0, ty as f32) as u32,
-            ];
-            if rect[0] >= rect[2] || rect[1] >= rect[3] {
-                return Splat::default();
-            }
-            let (dir, _) = view_dir(g, cam);
-            let (color, clamped) = sh_color(g, &dir);
-            Splat {
-                xy,
-                conic: [c / det, -b / det, a / det],
-                depth: p.t.z,
-                radius,
-                color,
-                opacity: sigmoid(g[OPACITY]) * s,
-                rect,
-                clamped,
-            }
-        })
-        .collect()
+    let cov2 = p.cov2;
+    let det = cov2.determinant();
+    if det <= 0.0 {
+        return None;
+    }
+    let (a, b, c) = (cov2[(0, 0)], cov2[(0, 1)], cov2[(1, 1)]);
+    let mid = 0.5 * (a + c);
+    let l1 = mid + (mid * mid - det).max(0.1).sqrt();
+    let radius = (3.0 * l1.sqrt()).ceil();
+    let rect = [
+        ((xy[0] - radius) / TILE as f32)
+            .floor()
+            .clamp(0.0, tx as f32) as u32,
+        ((xy[1] - radius) / TILE as f32)
+            .floor()
+            .clamp(0.0, ty as f32) as u32,
+        ((xy[0] + radius) / TILE as f32 + 1.0)
+            .floor()
+            .clamp(0.0, tx as f32) as u32,
+        ((xy[1] + radius) / TILE as f32 + 1.0)
+            .floor()
+            .clamp(0.0, ty as f32) as u32,
+    ];
+    if rect[0] >= rect[2] || rect[1] >= rect[3] {
+        return None;
+    }
+    let (dir, _) = view_dir(g, cam);
+    let (color, clamped) = sh_color(g, &dir);
+    Some(Splat {
+        xy,
+        conic: [c / det, -b / det, a / det],
+        depth: p.t.z,
+        radius,
+        color,
+        opacity: sigmoid(g[OPACITY]) * s,
+        rect,
+        clamped,
+    })
 }
 
 /// Per-tile lists of splat indices, nearest first.
+#[derive(Debug, Clone, Default)]
 pub struct Bins {
     /// Splat indices, tile after tile.
     pub order: Vec<u32>,
@@ -442,7 +473,7 @@ pub struct SplatGrad {
 }
 
 impl SplatGrad {
-    fn add(&mut self, o: &SplatGrad) {
+    pub(crate) fn add(&mut self, o: &SplatGrad) {
         for i in 0..2 {
             self.xy[i] += o.xy[i];
         }
@@ -533,6 +564,7 @@ pub fn backward_project(
     opacity_scale: Option<&[f32]>,
     cam: &Camera,
     sgrads: &[SplatGrad],
+    kept: Option<&[Option<Projection>]>,
     grads: &mut [Gaussian],
 ) {
     grads.par_iter_mut().enumerate().for_each(|(i, out)| {
@@ -542,7 +574,11 @@ pub fn backward_project(
         }
         let g = &gaussians[i];
         let sg = &sgrads[i];
-        let Some((p, _)) = project_one(g, cam) else {
+        let p = match kept {
+            Some(k) => k[i],
+            None => project_one(g, cam).map(|(p, _)| p),
+        };
+        let Some(p) = p else {
             return;
         };
         // Opacity.

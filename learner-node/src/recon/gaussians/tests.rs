@@ -73,7 +73,7 @@ fn rasteriser_gradients_match_finite_differences() {
     assert!(f.trans.iter().all(|&t| t > 0.01 && t < 0.99));
     let sg = raster::backward_composite(&s, &b, &cam, &f, bg, &w);
     let mut grads = vec![[0.0f32; P]; gs.len()];
-    raster::backward_project(&gs, &s, Some(&drops), &cam, &sg, &mut grads);
+    raster::backward_project(&gs, &s, Some(&drops), &cam, &sg, None, &mut grads);
     let mut worst = (0.0f64, String::new());
     for i in 0..gs.len() {
         for p in 0..P {
@@ -254,4 +254,164 @@ fn densification_grows_where_the_gradient_is_and_prunes_the_transparent() {
     assert!(added[..2]
         .iter()
         .all(|g| (g[SCALE] - (1.0f32 / 1.6).ln()).abs() < 1e-5));
+}
+
+/// A camera of 70×45 pixels (edge tiles padded) and `n` Gaussians of every
+/// size and opacity in front of it, some overlapping, some beyond the edges.
+fn random_scene(seed: u64, n: usize) -> (Camera, Vec<Gaussian>) {
+    let k = CameraIntrinsics {
+        width: 70,
+        height: 45,
+        fx: 60.0,
+        fy: 62.0,
+        cx: 35.5,
+        cy: 22.0,
+    };
+    let cam = Camera::new(&Isometry3::identity(), &k);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let gs = (0..n)
+        .map(|_| {
+            let mut g: Gaussian = [0.0; P];
+            let z = rng.random_range(0.5..2.0f32);
+            g[MEAN] = rng.random_range(-0.7..0.7) * z;
+            g[MEAN + 1] = rng.random_range(-0.45..0.45) * z;
+            g[MEAN + 2] = z;
+            for a in 0..3 {
+                g[SCALE + a] = (rng.random_range(0.003..0.12f32) * z).ln();
+            }
+            for a in 0..4 {
+                g[ROT + a] = rng.random_range(-1.0..1.0);
+            }
+            g[OPACITY] = rng.random_range(-4.0..5.0);
+            for c in 0..12 {
+                g[SH + c] = rng.random_range(-0.6..0.6);
+            }
+            g
+        })
+        .collect();
+    (cam, gs)
+}
+
+#[test]
+fn the_fast_rasteriser_matches_the_reference_per_pixel_and_per_gradient() {
+    use tiled::{RasterLevers, TiledFrame};
+    for seed in 0..4 {
+        let (cam, gs) = random_scene(seed, 400);
+        let bg = [0.3, 0.5, 0.2];
+        let splats = raster::project(&gs, None, &cam);
+        let bins = raster::bin(&splats, &cam);
+        let reference = raster::forward(&splats, &bins, &cam, bg, None);
+        let mut rng = ChaCha8Rng::seed_from_u64(100 + seed);
+        let dl_rows: Vec<[f32; 3]> = (0..cam.width * cam.height)
+            .map(|_| [0, 1, 2].map(|_| rng.random_range(-1.0..1.0)))
+            .collect();
+        let ref_grads = raster::backward_composite(&splats, &bins, &cam, &reference, bg, &dl_rows);
+        let dl = tiled::to_tiles(&cam, &dl_rows, 0.0);
+        let mut fast_bins = raster::Bins::default();
+        tiled::bin_into(&splats, &cam, true, &mut Default::default(), &mut fast_bins);
+        assert_eq!(
+            fast_bins.order, bins.order,
+            "seed {seed}: depth-sorted bins differ"
+        );
+        assert_eq!(fast_bins.ranges, bins.ranges);
+        assert!(
+            bins.order.len() > 1500,
+            "seed {seed}: only {} tile entries",
+            bins.order.len()
+        );
+        for simd in [true, false] {
+            let levers = RasterLevers {
+                simd,
+                ..Default::default()
+            };
+            let mut frame = TiledFrame::new(&cam);
+            let pairs = tiled::forward(&splats, &bins, bg, None, &levers, &mut frame);
+            assert!(pairs > 0);
+            let (rgb, depth, trans) = frame.to_rows();
+            for i in 0..rgb.len() {
+                for c in 0..3 {
+                    let (a, b) = (rgb[i][c], reference.rgb[i][c]);
+                    assert!(
+                        (a - b).abs() <= 1e-5,
+                        "seed {seed} simd {simd}: pixel {i} channel {c}: {a} vs {b}"
+                    );
+                }
+                assert!((depth[i] - reference.depth[i]).abs() <= 1e-5 * (1.0 + reference.depth[i]));
+                assert!((trans[i] - reference.trans[i]).abs() <= 1e-5);
+            }
+            let (mut entries, mut grads) = (Vec::new(), Vec::new());
+            tiled::backward(
+                &splats,
+                &bins,
+                &frame,
+                bg,
+                &dl,
+                &levers,
+                &mut entries,
+                &mut grads,
+            );
+            // A splat's gradient sums hundreds of pixels' terms of both signs,
+            // so another summation order moves it by the f32 rounding of the
+            // terms, not of the sum: each is held to 1e-5 of the largest
+            // gradient of its kind (plus 1e-5 of itself).
+            let comps = |g: &raster::SplatGrad| {
+                [
+                    g.xy[0], g.xy[1], g.conic[0], g.conic[1], g.conic[2], g.opacity, g.color[0],
+                    g.color[1], g.color[2],
+                ]
+            };
+            let mut scale = [0f32; 9];
+            for g in &ref_grads {
+                for (s, v) in scale.iter_mut().zip(comps(g)) {
+                    *s = s.max(v.abs());
+                }
+            }
+            let mut checked = 0;
+            for (i, (a, b)) in grads.iter().zip(&ref_grads).enumerate() {
+                for (j, (x, y)) in comps(a).into_iter().zip(comps(b)).enumerate() {
+                    assert!(
+                        (x - y).abs() <= 1e-5 * (scale[j] + y.abs()),
+                        "seed {seed} simd {simd}: splat {i} gradient {j}: {x} vs {y} (largest {})",
+                        scale[j]
+                    );
+                    checked += usize::from(y.abs() > 1e-3);
+                }
+            }
+            assert!(
+                checked > 500,
+                "seed {seed}: only {checked} gradients of note"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_fit_is_bit_identical_on_one_and_two_threads() {
+    let views = checker_views(3);
+    let b = GaussianReconstructor {
+        config: GaussianConfig {
+            iterations: 40,
+            densify_from: 10,
+            densify_until: 30,
+            densify_every: 10,
+            coarse_steps: 10,
+            ..Default::default()
+        },
+    };
+    let fit = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| b.fit_profiled(&views, &JobControl::default()).unwrap().0)
+    };
+    let (one, two) = (fit(1), fit(2));
+    assert_eq!(one.gaussians.len(), two.gaussians.len());
+    let bits = |m: &GaussianModel| -> Vec<u32> {
+        m.gaussians.iter().flatten().map(|x| x.to_bits()).collect()
+    };
+    assert!(
+        bits(&one) == bits(&two),
+        "the fit depends on the thread count"
+    );
 }
