@@ -147,6 +147,9 @@ impl GaussianConfig {
             densify_until: scale(self.densify_until),
             densify_every: scale(self.densify_every).max(1),
             coarse_steps: scale(self.coarse_steps),
+            // The initialising grid keeps its steps: shortened alike (90 → 18)
+            // the quick fit took 1.4 s instead of 2.4 s but its ranking of
+            // candidate sets fell from Spearman 0.51 to 0.26 (quick bench).
             ..self.clone()
         }
     }

@@ -343,14 +343,15 @@ fn exp_neg<S: Simd>(s: S, x: S::f32s) -> S::f32s {
 
 /// `m ? a : b` lane by lane. pulp's own `select_f32s` is a default trait
 /// method that is not always inlined, and then calls the blend as a function
-/// (measured: a third of the kernels' time); its `select_u32s` is inlined.
+/// (measured: 10 % of a bench run's samples); its `select_u32s` is inlined.
 #[inline(always)]
 fn sel<S: Simd>(s: S, m: S::m32s, a: S::f32s, b: S::f32s) -> S::f32s {
     s.transmute_f32s_u32s(s.select_u32s(m, s.transmute_u32s_f32s(a), s.transmute_u32s_f32s(b)))
 }
 
 /// Is any lane of `m` set? (An OR over the lanes: pulp's `reduce_max_f32s`
-/// minds NaNs and measured three times dearer.)
+/// minds NaNs and showed in the profile; a float sum of the lanes measured
+/// slower than this.)
 #[inline(always)]
 fn any<S: Simd>(s: S, m: S::m32s) -> bool {
     let u = s.select_u32s(m, s.splat_u32s(u32::MAX), s.splat_u32s(0));
@@ -494,7 +495,7 @@ impl WithSimd for ForwardTile<'_> {
     fn with_simd<S: Simd>(self, s: S) -> u64 {
         let n = S::F32_LANES;
         assert!(
-            n <= TILE && TILE % n == 0,
+            n <= TILE && TILE.is_multiple_of(n),
             "{n} lanes do not divide a tile row"
         );
         let iota = s.partial_load_f32s(&IOTA[..n]);
@@ -529,9 +530,8 @@ impl WithSimd for ForwardTile<'_> {
                     ),
                 );
                 // Lanes below the cut-off are masked off; clamping them just
-                // under it keeps o·e^power out of the denormals, whose
-                // microcode assists cost 100+ cycles an operation (measured:
-                // 4× the kernels' time).
+                // under it keeps o·e^power out of the denormals (slow on x86;
+                // no difference measured on the bench's scene).
                 let gv = exp_neg(s, s.max_f32s(pw, s.splat_f32s(p.min_power - 1.0)));
                 let alpha = s.min_f32s(
                     s.mul_f32s(s.splat_f32s(p.opacity), gv),
@@ -719,9 +719,8 @@ impl WithSimd for BackwardTile<'_> {
                     continue;
                 }
                 // Lanes below the cut-off are masked off; clamping them just
-                // under it keeps o·e^power out of the denormals, whose
-                // microcode assists cost 100+ cycles an operation (measured:
-                // 4× the kernels' time).
+                // under it keeps o·e^power out of the denormals (slow on x86;
+                // no difference measured on the bench's scene).
                 let gv = exp_neg(s, s.max_f32s(pw, s.splat_f32s(p.min_power - 1.0)));
                 let og = s.mul_f32s(s.splat_f32s(p.opacity), gv);
                 let alpha = s.min_f32s(og, s.splat_f32s(ALPHA_MAX));
