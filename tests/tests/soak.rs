@@ -43,7 +43,14 @@ fn soak(transport: &str, seconds: u32, warmup: u32, sample: u32) {
     assert!(series.len() >= 4, "{v}");
     let csv = std::fs::read_to_string(dir.join(format!("soak-{transport}.csv"))).unwrap();
     let rows = csv.lines().count() - 1;
-    assert!(rows as u32 >= seconds / sample, "{rows} samples:\n{csv}");
+    // One sample a period, taken between captures: where a capture takes
+    // longer than the period (0.47 a second on a loaded 2-core machine),
+    // one a capture. Not a rate: the checks above say whether it was enough.
+    let captures = v["captures"].as_u64().unwrap() as u32;
+    assert!(
+        rows as u32 >= (seconds / sample).min(captures),
+        "{rows} samples of {captures} captures:\n{csv}"
+    );
     assert!(dir.join(format!("soak-{transport}.png")).is_file());
     for (k, g) in v["growth_after_warmup_pct"].as_object().unwrap() {
         assert!(
