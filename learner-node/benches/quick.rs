@@ -13,14 +13,12 @@
 
 use std::time::Instant;
 
-use control_node::camera::{render, RenderOptions};
-use control_node::config::{CameraSection, Config};
-use control_node::rig;
-use control_node::viewpoints::ViewpointSet;
+mod cell;
+
+use cell::Cell;
 use learner_node::metrics::{score, Scores};
 use learner_node::operator::SyntheticOperator;
 use learner_node::recon::{JobControl, SceneModel, View};
-use nalgebra::Isometry3;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -56,46 +54,18 @@ fn main() {
     let full = learner.recon.backend();
     let quick = learner.recon.quick_backend(f, steps);
 
-    let base = Config {
-        camera: CameraSection {
-            width: w,
-            height: h,
-            ..Default::default()
-        },
-        ..Config::default()
-    };
-    let scene = rig::scene(&base).unwrap();
-    let robot = rig::robot(&base, &scene).unwrap();
-    let set = ViewpointSet::build(&robot, &scene, &base.viewpoints);
-    let k = rig::intrinsics(&base);
-    let shoot = |p: &Isometry3<f64>| {
-        let mut rgb = vec![0u8; (w * h * 3) as usize];
-        let mut mask = vec![0u8; (w * h) as usize];
-        render(
-            &scene,
-            &k,
-            p,
-            &RenderOptions::default(),
-            1,
-            &mut rgb,
-            Some(&mut mask),
-        );
-        View {
-            rgb,
-            mask: Some(mask),
-            world_from_camera: *p,
-            intrinsics: k,
-        }
-    };
-    let captures: Vec<View> = set
+    let cell = Cell::new(w, h);
+    let captures: Vec<View> = cell
+        .set
         .candidates
         .iter()
-        .map(|c| shoot(&c.world_from_camera))
+        .map(|c| cell.shoot(&c.world_from_camera))
         .collect();
-    let eval: Vec<View> = set
+    let eval: Vec<View> = cell
+        .set
         .evaluation
         .iter()
-        .map(|c| shoot(&c.world_from_camera))
+        .map(|c| cell.shoot(&c.world_from_camera))
         .collect();
     let weight = learner.operator.whole_image_weight;
     // The synthetic operator's score of a model at the evaluation views, at 1/`f` of the size.

@@ -6,10 +6,9 @@
 
 use std::time::Instant;
 
-use control_node::camera::{render, RenderOptions};
-use control_node::config::{CameraSection, Config};
-use control_node::rig;
-use control_node::viewpoints::ViewpointSet;
+mod cell;
+
+use cell::Cell;
 use learner_node::recon::gaussians::raster::{self, Bins, Camera};
 use learner_node::recon::gaussians::tiled::{self, BinScratch, RasterLevers, TiledFrame};
 use learner_node::recon::gaussians::{GaussianConfig, GaussianReconstructor};
@@ -21,40 +20,10 @@ fn main() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(50);
     let (w, h) = (320u32, 240u32);
-    let base = Config {
-        camera: CameraSection {
-            width: w,
-            height: h,
-            ..Default::default()
-        },
-        ..Config::default()
-    };
-    let scene = rig::scene(&base).unwrap();
-    let robot = rig::robot(&base, &scene).unwrap();
-    let set = ViewpointSet::build(&robot, &scene, &base.viewpoints);
-    let k = rig::intrinsics(&base);
-    let a = set.candidates.len();
+    let cell = Cell::new(w, h);
+    let a = cell.set.candidates.len();
     let views: Vec<View> = (0..10)
-        .map(|i| {
-            let p = set.candidates[i * a / 10].world_from_camera;
-            let mut rgb = vec![0u8; (w * h * 3) as usize];
-            let mut mask = vec![0u8; (w * h) as usize];
-            render(
-                &scene,
-                &k,
-                &p,
-                &RenderOptions::default(),
-                1,
-                &mut rgb,
-                Some(&mut mask),
-            );
-            View {
-                rgb,
-                mask: Some(mask),
-                world_from_camera: p,
-                intrinsics: k,
-            }
-        })
+        .map(|i| cell.shoot(&cell.set.candidates[i * a / 10].world_from_camera))
         .collect();
     let fit = GaussianReconstructor {
         config: GaussianConfig::default(),
@@ -78,7 +47,7 @@ fn main() {
         let mut scratch = BinScratch::default();
         let mut frame = TiledFrame::new(&cams[0]);
         let dl_rows = vec![[1e-5f32, -1e-5, 1e-5]; (w * h) as usize];
-        let dl = tiled::to_tiles(&cams[0], &dl_rows, 0.0);
+        let dl = tiled::to_tiles(&cams[0], &dl_rows);
         let (mut entries, mut grads) = (Vec::new(), Vec::new());
         for _ in 0..repeats {
             for cam in &cams {

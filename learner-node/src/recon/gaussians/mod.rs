@@ -651,7 +651,7 @@ impl Level {
             .chunks_exact(3)
             .map(|p| [p[0], p[1], p[2]].map(|x| x as f32 / 255.0))
             .collect();
-        let target = tiled::to_tiles(&cam, &rows, 0.0);
+        let target = tiled::to_tiles(&cam, &rows);
         let w: Vec<[f32; 3]> = match &v.mask {
             Some(m) => m
                 .iter()
@@ -659,7 +659,7 @@ impl Level {
                 .collect(),
             None => vec![[1.0; 3]; rows.len()],
         };
-        let weight = tiled::to_tiles(&cam, &w, 0.0)
+        let weight = tiled::to_tiles(&cam, &w)
             .into_iter()
             .map(|p| p[0])
             .collect();
@@ -806,7 +806,7 @@ impl Workspace {
         let f = raster::forward(&self.splats, &self.bins, cam, model.background, active);
         prof.add(Stage::Forward, clock);
         let fi = self.frame_index(cam);
-        let tiles = tiled::to_tiles(cam, &f.rgb, 0.0);
+        let tiles = tiled::to_tiles(cam, &f.rgb);
         for (px, t) in self.frames[fi].tiles.iter_mut().zip(tiles) {
             px.rgb = t;
         }

@@ -356,6 +356,15 @@ struct Packed {
     depth: f32,
 }
 
+/// The power below which a splat of this opacity has alpha under `ALPHA_MIN`.
+pub(crate) fn min_power(opacity: f32) -> f32 {
+    if opacity > 0.0 {
+        (ALPHA_MIN / opacity).ln()
+    } else {
+        f32::INFINITY
+    }
+}
+
 fn packed(splats: &[Splat], list: &[u32]) -> Vec<Packed> {
     list.iter()
         .map(|&i| {
@@ -364,11 +373,7 @@ fn packed(splats: &[Splat], list: &[u32]) -> Vec<Packed> {
                 xy: s.xy,
                 conic: s.conic,
                 opacity: s.opacity,
-                min_power: if s.opacity > 0.0 {
-                    (ALPHA_MIN / s.opacity).ln()
-                } else {
-                    f32::INFINITY
-                },
+                min_power: min_power(s.opacity),
                 color: s.color,
                 depth: s.depth,
             }

@@ -306,7 +306,7 @@ fn the_fast_rasteriser_matches_the_reference_per_pixel_and_per_gradient() {
             .map(|_| [0, 1, 2].map(|_| rng.random_range(-1.0..1.0)))
             .collect();
         let ref_grads = raster::backward_composite(&splats, &bins, &cam, &reference, bg, &dl_rows);
-        let dl = tiled::to_tiles(&cam, &dl_rows, 0.0);
+        let dl = tiled::to_tiles(&cam, &dl_rows);
         let mut fast_bins = raster::Bins::default();
         tiled::bin_into(&splats, &cam, true, &mut Default::default(), &mut fast_bins);
         assert_eq!(

@@ -117,15 +117,6 @@ impl TiledFrame {
         )
     }
 
-    /// Image pixel (x, y) of tile `t`'s pixel `p`, if inside the image.
-    pub fn pixel(&self, t: usize, p: usize) -> Option<(usize, usize)> {
-        let (x, y) = (
-            (t % self.tiles_x) * TILE + p % TILE,
-            (t / self.tiles_x) * TILE + p / TILE,
-        );
-        (x < self.width && y < self.height).then_some((x, y))
-    }
-
     /// Row-major copies: colour, depth, transmittance.
     pub fn to_rows(&self) -> (Vec<[f32; 3]>, Vec<f32>, Vec<f32>) {
         let n = self.width * self.height;
@@ -144,10 +135,10 @@ impl TiledFrame {
     }
 }
 
-/// Row-major per-pixel values into tile order (`pad` beyond the image).
-pub fn to_tiles(cam: &Camera, rows: &[[f32; 3]], pad: f32) -> Vec<TilePlanes> {
+/// Row-major per-pixel values into tile order (0 beyond the image).
+pub fn to_tiles(cam: &Camera, rows: &[[f32; 3]]) -> Vec<TilePlanes> {
     let frame = TiledFrame::new(cam);
-    let mut out = vec![[[pad; TILE_PX]; 3]; frame.tiles.len()];
+    let mut out = vec![[[0.0; TILE_PX]; 3]; frame.tiles.len()];
     for y in 0..cam.height {
         for x in 0..cam.width {
             let (t, p) = frame.locate(x, y);
@@ -175,11 +166,7 @@ struct Packed {
 }
 
 fn pack(s: &Splat) -> Packed {
-    let min_power = if s.opacity > 0.0 {
-        (ALPHA_MIN / s.opacity).ln()
-    } else {
-        f32::INFINITY
-    };
+    let min_power = super::raster::min_power(s.opacity);
     // power = −½ dᵀ Q d ≥ min_power ⇔ dᵀ Q d ≤ 2·L, L = −min_power; over
     // that ellipse |dx| ≤ √(2L Σxx), |dy| ≤ √(2L Σyy), Σ = Q⁻¹.
     let [a, b, c] = s.conic;
@@ -281,13 +268,6 @@ pub struct BinScratch {
 /// selects are not counted.
 pub const FORWARD_FLOPS_PER_PAIR: f64 = 38.0;
 pub const BACKWARD_FLOPS_PER_PAIR: f64 = 83.0;
-
-/// What a step's compositing counted: Gaussian–pixel pairs the kernels evaluated.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Pairs {
-    pub forward: u64,
-    pub backward: u64,
-}
 
 /// The SIMD lanes the compositing kernels get on this CPU.
 pub fn simd_lanes() -> usize {
