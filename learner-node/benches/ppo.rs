@@ -41,6 +41,7 @@ fn data(rng: &mut ChaCha8Rng) -> EnvData {
             .map(|i| if i % 3 == 0 { 0.05 } else { 0.0 })
             .collect(),
         inputs: Default::default(),
+        roi_cells: None,
     }
 }
 

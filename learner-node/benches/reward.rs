@@ -93,8 +93,13 @@ fn main() {
             })
             .sum::<f64>()
             / decisive.len().max(1) as f64;
+        // The ROI's cells as the session lifted them (a session from before they existed has none).
+        let cells_file = dir.join(learner_node::session::CELLS_FILE);
+        let cells: Option<learner_node::roi::cells::RoiCells> =
+            cells_file.exists().then(|| read(&cells_file));
         for (label, rc) in variants(&cfg.reward) {
-            let data = EnvData::from_captures(&d, &cache, &PooledFeatures, rc.inputs).unwrap();
+            let mut data = EnvData::from_captures(&d, &cache, &PooledFeatures, rc.inputs).unwrap();
+            data.roi_cells = cells.clone();
             let pairs = data.labelled(&d, &segments, &answers).unwrap();
             // Three seeds of the folds and weights: one split of 48 answers is noisy.
             let (mut right, mut n) = (0.0, 0usize);

@@ -263,6 +263,10 @@ pub struct EvaluationSection {
     /// 1/`quick_downsample` of the camera's resolution (the quick fidelity;
     /// segments, the operator's views and every reported score are at full).
     pub quick_downsample: u32,
+    /// The ROI-aware next-best-view baseline's motion cost: the share of the
+    /// ROI's cells one metre of path is worth (0.1: a 0.3 m move must resolve
+    /// 3 % of the ROI anew to beat staying close).
+    pub roi_nbv_cost_per_m: f64,
 }
 
 impl Default for EvaluationSection {
@@ -272,6 +276,7 @@ impl Default for EvaluationSection {
             oracle_candidates: 5,
             oracle_iterations: 60,
             quick_downsample: 2,
+            roi_nbv_cost_per_m: 0.1,
         }
     }
 }

@@ -12,13 +12,14 @@ use rand_chacha::ChaCha8Rng;
 use crate::cache::CaptureCache;
 use crate::features::FeatureExtractor;
 use crate::reward::{LabelledPair, RewardInputs};
+use crate::roi::cells::RoiCells;
 use crate::store::{Preference, Segment};
 
 /// A capture "sees the ROI" when at least this share of its pixels are in the mask.
 pub const ROI_SEEN: f32 = 0.002;
 
 /// Geometric values r̂ sees of each step (after the features with `RewardInputs::Features`).
-pub const GEOMETRY_INPUTS: usize = 10;
+pub const GEOMETRY_INPUTS: usize = 12;
 
 /// What the environment knows about the candidate viewpoints.
 #[derive(Debug, Clone)]
@@ -35,6 +36,8 @@ pub struct EnvData {
     pub roi_fraction: Vec<f32>,
     /// What r̂ sees of each step.
     pub inputs: RewardInputs,
+    /// The ROI's cells each candidate resolves (none: no step resolves any).
+    pub roi_cells: Option<RoiCells>,
 }
 
 impl EnvData {
@@ -55,6 +58,7 @@ impl EnvData {
             path_cost_m: d.path_cost_m.clone(),
             roi_fraction: vec![],
             inputs,
+            roi_cells: None,
         };
         for v in &d.candidates {
             let c = cache.get(v.id).with_context(|| {
@@ -119,7 +123,9 @@ impl EnvData {
     /// looks, how new its view direction is (smallest angle to a visited one,
     /// /π), how much of the ROI the capture shows (√share), how new its
     /// direction is among the visited views that see the ROI (0 when it sees
-    /// none), and how far into the segment.
+    /// none), how much of the ROI's cells it resolves and how many of them
+    /// no visited view resolved (√share each, [`RoiCells`]), and how far
+    /// into the segment.
     pub fn reward_input(&self, visited: &[usize], a: usize, k: usize) -> Vec<f32> {
         let mut x = match self.inputs {
             RewardInputs::Features => self.features[a].clone(),
@@ -142,6 +148,12 @@ impl EnvData {
             0.0
         };
         x.push(roi_novelty * 4.0 - 1.0);
+        let (share, new) = self
+            .roi_cells
+            .as_ref()
+            .map_or((0.0, 0.0), |c| (c.share(a), c.new_share(visited, a)));
+        x.push(share.sqrt() * 2.0 - 1.0);
+        x.push(new.sqrt() * 2.0 - 1.0);
         x.push(visited.len() as f32 / k as f32 * 2.0 - 1.0);
         x
     }
@@ -348,6 +360,7 @@ pub(crate) mod tests {
                 .collect(),
             roi_fraction: (0..a).map(|i| if i % 2 == 0 { 0.1 } else { 0.0 }).collect(),
             inputs: RewardInputs::Features,
+            roi_cells: None,
         }
     }
 
@@ -393,5 +406,24 @@ pub(crate) mod tests {
         assert!(beside[novelty] < alone[novelty], "{beside:?}");
         // A view without ROI gets the floor value, however new it is.
         assert_eq!(data.reward_input(&[], 1, 4)[novelty], -1.0);
+    }
+
+    #[test]
+    fn roi_cell_inputs_count_what_a_step_newly_resolves() {
+        let mut data = toy(3);
+        data.inputs = RewardInputs::Geometry;
+        let (share, new) = (9, 10);
+        assert_eq!(data.reward_input(&[], 0, 3)[share], -1.0, "no cells: floor");
+        data.roi_cells = Some(RoiCells {
+            centres: vec![[0.0; 3]; 4],
+            normals: vec![[0.0; 3]; 4],
+            resolved: vec![vec![0, 1, 2, 3], vec![0, 1], vec![]],
+        });
+        let first = data.reward_input(&[], 1, 3);
+        assert_eq!((first[share], first[new]), (0.5f32.sqrt() * 2.0 - 1.0, first[share]));
+        // After a view that resolves all of them, nothing is new.
+        let after = data.reward_input(&[0], 1, 3);
+        assert_eq!((after[share], after[new]), (first[share], -1.0));
+        assert_eq!(after.len(), data.reward_input_dim());
     }
 }

@@ -22,9 +22,10 @@ pub(crate) fn register_font() {
     });
 }
 
-pub(crate) const ORDER: [(&str, &str); 4] = [
+pub(crate) const ORDER: [(&str, &str); 5] = [
     ("random", "Random"),
     ("coverage", "Coverage NBV"),
+    ("roi_nbv", "ROI-aware NBV"),
     ("rlhf", "RLHF (ours)"),
     ("oracle", "Oracle-greedy"),
 ];

@@ -678,7 +678,7 @@ pub fn markdown(t: &Table, base: &Config) -> String {
             );
         }
         if !b.by_kind.is_empty() {
-            s += "\nROI PSNR by kind of region (the evaluation views of each kind), pooled over the starts; paired differences with 95 % bootstrap intervals:\n\n| Region | Starts | Random | Coverage NBV | RLHF (ours) | Oracle-greedy | RLHF − random | Oracle − random |\n|---|---|---|---|---|---|---|---|\n";
+            s += "\nROI PSNR by kind of region (the evaluation views of each kind), pooled over the starts; paired differences with 95 % bootstrap intervals:\n\n| Region | Starts | Random | Coverage NBV | ROI-aware NBV | RLHF (ours) | Oracle-greedy | RLHF − random | Oracle − random |\n|---|---|---|---|---|---|---|---|---|\n";
             for k in &b.by_kind {
                 let m = |name: &str| {
                     k.mean
@@ -687,11 +687,12 @@ pub fn markdown(t: &Table, base: &Config) -> String {
                         .unwrap_or_else(|| "N/A".into())
                 };
                 s += &format!(
-                    "| `{}` | {} | {} | {} | {} | {} | {} | {} |\n",
+                    "| `{}` | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                     k.kind,
                     k.starts,
                     m("random"),
                     m("coverage"),
+                    m("roi_nbv"),
                     m("rlhf"),
                     m("oracle"),
                     ci_or_na(k.rlhf_vs_random.as_ref()),
@@ -739,9 +740,9 @@ fn targets(b: &BackendTable) -> String {
     let v = rlhf.and_then(|p| p.vs_random.as_ref());
     if let Some(e) = v.and_then(|v| v.roi_psnr_diff) {
         s += &format!(
-            "| RLHF ROI PSNR ≥ random + 2 dB, CI above 0 | {} | {} |\n",
+            "| RLHF ROI PSNR ≥ random + 3 dB, CI above 0 | {} | {} |\n",
             signed(&e, 2),
-            yes(e.mean >= 2.0 && e.above(0.0))
+            yes(e.mean >= 3.0 && e.above(0.0))
         );
     }
     if let Some(h) = v.and_then(|v| v.headroom_fraction) {
@@ -753,21 +754,21 @@ fn targets(b: &BackendTable) -> String {
     }
     if let (Some(r), Some(c)) = (
         rlhf.and_then(|p| p.roi_psnr),
-        b.policies.get("coverage").and_then(|p| p.roi_psnr),
+        b.policies.get("roi_nbv").and_then(|p| p.roi_psnr),
     ) {
         s += &format!(
-            "| RLHF ≥ coverage NBV (ROI PSNR) | {:.2} vs {:.2} | {} |\n",
+            "| RLHF within 1 dB of the ROI-aware NBV (ROI PSNR) | {:.2} vs {:.2} | {} |\n",
             r.mean,
             c.mean,
-            yes(r.mean >= c.mean)
+            yes(r.mean >= c.mean - 1.0)
         );
     }
     if let Some(v) = v {
         let p = v.path_length_ratio;
         s += &format!(
-            "| Path ≤ 0.7 × random, CI below 1 | {} | {} |\n",
+            "| Path ≤ 0.69 × random, CI below 1 | {} | {} |\n",
             plain(p.mean, Some(p.ci95)),
-            yes(p.mean <= 0.7 && p.below(1.0))
+            yes(p.mean <= 0.69 && p.below(1.0))
         );
         s += &format!(
             "| Whole-image PSNR ≥ random − 1 dB | {} | {} |\n",

@@ -313,7 +313,7 @@ pub fn wait_for_captures(session: &std::path::Path, n: usize, timeout: std::time
 }
 
 /// The rows of the policies that learn nothing from the operator's answers
-/// (random, coverage, oracle-greedy): `a` and `b` must agree on them, key by
+/// (random, coverage, ROI-aware NBV, oracle-greedy): `a` and `b` must agree on them, key by
 /// key, within `tolerance`.
 pub fn assert_same_fixed_rows(
     a: &serde_json::Value,
@@ -321,7 +321,7 @@ pub fn assert_same_fixed_rows(
     tolerance: f64,
     what: &str,
 ) {
-    for p in ["random", "coverage", "oracle"] {
+    for p in ["random", "coverage", "roi_nbv", "oracle"] {
         for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
             let (x, y) = (
                 a["policies"][p][key]["mean"].as_f64().unwrap(),

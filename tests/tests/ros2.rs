@@ -133,9 +133,9 @@ fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
     for (name, x, y) in &common {
         assert!(x == y, "capture {name} differs between iceoryx2 and ROS 2");
     }
-    // The seeded policies (random, coverage, oracle) give the same numbers.
+    // The seeded policies (random, coverage, ROI-aware NBV, oracle) give the same numbers.
     let (ra, rb) = (report(&shm_dir.join("session")), report(&session));
-    for policy in ["random", "coverage", "oracle"] {
+    for policy in ["random", "coverage", "roi_nbv", "oracle"] {
         assert_eq!(
             ra["policies"][policy], rb["policies"][policy],
             "{policy} differs between the transports"

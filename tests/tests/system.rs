@@ -26,7 +26,7 @@ fn demo_runs_a_session_and_writes_its_directory() {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
             .unwrap();
-    for policy in ["random", "coverage", "rlhf", "oracle"] {
+    for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
         let p = &report["policies"][policy];
         for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
             assert!(
@@ -120,7 +120,7 @@ fn demo_runs_a_session_and_writes_its_directory() {
     let k = floors.len() as f64;
     let grey = floors.iter().map(|f| f.0).sum::<f64>() / k;
     let mean_colour = floors.iter().map(|f| f.1).sum::<f64>() / k;
-    for policy in ["random", "coverage", "rlhf", "oracle"] {
+    for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
         let psnr = report["policies"][policy]["psnr"]["mean"].as_f64().unwrap();
         eprintln!(
             "{policy}: {psnr:.2} dB; flat mid-grey {grey:.2} dB, flat mean colour {mean_colour:.2} dB"
@@ -535,7 +535,7 @@ fn user_supplied_onnx_networks_give_lpips_and_features() {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
             .unwrap();
-    for policy in ["random", "coverage", "rlhf", "oracle"] {
+    for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
         let l = report["policies"][policy]["lpips"]["mean"]
             .as_f64()
             .unwrap_or_else(|| panic!("{policy} has no LPIPS: {report}"));

@@ -100,7 +100,7 @@ impl DepthView {
         self.intrinsics.width as usize
     }
 
-    fn ray_of(&self, i: usize) -> (Point3<f64>, Vector3<f64>) {
+    pub(crate) fn ray_of(&self, i: usize) -> (Point3<f64>, Vector3<f64>) {
         let w = self.width();
         ray(
             &self.world_from_camera,
@@ -111,7 +111,7 @@ impl DepthView {
     }
 
     /// Image position (pixel units, corner at 0) and distance of a world point, if in front.
-    fn project(&self, p: &Point3<f64>) -> Option<(f64, f64, f64)> {
+    pub(crate) fn project(&self, p: &Point3<f64>) -> Option<(f64, f64, f64)> {
         let c = self.world_from_camera.inverse_transform_point(p);
         if c.z <= 1e-4 {
             return None;

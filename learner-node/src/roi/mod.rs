@@ -10,7 +10,10 @@
 //! demo. With `roi.source = "operator"` every ROI-based step (metrics, the
 //! page's highlight, the synthetic operator, the report) uses the projected
 //! masks; `"scene"` (the simulator's default) keeps the camera's ground truth.
+//! [`cells`] lifts whichever masks the session uses into cells and says which
+//! candidates resolve which of them.
 
+pub mod cells;
 pub mod lift;
 pub mod marker;
 pub mod sam;
@@ -61,6 +64,9 @@ pub struct RoiConfig {
     pub segmenter: ClickSegmenterConfig,
     /// From masks to 3D and back.
     pub lift: LiftConfig,
+    /// Which candidates resolve which parts of the ROI (the reward model's
+    /// inputs and the ROI-aware next-best-view baseline).
+    pub cells: cells::CellsConfig,
 }
 
 impl Default for RoiConfig {
@@ -72,6 +78,7 @@ impl Default for RoiConfig {
             marker: MarkerConfig::default(),
             segmenter: ClickSegmenterConfig::default(),
             lift: LiftConfig::default(),
+            cells: cells::CellsConfig::default(),
         }
     }
 }

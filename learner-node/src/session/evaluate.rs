@@ -1,4 +1,5 @@
-//! Evaluation: every policy (random, coverage NBV, RLHF, oracle-greedy) runs
+//! Evaluation: every policy (random, coverage NBV, ROI-aware NBV, RLHF,
+//! oracle-greedy) runs
 //! from the same starts; each trajectory is reconstructed and scored at the
 //! held-out viewpoints, and each policy is compared with random, paired by
 //! start (bootstrap CIs, the fraction of oracle-greedy's headroom).
@@ -17,6 +18,7 @@ use crate::env::EnvData;
 use crate::metrics::{score, Scores};
 use crate::operator::SyntheticOperator;
 use crate::ppo::Policy;
+use crate::roi::cells::RoiCells;
 use crate::recon::{JobControl, SceneModel, View};
 use crate::results::{MeanStd, PerStart, PolicyResult, VsRandom};
 
@@ -148,14 +150,24 @@ impl<T: ClientTransport> Session<'_, T> {
             40,
         );
         let cost = |i: usize, j: usize| data.cost(i, j);
+        // Without cells (no ROI) the ROI-aware baseline only minds its path.
+        let roi_cells = data
+            .roi_cells
+            .clone()
+            .filter(|c| c.resolved.len() == a)
+            .unwrap_or_else(|| RoiCells {
+                resolved: vec![vec![]; a],
+                ..Default::default()
+            });
         let ids = |v: Vec<usize>| {
             v.into_iter()
                 .map(|i| self.description.candidates[i].id)
                 .collect::<Vec<u32>>()
         };
         let mut out = std::collections::BTreeMap::new();
-        let mut bar = progress((4 * n) as u64, "evaluation");
-        for name in ["random", "coverage", "rlhf", "oracle"] {
+        let names = ["random", "coverage", "roi_nbv", "rlhf", "oracle"];
+        let mut bar = progress((names.len() * n) as u64, "evaluation");
+        for name in names {
             let mut trajs = Vec::new();
             for &s in &starts {
                 self.stopped()?;
@@ -168,6 +180,12 @@ impl<T: ClientTransport> Session<'_, T> {
                             .collect())
                     }
                     "coverage" => ids(coverage.greedy(s, k, &cost)),
+                    "roi_nbv" => ids(roi_cells.greedy(
+                        s,
+                        k,
+                        &cost,
+                        self.cfg.evaluation.roi_nbv_cost_per_m,
+                    )),
                     "rlhf" => self.policy_trajectory(policy, data, s, true, &mut rng)?,
                     _ => {
                         // Greedy on the synthetic operator's own score, over a

@@ -10,9 +10,15 @@ use std::time::{Duration, Instant};
 
 use super::{progress, Session};
 use crate::env::EnvData;
-use crate::recon::ReconJob;
+use crate::recon::grid::GridReconstructor;
+use crate::recon::{JobControl, ReconJob, Reconstructor};
+use crate::roi::cells::RoiCells;
+use crate::roi::lift::DepthView;
 use crate::record;
 use crate::store::Segment;
+
+/// The ROI's cells and what each candidate resolves, in the session directory.
+pub const CELLS_FILE: &str = "roi_cells.json";
 
 impl<T: ClientTransport> Session<'_, T> {
     /// Moves and captures, pausing while the control node is gone and carrying on when it is back.
@@ -172,11 +178,59 @@ impl<T: ClientTransport> Session<'_, T> {
     }
 
     pub(super) fn env_data(&self) -> anyhow::Result<EnvData> {
-        EnvData::from_captures(
+        let mut data = EnvData::from_captures(
             &self.description,
             &self.cache,
             self.features.as_ref(),
             self.cfg.reward.inputs,
-        )
+        )?;
+        data.roi_cells = Some(self.roi_cells()?);
+        Ok(data)
+    }
+
+    /// The ROI's cells and which candidates resolve them, lifted from every
+    /// candidate's mask by one grid model of every candidate's capture
+    /// (its depth only); written to `roi_cells.json`.
+    fn roi_cells(&self) -> anyhow::Result<RoiCells> {
+        let started = Instant::now();
+        let ids: Vec<u32> = self.description.candidates.iter().map(|v| v.id).collect();
+        let views = self.views(&ids);
+        if views.iter().all(|v| v.mask.is_none()) {
+            tracing::info!("no capture has an ROI mask, so no step resolves any ROI cell");
+            return Ok(RoiCells {
+                resolved: vec![vec![]; views.len()],
+                ..Default::default()
+            });
+        }
+        let grid = GridReconstructor {
+            config: self.cfg.recon.grid.clone(),
+        };
+        let model = grid
+            .fit(&views, &JobControl::default())
+            .context("the geometry model of the ROI's cells could not be fitted")?;
+        let depth: Vec<DepthView> = views
+            .iter()
+            .map(|v| {
+                DepthView::new(
+                    v.world_from_camera,
+                    self.k,
+                    &model.render(&v.world_from_camera, &self.k),
+                    &v.rgb,
+                )
+            })
+            .collect();
+        let masks: Vec<Option<&[u8]>> = views.iter().map(|v| v.mask.as_deref()).collect();
+        let cells = RoiCells::build(&depth, &masks, &self.cfg.roi.cells);
+        let mut per: Vec<usize> = cells.resolved.iter().map(Vec::len).collect();
+        per.sort_unstable();
+        tracing::info!(
+            cells = cells.len(),
+            median_resolved = per[per.len() / 2],
+            resolved_by_any = format!("{:.2}", cells.covered(&(0..per.len()).collect::<Vec<_>>())),
+            seconds = format!("{:.1}", started.elapsed().as_secs_f64()),
+            "the ROI lifted into cells; each candidate's resolved cells are the reward model's inputs and the ROI-aware baseline's goal"
+        );
+        crate::files::write_json(&self.dir.join(CELLS_FILE), &cells)?;
+        Ok(cells)
     }
 }

@@ -21,6 +21,7 @@
 mod ask;
 mod evaluate;
 mod explore;
+pub use explore::CELLS_FILE;
 mod learn;
 mod mark;
 mod online;
