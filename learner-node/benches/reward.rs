@@ -40,7 +40,7 @@ fn variants(base: &RewardConfig) -> Vec<(String, RewardConfig)> {
     let list: Vec<serde_json::Value> = match std::env::var("PREFVIEW_REWARD_VARIANTS") {
         Ok(j) => serde_json::from_str(&j).expect("PREFVIEW_REWARD_VARIANTS is a JSON list"),
         Err(_) => serde_json::from_str(
-            r#"[{}, {"inputs": "features"}, {"hidden": 16}, {"weight_decay": 0.01},
+            r#"[{}, {"inputs": "cells"}, {"inputs": "features"}, {"hidden": 16}, {"weight_decay": 0.01},
                 {"epochs": 60}, {"epochs": 400}, {"ensemble": 5}]"#,
         )
         .unwrap(),

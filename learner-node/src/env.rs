@@ -19,7 +19,10 @@ use crate::store::{Preference, Segment};
 pub const ROI_SEEN: f32 = 0.002;
 
 /// Geometric values r̂ sees of each step (after the features with `RewardInputs::Features`).
-pub const GEOMETRY_INPUTS: usize = 12;
+pub const GEOMETRY_INPUTS: usize = 10;
+
+/// The ROI cells' values r̂ sees of each step with `RewardInputs::Cells`.
+pub const CELL_INPUTS: usize = 2;
 
 /// What the environment knows about the candidate viewpoints.
 #[derive(Debug, Clone)]
@@ -100,6 +103,7 @@ impl EnvData {
     pub fn reward_input_dim(&self) -> usize {
         match self.inputs {
             RewardInputs::Geometry => GEOMETRY_INPUTS,
+            RewardInputs::Cells => GEOMETRY_INPUTS + CELL_INPUTS,
             RewardInputs::Features => self.features[0].len() + GEOMETRY_INPUTS,
         }
     }
@@ -123,13 +127,15 @@ impl EnvData {
     /// looks, how new its view direction is (smallest angle to a visited one,
     /// /π), how much of the ROI the capture shows (√share), how new its
     /// direction is among the visited views that see the ROI (0 when it sees
-    /// none), how much of the ROI's cells it resolves and how many of them
-    /// no visited view resolved (√share each, [`RoiCells`]), and how far
-    /// into the segment.
+    /// none), with `RewardInputs::Cells` how much of the ROI's cells it
+    /// resolves and how many of them no visited view resolved (√share each,
+    /// [`RoiCells`]), and how far into the segment.
     pub fn reward_input(&self, visited: &[usize], a: usize, k: usize) -> Vec<f32> {
         let mut x = match self.inputs {
             RewardInputs::Features => self.features[a].clone(),
-            RewardInputs::Geometry => Vec::with_capacity(GEOMETRY_INPUTS),
+            RewardInputs::Geometry | RewardInputs::Cells => {
+                Vec::with_capacity(GEOMETRY_INPUTS + CELL_INPUTS)
+            }
         };
         x.extend_from_slice(&self.directions[a]);
         x.extend_from_slice(&self.positions[a]);
@@ -148,12 +154,14 @@ impl EnvData {
             0.0
         };
         x.push(roi_novelty * 4.0 - 1.0);
-        let (share, new) = self
-            .roi_cells
-            .as_ref()
-            .map_or((0.0, 0.0), |c| (c.share(a), c.new_share(visited, a)));
-        x.push(share.sqrt() * 2.0 - 1.0);
-        x.push(new.sqrt() * 2.0 - 1.0);
+        if self.inputs == RewardInputs::Cells {
+            let (share, new) = self
+                .roi_cells
+                .as_ref()
+                .map_or((0.0, 0.0), |c| (c.share(a), c.new_share(visited, a)));
+            x.push(share.sqrt() * 2.0 - 1.0);
+            x.push(new.sqrt() * 2.0 - 1.0);
+        }
         x.push(visited.len() as f32 / k as f32 * 2.0 - 1.0);
         x
     }
@@ -411,7 +419,7 @@ pub(crate) mod tests {
     #[test]
     fn roi_cell_inputs_count_what_a_step_newly_resolves() {
         let mut data = toy(3);
-        data.inputs = RewardInputs::Geometry;
+        data.inputs = RewardInputs::Cells;
         let (share, new) = (9, 10);
         assert_eq!(data.reward_input(&[], 0, 3)[share], -1.0, "no cells: floor");
         data.roi_cells = Some(RoiCells {

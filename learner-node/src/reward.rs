@@ -32,13 +32,15 @@ use crate::stats::{wilson, Estimate};
 pub enum RewardInputs {
     /// Where the camera is and looks, how new its direction is (among all
     /// views and among those that see the ROI), how much of the ROI the
-    /// capture shows, how much of the ROI's cells it resolves and how many of
-    /// them are new, and how far into the segment: 12 numbers a step.
+    /// capture shows, and how far into the segment: 10 numbers a step.
     #[default]
     Geometry,
-    /// The same plus the capture's pooled observation features, the paper's
-    /// r̂(o_t, a_t) on raw observations (492 numbers with the weight-free
-    /// extractor; it overfits a few dozen answers).
+    /// The same plus how much of the ROI's cells the step resolves and how
+    /// many of them no earlier step did ([`crate::roi::cells`]): 12 numbers.
+    Cells,
+    /// The geometry plus the capture's pooled observation features, the
+    /// paper's r̂(o_t, a_t) on raw observations (490 numbers with the
+    /// weight-free extractor; it overfits a few dozen answers).
     Features,
 }
 
