@@ -428,7 +428,10 @@ pub(crate) mod tests {
             resolved: vec![vec![0, 1, 2, 3], vec![0, 1], vec![]],
         });
         let first = data.reward_input(&[], 1, 3);
-        assert_eq!((first[share], first[new]), (0.5f32.sqrt() * 2.0 - 1.0, first[share]));
+        assert_eq!(
+            (first[share], first[new]),
+            (0.5f32.sqrt() * 2.0 - 1.0, first[share])
+        );
         // After a view that resolves all of them, nothing is new.
         let after = data.reward_input(&[0], 1, 3);
         assert_eq!((after[share], after[new]), (first[share], -1.0));

@@ -227,7 +227,12 @@ impl RoiCells {
             let total = self.len().max(1) as f64;
             let best = (0..a)
                 .filter(|v| !path.contains(v) && cost(cur, *v).is_finite())
-                .map(|v| (v, self.new_count(&seen, v) as f64 / total - per_m * cost(cur, v)))
+                .map(|v| {
+                    (
+                        v,
+                        self.new_count(&seen, v) as f64 / total - per_m * cost(cur, v),
+                    )
+                })
                 .fold(None, |best: Option<(usize, f64)>, (v, s)| match best {
                     Some((_, b)) if b >= s => best,
                     _ => Some((v, s)),
@@ -329,7 +334,11 @@ mod tests {
         let far = view(Point3::new(0.0, 0.0, 0.4), origin, false);
         // 75° from the normal.
         let grazing = view(
-            Point3::new(-0.08 * 75f64.to_radians().sin(), 0.0, 0.08 * 75f64.to_radians().cos()),
+            Point3::new(
+                -0.08 * 75f64.to_radians().sin(),
+                0.0,
+                0.08 * 75f64.to_radians().cos(),
+            ),
             origin,
             false,
         );

@@ -18,9 +18,9 @@ use crate::env::EnvData;
 use crate::metrics::{score, Scores};
 use crate::operator::SyntheticOperator;
 use crate::ppo::Policy;
-use crate::roi::cells::RoiCells;
 use crate::recon::{JobControl, SceneModel, View};
 use crate::results::{MeanStd, PerStart, PolicyResult, VsRandom};
+use crate::roi::cells::RoiCells;
 
 /// The mean of per-view scores (each ROI figure over the views that show ROI).
 fn mean_scores(per: &[Scores]) -> Scores {
@@ -180,12 +180,9 @@ impl<T: ClientTransport> Session<'_, T> {
                             .collect())
                     }
                     "coverage" => ids(coverage.greedy(s, k, &cost)),
-                    "roi_nbv" => ids(roi_cells.greedy(
-                        s,
-                        k,
-                        &cost,
-                        self.cfg.evaluation.roi_nbv_cost_per_m,
-                    )),
+                    "roi_nbv" => {
+                        ids(roi_cells.greedy(s, k, &cost, self.cfg.evaluation.roi_nbv_cost_per_m))
+                    }
                     "rlhf" => self.policy_trajectory(policy, data, s, true, &mut rng)?,
                     _ => {
                         // Greedy on the synthetic operator's own score, over a

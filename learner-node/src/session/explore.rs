@@ -12,9 +12,9 @@ use super::{progress, Session};
 use crate::env::EnvData;
 use crate::recon::grid::GridReconstructor;
 use crate::recon::{JobControl, ReconJob, Reconstructor};
+use crate::record;
 use crate::roi::cells::RoiCells;
 use crate::roi::lift::DepthView;
-use crate::record;
 use crate::store::Segment;
 
 /// The ROI's cells and what each candidate resolves, in the session directory.
