@@ -289,7 +289,9 @@ pub struct LinkSection {
     pub transport: protocol::app::TransportKind,
     /// iceoryx2 service prefix of the control node (ignored by `demo`, which picks its own).
     pub prefix: String,
-    /// How long to wait for a control node to appear, seconds.
+    /// How long to wait for a control node to appear, seconds (a control
+    /// node builds its viewpoint set before it serves: the restricted cell's
+    /// took 31 s on a 2-core machine).
     pub connect_timeout_s: f64,
     /// Longest a single move-and-capture may take, seconds.
     pub move_timeout_s: f64,
@@ -302,7 +304,7 @@ impl Default for LinkSection {
         Self {
             transport: Default::default(),
             prefix: "prefview/default".into(),
-            connect_timeout_s: 30.0,
+            connect_timeout_s: 90.0,
             move_timeout_s: 60.0,
             reconnect_timeout_s: 300.0,
         }
