@@ -186,13 +186,18 @@ impl RoiCells {
         if self.is_empty() {
             return 0.0;
         }
+        self.new_count(&self.seen(visited), a) as f32 / self.len() as f32
+    }
+
+    /// Which cells some view of `views` resolves.
+    fn seen(&self, views: &[usize]) -> Vec<bool> {
         let mut seen = vec![false; self.len()];
-        for &v in visited {
+        for &v in views {
             for &c in &self.resolved[v] {
                 seen[c as usize] = true;
             }
         }
-        self.new_count(&seen, a) as f32 / self.len() as f32
+        seen
     }
 
     fn new_count(&self, seen: &[bool], a: usize) -> usize {
@@ -214,14 +219,8 @@ impl RoiCells {
         per_m: f64,
     ) -> Vec<usize> {
         let a = self.resolved.len();
-        let mut seen = vec![false; self.len()];
+        let mut seen = self.seen(&[start]);
         let mut path = vec![start];
-        let mark = |seen: &mut Vec<bool>, v: usize| {
-            for &c in &self.resolved[v] {
-                seen[c as usize] = true;
-            }
-        };
-        mark(&mut seen, start);
         while path.len() < k.min(a) {
             let cur = *path.last().unwrap();
             let total = self.len().max(1) as f64;
@@ -238,7 +237,9 @@ impl RoiCells {
                     _ => Some((v, s)),
                 });
             let Some((v, _)) = best else { break };
-            mark(&mut seen, v);
+            for &c in &self.resolved[v] {
+                seen[c as usize] = true;
+            }
             path.push(v);
         }
         path
@@ -249,20 +250,13 @@ impl RoiCells {
         if self.is_empty() {
             return 0.0;
         }
-        let mut seen = vec![false; self.len()];
-        for &v in views {
-            for &c in &self.resolved[v] {
-                seen[c as usize] = true;
-            }
-        }
-        seen.iter().filter(|s| **s).count() as f32 / self.len() as f32
+        self.seen(views).iter().filter(|s| **s).count() as f32 / self.len() as f32
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
     use protocol::CameraIntrinsics;
 
     const K: CameraIntrinsics = CameraIntrinsics {
@@ -280,19 +274,7 @@ mod tests {
     /// A camera at `eye` looking at `at`, with the exact depth of the plane z = H
     /// (opaque everywhere) and, where `wall`, of an opaque wall x = 0 for z ≥ H.
     fn view(eye: Point3<f64>, at: Point3<f64>, wall: bool) -> DepthView {
-        let z = (at - eye).normalize();
-        let up = if z.x.abs() < 0.9 {
-            Vector3::x()
-        } else {
-            Vector3::y()
-        };
-        let x = up.cross(&z).normalize();
-        let y = z.cross(&x);
-        let r = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
-        let pose = Isometry3::from_parts(
-            Translation3::from(eye.coords),
-            UnitQuaternion::from_rotation_matrix(&r),
-        );
+        let pose = crate::pose::look_at(eye, at);
         let n = (K.width * K.height) as usize;
         let mut v = DepthView {
             world_from_camera: pose,

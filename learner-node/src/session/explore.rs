@@ -10,11 +10,9 @@ use std::time::{Duration, Instant};
 
 use super::{progress, Session};
 use crate::env::EnvData;
-use crate::recon::grid::GridReconstructor;
-use crate::recon::{JobControl, ReconJob, Reconstructor};
+use crate::recon::ReconJob;
 use crate::record;
 use crate::roi::cells::RoiCells;
-use crate::roi::lift::DepthView;
 use crate::store::Segment;
 
 /// The ROI's cells and what each candidate resolves, in the session directory.
@@ -202,23 +200,9 @@ impl<T: ClientTransport> Session<'_, T> {
                 ..Default::default()
             });
         }
-        let grid = GridReconstructor {
-            config: self.cfg.recon.grid.clone(),
-        };
-        let model = grid
-            .fit(&views, &JobControl::default())
+        let depth = self
+            .depth_views(&views)
             .context("the geometry model of the ROI's cells could not be fitted")?;
-        let depth: Vec<DepthView> = views
-            .iter()
-            .map(|v| {
-                DepthView::new(
-                    v.world_from_camera,
-                    self.k,
-                    &model.render(&v.world_from_camera, &self.k),
-                    &v.rgb,
-                )
-            })
-            .collect();
         let masks: Vec<Option<&[u8]>> = views.iter().map(|v| v.mask.as_deref()).collect();
         let cells = RoiCells::build(&depth, &masks, &self.cfg.roi.cells);
         let mut per: Vec<usize> = cells.resolved.iter().map(Vec::len).collect();

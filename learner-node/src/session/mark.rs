@@ -19,7 +19,7 @@ use super::{Mode, Session};
 use crate::imageio::write_raw_png;
 use crate::operator::OperatorKind;
 use crate::recon::grid::GridReconstructor;
-use crate::recon::{JobControl, Reconstructor};
+use crate::recon::{JobControl, Reconstructor, View};
 use crate::record::RoiClicksRecord;
 use crate::results::RoiSummary;
 use crate::roi::lift::{DepthView, MarkedView, RoiSet};
@@ -40,6 +40,26 @@ pub struct Agreement {
 }
 
 impl<T: ClientTransport> Session<'_, T> {
+    /// Each view with the depth of one grid model of them all (the geometry
+    /// the ROI's lifting and its cells use; the model's colour is not used).
+    pub(super) fn depth_views(&self, views: &[View]) -> anyhow::Result<Vec<DepthView>> {
+        let grid = GridReconstructor {
+            config: self.cfg.recon.grid.clone(),
+        };
+        let model = grid.fit(views, &JobControl::default())?;
+        Ok(views
+            .iter()
+            .map(|v| {
+                DepthView::new(
+                    v.world_from_camera,
+                    self.k,
+                    &model.render(&v.world_from_camera, &self.k),
+                    &v.rgb,
+                )
+            })
+            .collect())
+    }
+
     /// The masks from the inspector's marks: loaded when an earlier run made
     /// them, made now otherwise. Every later step reads them from the cache.
     pub(super) fn mark_rois(&mut self, mode: Mode) -> anyhow::Result<()> {
@@ -124,23 +144,9 @@ impl<T: ClientTransport> Session<'_, T> {
         let started = Instant::now();
         // The geometry: one grid model of every captured view (the depth only).
         let views = self.views(&all);
-        let grid = GridReconstructor {
-            config: self.cfg.recon.grid.clone(),
-        };
-        let model = grid
-            .fit(&views, &JobControl::default())
+        let depth = self
+            .depth_views(&views)
             .context("the geometry model for the ROI could not be fitted")?;
-        let depth: Vec<DepthView> = views
-            .iter()
-            .map(|v| {
-                DepthView::new(
-                    v.world_from_camera,
-                    self.k,
-                    &model.render(&v.world_from_camera, &self.k),
-                    &v.rgb,
-                )
-            })
-            .collect();
         let marks_dir = self.dir.join(roi::MARKS_DIR);
         std::fs::create_dir_all(&marks_dir)?;
         let mut marked = Vec::new();
