@@ -90,12 +90,27 @@ impl Default for LinkSection {
 pub struct ShmSection {
     /// Service-name prefix; the learner must use the same one.
     pub prefix: String,
+    /// iceoryx2 domain: the prefix of every file iceoryx2 makes in /dev/shm
+    /// and under /tmp/iceoryx2 ("" = iceoryx2's own, `iox2_`). Cells on one
+    /// host in different domains share no file; the learner must name the same one.
+    pub domain: String,
 }
 
 impl Default for ShmSection {
     fn default() -> Self {
         Self {
             prefix: "prefview/default".into(),
+            domain: String::new(),
+        }
+    }
+}
+
+impl ShmSection {
+    /// The link's settings: this prefix and domain, iceoryx2's defaults otherwise.
+    pub fn link(&self) -> protocol::shm::ShmConfig {
+        protocol::shm::ShmConfig {
+            domain: (!self.domain.is_empty()).then(|| self.domain.clone()),
+            ..protocol::shm::ShmConfig::new(&self.prefix)
         }
     }
 }
@@ -384,6 +399,10 @@ impl Config {
         }
         if self.shm.prefix.trim_matches('/').is_empty() {
             bail!("shm.prefix must not be empty");
+        }
+        if !self.shm.domain.is_empty() {
+            protocol::shm::check_domain(&self.shm.domain)
+                .map_err(|e| anyhow::anyhow!("shm.domain: {e}"))?;
         }
         Ok(())
     }

@@ -289,7 +289,7 @@ fn serve_arm(cfg: &Config) -> anyhow::Result<()> {
             let c = &cfg.camera;
             let shm = ShmConfig {
                 max_frame_bytes: (c.width * c.height * 4) as usize + 16 * 1024,
-                ..ShmConfig::new(&cfg.shm.prefix)
+                ..cfg.shm.link()
             };
             let server = ShmServer::bind(&shm)
                 .with_context(|| format!("cannot serve on shm prefix '{}'", cfg.shm.prefix))?;
@@ -336,10 +336,9 @@ fn ping(cfg: &Config, timeout_s: f64) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let (live, link) = match cfg.link.transport {
         TransportKind::Shm => {
-            let transport = ShmClient::connect(&ShmConfig::new(&cfg.shm.prefix), wait)
-                .with_context(|| {
-                    format!("no control node serves shm prefix '{}'", cfg.shm.prefix)
-                })?;
+            let transport = ShmClient::connect(&cfg.shm.link(), wait).with_context(|| {
+                format!("no control node serves shm prefix '{}'", cfg.shm.prefix)
+            })?;
             let live = ControlClient::new(transport, timeouts).liveness()?;
             (live, format!("iceoryx2 prefix '{}'", cfg.shm.prefix))
         }

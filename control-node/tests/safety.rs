@@ -217,47 +217,94 @@ fn planned(
     }
 }
 
+/// One case of the property: a planned move of `kind`, intact or with one
+/// corruption, through the limits layer to a recording backend.
+fn nothing_out_of_limits_reaches_the_backend(
+    target: &[f64],
+    pair: (usize, usize),
+    kind: u8,
+    corruption: usize,
+    factor: f64,
+) -> Result<(), TestCaseError> {
+    let c = shared_cell();
+    // Half the cases are intact plans, the rest carry one corruption each.
+    let corruption = corruption.saturating_sub(CORRUPTIONS);
+    let Some((from, mut t, _via_home)) = planned(&target, pair, kind) else {
+        return Ok(()); // the planner refused the target (collision, limits): nothing to send
+    };
+    if t.times.len() < 3 {
+        return Ok(());
+    }
+    corrupt(&mut t, corruption, factor);
+    let rec = Recorder::default();
+    *rec.joints.lock().unwrap() = from.clone();
+    let mut arm = LimitedArm::for_robot(
+        Box::new(rec.clone()),
+        c.robot.clone(),
+        StartRules::default(),
+    );
+    let result = arm.execute(&t);
+    let received = rec.received.lock().unwrap();
+    if corruption == 0 {
+        prop_assert!(
+            result.is_ok(),
+            "a valid planned move was refused: {result:?}"
+        );
+    } else {
+        prop_assert!(
+            result.is_err(),
+            "corruption {corruption} reached the backend"
+        );
+        prop_assert!(
+            received.is_empty(),
+            "a refused trajectory reached the backend"
+        );
+        let refused_for_limits = matches!(result, Err(ControlError::OutOfLimits { .. }));
+        prop_assert!(
+            refused_for_limits,
+            "refused for another reason: {:?}",
+            result
+        );
+    }
+    for r in received.iter() {
+        // Judged independently: what the controller would execute of it.
+        prop_assert_eq!(oracle_violation(r, &c.robot.limits), None);
+        for q in executed_positions(r, 0.002) {
+            prop_assert!(
+                c.robot.check_configuration(&q).is_ok(),
+                "collision or workspace at {q:?}"
+            );
+        }
+    }
+    Ok(())
+}
+
+// 10,000 cases in all, as two tests of 5,000 so that libtest's threads share
+// them: moves between viewpoints (kinds 0 and 1), and from home to arbitrary
+// joints (kinds 2 and 3).
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 10_000, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 5_000, ..ProptestConfig::default() })]
 
     #[test]
     fn nothing_out_of_limits_ever_reaches_the_backend(
         target in proptest::collection::vec(-3.0f64..3.0, 6),
         pair in (0usize..1000, 0usize..1000),
-        kind in 0u8..4,
+        kind in 0u8..2,
         corruption in 0usize..(2 * CORRUPTIONS),
         factor in -1.0f64..1.0,
     ) {
-        let c = shared_cell();
-        // Half the cases are intact plans, the rest carry one corruption each.
-        let corruption = corruption.saturating_sub(CORRUPTIONS);
-        let Some((from, mut t, _via_home)) = planned(&target, pair, kind) else {
-            return Ok(()); // the planner refused the target (collision, limits): nothing to send
-        };
-        if t.times.len() < 3 {
-            return Ok(());
-        }
-        corrupt(&mut t, corruption, factor);
-        let rec = Recorder::default();
-        *rec.joints.lock().unwrap() = from.clone();
-        let mut arm = LimitedArm::for_robot(Box::new(rec.clone()), c.robot.clone(), StartRules::default());
-        let result = arm.execute(&t);
-        let received = rec.received.lock().unwrap();
-        if corruption == 0 {
-            prop_assert!(result.is_ok(), "a valid planned move was refused: {result:?}");
-        } else {
-            prop_assert!(result.is_err(), "corruption {corruption} reached the backend");
-            prop_assert!(received.is_empty(), "a refused trajectory reached the backend");
-            let refused_for_limits = matches!(result, Err(ControlError::OutOfLimits { .. }));
-            prop_assert!(refused_for_limits, "refused for another reason: {:?}", result);
-        }
-        for r in received.iter() {
-            // Judged independently: what the controller would execute of it.
-            prop_assert_eq!(oracle_violation(r, &c.robot.limits), None);
-            for q in executed_positions(r, 0.002) {
-                prop_assert!(c.robot.check_configuration(&q).is_ok(), "collision or workspace at {q:?}");
-            }
-        }
+        nothing_out_of_limits_reaches_the_backend(&target, pair, kind, corruption, factor)?;
+    }
+
+    #[test]
+    fn nothing_out_of_limits_from_home_to_arbitrary_joints_reaches_the_backend(
+        target in proptest::collection::vec(-3.0f64..3.0, 6),
+        pair in (0usize..1000, 0usize..1000),
+        kind in 2u8..4,
+        corruption in 0usize..(2 * CORRUPTIONS),
+        factor in -1.0f64..1.0,
+    ) {
+        nothing_out_of_limits_reaches_the_backend(&target, pair, kind, corruption, factor)?;
     }
 }
 

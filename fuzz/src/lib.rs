@@ -1,7 +1,7 @@
 //! The fuzz targets' bodies: one function per decoder that reads bytes from
 //! outside the process, each asserting its invariants (no panic, a clear error
 //! for bad input, sizes from the wire checked before use). `fuzz_targets/*.rs`
-//! hand libFuzzer's input to these; the workspace test `tests/tests/fuzz.rs`
+//! hand libFuzzer's input to these; the workspace test `tests/tests/system/fuzz.rs`
 //! includes this file and replays the seed set and every crash ever found
 //! (`fuzz/regressions/`) through the same functions, so a fixed crash stays
 //! fixed in `scripts/test` without libFuzzer.

@@ -289,6 +289,10 @@ pub struct LinkSection {
     pub transport: protocol::app::TransportKind,
     /// iceoryx2 service prefix of the control node (ignored by `demo`, which picks its own).
     pub prefix: String,
+    /// iceoryx2 domain: the prefix of every file iceoryx2 makes in /dev/shm
+    /// and under /tmp/iceoryx2 ("" = iceoryx2's own, `iox2_`); the control
+    /// node's `shm.domain`.
+    pub domain: String,
     /// How long to wait for a control node to appear, seconds (a control
     /// node builds its viewpoint set before it serves: the restricted cell's
     /// took 31 s on a 2-core machine).
@@ -304,9 +308,20 @@ impl Default for LinkSection {
         Self {
             transport: Default::default(),
             prefix: "prefview/default".into(),
+            domain: String::new(),
             connect_timeout_s: 90.0,
             move_timeout_s: 60.0,
             reconnect_timeout_s: 300.0,
+        }
+    }
+}
+
+impl LinkSection {
+    /// The iceoryx2 link's settings: this prefix and domain, iceoryx2's defaults otherwise.
+    pub fn shm(&self) -> protocol::shm::ShmConfig {
+        protocol::shm::ShmConfig {
+            domain: (!self.domain.is_empty()).then(|| self.domain.clone()),
+            ..protocol::shm::ShmConfig::new(&self.prefix)
         }
     }
 }
@@ -379,6 +394,10 @@ impl Config {
         }
         if self.evaluation.trajectories < 1 {
             bail!("evaluation.trajectories must be at least 1");
+        }
+        if !self.link.domain.is_empty() {
+            protocol::shm::check_domain(&self.link.domain)
+                .map_err(|e| anyhow::anyhow!("link.domain: {e}"))?;
         }
         if !(0.0..=0.5).contains(&self.operator.mistake_rate) {
             bail!(

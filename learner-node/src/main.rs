@@ -13,7 +13,7 @@ use learner_node::session::{new_session_dir, run_session};
 use protocol::app::TomlConfig;
 use protocol::app::TransportKind;
 use protocol::ros2::Ros2Client;
-use protocol::shm::{ShmClient, ShmConfig};
+use protocol::shm::ShmClient;
 use protocol::{ControlClient, Timeouts};
 
 /// PrefView learner node: learns from an operator's preferences where the camera should look.
@@ -373,7 +373,7 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             let identity = learner_node::files::learner_identity(&session_dir)?;
             let report = match config.link.transport {
                 TransportKind::Shm => {
-                    let transport = ShmClient::connect(&ShmConfig::new(&config.link.prefix), wait)
+                    let transport = ShmClient::connect(&config.link.shm(), wait)
                         .context("no control node to talk to")?
                         .with_identity(identity);
                     let mut client = ControlClient::new(transport, timeouts);

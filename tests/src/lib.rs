@@ -64,7 +64,21 @@ pub fn serve_control(prefix: &str, config: &Path) -> Proc {
     c.args(["serve", "--prefix", prefix, "--config"])
         .arg(config);
     let mut p = Proc::spawn(c);
-    p.wait_for_line("control-node serving", Duration::from_secs(30));
+    // Ready when it answers, asked as a learner (or a container's
+    // healthcheck) asks: `control-node ping` waits for the link and the answer.
+    let ping = Command::new(bin("control-node"))
+        .args(["ping", "--prefix", prefix, "--timeout-s", "60", "--config"])
+        .arg(config)
+        .output()
+        .expect("control-node ping runs");
+    if !ping.status.success() {
+        p.poll_lines();
+        panic!(
+            "the control node on '{prefix}' did not answer a ping: {}\nits output:\n{}",
+            String::from_utf8_lossy(&ping.stderr),
+            p.seen.join("\n")
+        );
+    }
     p
 }
 
@@ -190,21 +204,76 @@ pub fn tempdir(name: &str) -> std::path::PathBuf {
     d
 }
 
+pub use control_node::config::Config as ControlConfig;
+pub use learner_node::config::Config as LearnerConfig;
+
 /// A whole RLHF session in seconds: few, small segments and tiny models.
-pub fn small_learner_config(dir: &std::path::Path, trajectories: u32) -> std::path::PathBuf {
-    let p = dir.join("learner.toml");
-    std::fs::write(
-        &p,
-        format!(
-            "[session]\ntrajectories = {trajectories}\nsteps = 4\nseed = 3\n\n[link]\nconnect_timeout_s = 20\nreconnect_timeout_s = 60\n\n\
-             [rlhf]\ninitial_queries = 4\nrounds = 1\nsegments_per_round = 2\nqueries_per_round = 2\n\n\
-             [recon.grid]\ninner_voxels = 16\nz_voxels = 6\niterations = 30\ncoarse_iterations = 10\nbatch_rays = 512\n\n\
-             [ppo]\nlearning_rate = 1e-3\nn_steps = 64\nupdates_per_round = 2\n\n\
-             [evaluation]\ntrajectories = 1\noracle_candidates = 2\noracle_iterations = 10\n"
-        ),
-    )
-    .unwrap();
-    p
+/// Tests change its fields, then write it with [`write_config`].
+pub fn small_learner(trajectories: u32) -> LearnerConfig {
+    let mut c = LearnerConfig::default();
+    c.session.trajectories = trajectories;
+    c.session.steps = 4;
+    c.session.seed = 3;
+    c.link.connect_timeout_s = 20.0;
+    c.link.reconnect_timeout_s = 60.0;
+    c.rlhf.initial_queries = 4;
+    c.rlhf.rounds = 1;
+    c.rlhf.segments_per_round = 2;
+    c.rlhf.queries_per_round = 2;
+    let g = &mut c.recon.grid;
+    g.inner_voxels = 16;
+    g.z_voxels = 6;
+    g.iterations = 30;
+    g.coarse_iterations = 10;
+    g.batch_rays = 512;
+    c.ppo.learning_rate = 1e-3;
+    c.ppo.n_steps = 64;
+    c.ppo.updates_per_round = 2;
+    c.evaluation.trajectories = 1;
+    c.evaluation.oracle_candidates = 2;
+    c.evaluation.oracle_iterations = 10;
+    c
+}
+
+/// A control node with a small camera and viewpoint set, the simulated arm
+/// moving at `time_scale` of real time (0: at once).
+pub fn small_control(time_scale: f64) -> ControlConfig {
+    let mut c = ControlConfig::default();
+    c.arm.sim_time_scale = time_scale;
+    c.camera.width = 64;
+    c.camera.height = 48;
+    c.viewpoints.count = 20;
+    c.viewpoints.evaluation_count = 2;
+    c
+}
+
+/// Writes `config` as a TOML file with every key; returns `path`. The text
+/// must read back to the same struct (nothing lost in the writing).
+pub fn write_config<T>(path: &Path, config: &T) -> PathBuf
+where
+    T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug,
+{
+    let text = toml::to_string(config)
+        .unwrap_or_else(|e| panic!("{} cannot be written as TOML: {e}", path.display()));
+    let back: T = toml::from_str(&text)
+        .unwrap_or_else(|e| panic!("{} does not read back ({e}):\n{text}", path.display()));
+    assert_eq!(&back, config, "{} reads back differently", path.display());
+    std::fs::write(path, text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    path.to_path_buf()
+}
+
+/// Questions to a person at the operator's page (`operator.kind = "web"`),
+/// served on a free port; training waits for the first 4 answers.
+pub fn web_operator(c: &mut LearnerConfig) {
+    c.operator.kind = learner_node::operator::OperatorKind::Web;
+    c.operator.answer_timeout_s = 240.0;
+    c.operator.min_answers_before_training = 4;
+    c.ui.port = 0;
+}
+
+/// [`small_learner`] as `dir/learner.toml`.
+pub fn small_learner_config(dir: &Path, trajectories: u32) -> PathBuf {
+    write_config(&dir.join("learner.toml"), &small_learner(trajectories))
 }
 
 /// `learner-node demo` into `session` with the given learner and control configs.
@@ -225,11 +294,9 @@ pub fn demo_command(
     cmd
 }
 
-/// A control node with a small camera and viewpoint set.
-pub fn small_control_config(dir: &std::path::Path, time_scale: f64) -> std::path::PathBuf {
-    let p = dir.join("control.toml");
-    std::fs::write(&p, format!("[arm]\nsim_time_scale = {time_scale}\n\n[camera]\nwidth = 64\nheight = 48\n\n[viewpoints]\ncount = 20\nevaluation_count = 2\n")).unwrap();
-    p
+/// [`small_control`] as `dir/control.toml`.
+pub fn small_control_config(dir: &Path, time_scale: f64) -> PathBuf {
+    write_config(&dir.join("control.toml"), &small_control(time_scale))
 }
 
 /// The Python of `target/pyenv` (PyPI mcap + mcap-ros2-support), made by `scripts/setup`.
@@ -315,21 +382,56 @@ pub fn wait_for_captures(session: &std::path::Path, n: usize, timeout: std::time
 /// The rows of the policies that learn nothing from the operator's answers
 /// (random, coverage, ROI-aware NBV, oracle-greedy): `a` and `b` must agree on them, key by
 /// key, within `tolerance`.
-pub fn assert_same_fixed_rows(
-    a: &serde_json::Value,
-    b: &serde_json::Value,
-    tolerance: f64,
-    what: &str,
-) {
+pub fn assert_same_fixed_rows(a: &Report, b: &Report, tolerance: f64, what: &str) {
     for p in ["random", "coverage", "roi_nbv", "oracle"] {
-        for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
+        let (x, y) = (policy(a, p), policy(b, p));
+        let rows = [
+            (
+                "path_length_m",
+                Some(&x.path_length_m),
+                Some(&y.path_length_m),
+            ),
+            ("psnr", Some(&x.psnr), Some(&y.psnr)),
+            ("ssim", Some(&x.ssim), Some(&y.ssim)),
+            ("roi_psnr", x.roi_psnr.as_ref(), y.roi_psnr.as_ref()),
+            ("roi_ssim", x.roi_ssim.as_ref(), y.roi_ssim.as_ref()),
+        ];
+        for (key, x, y) in rows {
             let (x, y) = (
-                a["policies"][p][key]["mean"].as_f64().unwrap(),
-                b["policies"][p][key]["mean"].as_f64().unwrap(),
+                x.unwrap_or_else(|| panic!("{p}.{key} missing ({what})"))
+                    .mean,
+                y.unwrap_or_else(|| panic!("{p}.{key} missing ({what})"))
+                    .mean,
             );
             assert!((x - y).abs() < tolerance, "{p}.{key}: {x} vs {y} ({what})");
         }
     }
+}
+
+pub use learner_node::results::{PolicyResult, Report};
+
+/// `<session>/report.json`, read as the learner writes it.
+pub fn report(session: &Path) -> Report {
+    let path = session.join("report.json");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("{} cannot be read: {e}", path.display()));
+    report_of(&text, &path.display().to_string())
+}
+
+/// A `report.json` given as text (e.g. read out of a container); `what` names it.
+pub fn report_of(text: &str, what: &str) -> Report {
+    serde_json::from_str(text)
+        .unwrap_or_else(|e| panic!("{what} is not a session report ({e}): {text}"))
+}
+
+/// One policy's row of `report`, by its report.json key.
+pub fn policy<'a>(report: &'a Report, name: &str) -> &'a PolicyResult {
+    report.policies.get(name).unwrap_or_else(|| {
+        panic!(
+            "the report has no '{name}' policy (it has {:?})",
+            report.policies.keys().collect::<Vec<_>>()
+        )
+    })
 }
 
 /// The address in an "operator page: URL (…)" line.

@@ -136,6 +136,11 @@ pub struct ShmConfig {
     /// How long a side polls for the answer before it blocks on the WaitSet
     /// (0 always blocks at once).
     pub spin: Duration,
+    /// The iceoryx2 domain: the prefix of every file iceoryx2 makes in
+    /// /dev/shm and under /tmp/iceoryx2 (`None`: iceoryx2's own, `iox2_`).
+    /// Nodes in different domains share no file, not even the service
+    /// registry; both sides of a link must name the same one.
+    pub domain: Option<String>,
 }
 
 impl ShmConfig {
@@ -146,8 +151,32 @@ impl ShmConfig {
             max_frame_bytes: 1280 * 720 * 4 + META_RESERVE,
             liveness_check: Duration::from_millis(100),
             spin: Duration::from_micros(50),
+            domain: None,
         }
     }
+
+    /// The iceoryx2 configuration of this link: its defaults, with the domain's prefix.
+    fn iceoryx2(&self) -> Result<iceoryx2::config::Config, ControlError> {
+        let mut c = iceoryx2::config::Config::default();
+        if let Some(d) = &self.domain {
+            c.global.prefix = FileName::new(d.as_bytes()).map_err(|e| {
+                ControlError::transport(format!(
+                    "iceoryx2 domain '{d}' is not a valid file-name prefix ({e:?}): use letters, digits, '_', '-' or '.'"
+                ))
+            })?;
+        }
+        Ok(c)
+    }
+}
+
+/// Checks an iceoryx2 domain name the way the link will use it (for config loading).
+pub fn check_domain(domain: &str) -> Result<(), ControlError> {
+    ShmConfig {
+        domain: Some(domain.to_string()),
+        ..ShmConfig::new("check")
+    }
+    .iceoryx2()
+    .map(|_| ())
 }
 
 fn ice<E: std::fmt::Debug>(what: String) -> impl FnOnce(E) -> ControlError {
@@ -172,7 +201,7 @@ impl Services {
         // An explicit configuration: iceoryx2 then looks for no config file
         // (and prints no "No config file was loaded" at every start).
         let node = NodeBuilder::new()
-            .config(&iceoryx2::config::Config::default())
+            .config(&config.iceoryx2()?)
             .name(&node_name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Flavour>()
@@ -859,6 +888,16 @@ impl ClientTransport for ShmClient {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_domain_is_a_file_name_prefix_or_refused_naming_the_characters() {
+        assert!(check_domain("prefview_lab1_").is_ok());
+        let e = check_domain("lab/1").unwrap_err().to_string();
+        assert!(
+            e.contains("'lab/1'") && e.contains("letters, digits"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn a_response_header_claiming_more_than_it_carries_is_malformed_not_a_panic() {

@@ -78,7 +78,7 @@ fn main() {
     match mode.as_str() {
         "train" => {
             let (data, work) = (PathBuf::from(arg("--data")), PathBuf::from(arg("--work")));
-            if std::env::var_os("STANDIN_FAIL").is_some() {
+            if std::env::args().any(|a| a == "--fail") {
                 eprintln!("standin: CUDA out of memory (simulated)");
                 std::process::exit(3);
             }

@@ -37,13 +37,10 @@ fn table_command(
 #[test]
 fn the_table_pools_every_run_with_intervals_and_reads_finished_runs_back() {
     let dir = tempdir("table");
-    let learner = small_learner_config(&dir, 4);
+    let mut config = tests::small_learner(4);
     // Two paired starts a run, so every run has its intervals too.
-    let text = std::fs::read_to_string(&learner).unwrap().replace(
-        "[evaluation]\ntrajectories = 1",
-        "[evaluation]\ntrajectories = 2",
-    );
-    std::fs::write(&learner, text).unwrap();
+    config.evaluation.trajectories = 2;
+    let learner = tests::write_config(&dir.join("learner.toml"), &config);
     let control = small_control_config(&dir, 0.0);
     let out = dir.join("table");
 
@@ -90,10 +87,7 @@ fn the_table_pools_every_run_with_intervals_and_reads_finished_runs_back() {
     // The scene by its shipped name reached the control node.
     for r in runs {
         let dir = std::path::PathBuf::from(r["dir"].as_str().unwrap());
-        let report: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap())
-                .unwrap();
-        assert_eq!(report["scene"], "tiles-2x4");
+        assert_eq!(tests::report(&dir).scene, "tiles-2x4");
     }
     let curve = t["curve"].as_array().unwrap();
     assert_eq!(

@@ -17,33 +17,29 @@
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::process::Command;
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use tests::{
-    bin, serve_control, small_control_config, small_learner_config, tempdir, unique_prefix, Proc,
+    bin, serve_control, small_control, small_learner, tempdir, unique_prefix, write_config, Proc,
 };
 
-/// One case at a time: the leftover check compares iceoryx2's files before and after.
-static SERIAL: Mutex<()> = Mutex::new(());
-
-/// iceoryx2's files: its shared memory in /dev/shm and its state under /tmp/iceoryx2.
-fn iceoryx2_files() -> BTreeSet<PathBuf> {
+/// The iceoryx2 files of one domain: its shared memory in /dev/shm and its
+/// state under /tmp/iceoryx2, every file named with the domain's prefix.
+/// Not the domain's global management segment (`*.global_mgmt`), which
+/// iceoryx2 makes once per domain and keeps: the case removes it at its end.
+fn iceoryx2_files(domain: &str) -> BTreeSet<PathBuf> {
     let mut out = BTreeSet::new();
-    if let Ok(d) = std::fs::read_dir("/dev/shm") {
-        out.extend(d.flatten().map(|e| e.path()).filter(|p| {
-            p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("iox2"))
-        }));
-    }
-    let mut todo = vec![PathBuf::from("/tmp/iceoryx2")];
+    let mut todo = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
     while let Some(d) = todo.pop() {
         for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
             let p = e.path();
             if p.is_dir() {
                 todo.push(p);
-            } else {
+            } else if p.file_name().is_some_and(|n| {
+                let n = n.to_string_lossy();
+                n.starts_with(domain) && !n.ends_with(".global_mgmt")
+            }) {
                 out.insert(p);
             }
         }
@@ -55,6 +51,9 @@ struct Case {
     name: String,
     dir: PathBuf,
     prefix: String,
+    /// The case's own iceoryx2 domain: its leftovers are told apart from
+    /// those of the tests running beside it.
+    domain: String,
     control_cfg: PathBuf,
     learner_cfg: PathBuf,
     before: BTreeSet<PathBuf>,
@@ -63,18 +62,31 @@ struct Case {
 }
 
 impl Case {
-    fn new(name: &str, time_scale: f64, extra_learner: &str) -> Case {
+    /// A case in a folder and iceoryx2 domain of its own; `move_timeout_s`
+    /// overrides the learner's `link.move_timeout_s`.
+    fn new(name: &str, time_scale: f64, move_timeout_s: Option<f64>) -> Case {
         let dir = tempdir(&format!("faults-{name}"));
-        let learner_cfg = small_learner_config(&dir, 3);
-        let mut text = std::fs::read_to_string(&learner_cfg).unwrap();
-        text = text.replace("[link]\n", &format!("[link]\n{extra_learner}"));
-        std::fs::write(&learner_cfg, text).unwrap();
+        let prefix = unique_prefix(&format!("faults-{name}"));
+        let domain = format!(
+            "pvf{}_",
+            prefix.rsplit('/').next().unwrap().replace('-', "")
+        );
+        let mut learner = small_learner(3);
+        learner.link.domain = domain.clone();
+        if let Some(t) = move_timeout_s {
+            learner.link.move_timeout_s = t;
+        }
+        let learner_cfg = write_config(&dir.join("learner.toml"), &learner);
+        let mut control = small_control(time_scale);
+        control.shm.domain = domain.clone();
+        let control_cfg = write_config(&dir.join("control.toml"), &control);
         Case {
             name: name.into(),
-            prefix: unique_prefix(&format!("faults-{name}")),
-            control_cfg: small_control_config(&dir, time_scale),
+            prefix,
+            before: iceoryx2_files(&domain),
+            domain,
+            control_cfg,
             learner_cfg,
-            before: iceoryx2_files(),
             log: vec![],
             dir,
         }
@@ -123,12 +135,9 @@ impl Case {
     }
 
     fn check(&self) {
-        let report: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(self.session().join("report.json")).unwrap(),
-        )
-        .unwrap();
+        let report = tests::report(&self.session());
         // small_learner_config: 4 initial questions, then 2 in its one round.
-        assert_eq!(report["preference_queries"], 6, "{}: {report}", self.name);
+        assert_eq!(report.preference_queries, 6, "{}: {report:?}", self.name);
         let (stored, recorded) = tests::answers_stored_and_recorded(&self.session());
         assert_eq!(stored.len(), 6, "{}: {stored:?}", self.name);
         let unique: BTreeSet<_> = recorded.iter().collect();
@@ -158,7 +167,10 @@ impl Case {
         // Nothing of iceoryx2's left behind once both nodes are gone.
         let deadline = Instant::now() + Duration::from_secs(5);
         loop {
-            let new: Vec<_> = iceoryx2_files().difference(&self.before).cloned().collect();
+            let new: Vec<_> = iceoryx2_files(&self.domain)
+                .difference(&self.before)
+                .cloned()
+                .collect();
             if new.is_empty() {
                 break;
             }
@@ -168,6 +180,16 @@ impl Case {
                 self.name
             );
             std::thread::sleep(Duration::from_millis(200));
+        }
+        // The domain was the case's alone: nothing of it stays on the machine.
+        for e in std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if e.file_name().to_string_lossy().starts_with(&self.domain) {
+                let _ = std::fs::remove_file(e.path());
+            }
         }
         let _ = std::fs::remove_dir_all(&self.dir);
     }
@@ -181,8 +203,7 @@ fn stop(p: &Proc, sig: i32) {
 
 #[test]
 fn a_control_node_stopped_shorter_than_the_move_timeout_delays_the_session_only() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let mut case = Case::new("stop-short", 0.3, "");
+    let mut case = Case::new("stop-short", 0.3, None);
     let control = case.control();
     let learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
@@ -194,10 +215,9 @@ fn a_control_node_stopped_shorter_than_the_move_timeout_delays_the_session_only(
 
 #[test]
 fn a_control_node_stopped_past_the_move_timeout_pauses_the_session_until_it_continues() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     // Moves of the simulated arm at 0.3 of real time take about a second:
     // 10 s is past any of them, and the stop lasts longer than that.
-    let mut case = Case::new("stop-long", 0.3, "move_timeout_s = 10.0\n");
+    let mut case = Case::new("stop-long", 0.3, Some(10.0));
     let control = case.control();
     let mut learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
@@ -214,8 +234,7 @@ fn a_control_node_stopped_past_the_move_timeout_pauses_the_session_until_it_cont
 
 #[test]
 fn a_learner_stopped_mid_move_carries_on_when_continued() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let mut case = Case::new("stop-learner", 0.3, "");
+    let mut case = Case::new("stop-learner", 0.3, None);
     let control = case.control();
     let learner = case.learner();
     tests::wait_for_captures(&case.session(), 2, Duration::from_secs(60));
@@ -230,7 +249,6 @@ fn a_learner_stopped_mid_move_carries_on_when_continued() {
 /// training, evaluating, writing), each restarted, until the session is done.
 #[test]
 fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let seed: u64 = std::env::var("PREFVIEW_FAULT_SEED")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -242,7 +260,7 @@ fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
     println!("fault matrix: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it), {kills} kills");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     // Moves at a third of real time: a session long enough for every kill.
-    let mut case = Case::new("kills", 0.3, "");
+    let mut case = Case::new("kills", 0.3, None);
     let mut control = case.control();
     let mut learner = case.learner();
     let mut done = 0;

@@ -14,20 +14,16 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use tests::cdp::{chromium, Browser};
-use tests::{
-    demo_command, page_address, port_of, small_control_config, small_learner_config, tempdir, Proc,
-};
+use tests::{demo_command, page_address, port_of, small_control_config, tempdir, Proc};
 
 /// The learner config of the small session, with the web operator on a free port.
 fn web_config(dir: &Path, token: Option<&str>) -> PathBuf {
-    let p = small_learner_config(dir, 4);
-    let mut t = std::fs::read_to_string(&p).unwrap();
-    t.push_str("\n[operator]\nkind = \"web\"\nanswer_timeout_s = 240\nmin_answers_before_training = 4\n\n[ui]\nport = 0\n");
+    let mut config = tests::small_learner(4);
+    tests::web_operator(&mut config);
     if let Some(tok) = token {
-        t.push_str(&format!("token = \"{tok}\"\n"));
+        config.ui.token = tok.into();
     }
-    std::fs::write(&p, t).unwrap();
-    p
+    tests::write_config(&dir.join("learner.toml"), &config)
 }
 
 /// Starts the session and returns it with the page address it printed.
@@ -225,10 +221,7 @@ fn an_operator_rotates_the_views_and_answers_by_click_and_key() {
         assert_eq!(p.mu, mu, "{a}");
         assert_eq!(p.operator, "web");
     }
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
-            .unwrap();
-    assert_eq!(report["preference_queries"], 6);
+    assert_eq!(tests::report(&session).preference_queries, 6);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -5,7 +5,7 @@
 //! (RustDDS's 8-sample caches are full then). A leak shows per capture, so
 //! `soak-link` goes on past 100 s (up to 200 s) until 20 captures have
 //! followed the warm-up: CI's 2 cores have given 0.4–0.8 captures a second;
-//! `cargo test -p tests --test soak -- --ignored` runs the 10-minute version
+//! `cargo test -p tests --test system soak:: -- --ignored` runs the 10-minute version
 //! and `scripts/soak-link` the hour.
 
 use std::process::Command;

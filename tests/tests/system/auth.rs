@@ -15,7 +15,7 @@ use protocol::ros2::{
     ServiceSample,
 };
 use protocol::{ClientTransport, ControlError, MoveAndCapture, Reply, Request};
-use tests::{bin, small_control_config, tempdir, test_ros_domain, unique_namespace, Proc};
+use tests::{bin, tempdir, test_ros_domain, unique_namespace, Proc};
 
 fn key(dir: &Path, name: &str) -> PathBuf {
     let p = dir.join(name);
@@ -33,16 +33,12 @@ fn key(dir: &Path, name: &str) -> PathBuf {
 }
 
 fn serve(dir: &Path, ns: &str, key_file: Option<&Path>) -> Proc {
-    let cfg = small_control_config(dir, 0.0);
-    let mut text = std::fs::read_to_string(&cfg).unwrap();
-    text.push_str(&format!(
-        "\n[ros2]\ndomain_id = {}\nnamespace = \"{ns}\"\ninterfaces = [\"127.0.0.1\"]\n",
-        test_ros_domain()
-    ));
-    if let Some(k) = key_file {
-        text.push_str(&format!("key_file = \"{}\"\n", k.display()));
-    }
-    std::fs::write(&cfg, text).unwrap();
+    let mut control = tests::small_control(0.0);
+    control.ros2.domain_id = Some(test_ros_domain());
+    control.ros2.namespace = ns.into();
+    control.ros2.interfaces = vec!["127.0.0.1".parse().unwrap()];
+    control.ros2.key_file = key_file.map(Path::to_path_buf);
+    let cfg = tests::write_config(&dir.join("control.toml"), &control);
     let mut c = Command::new(bin("control-node"));
     c.args(["serve", "--transport", "ros2", "--config"])
         .arg(&cfg);

@@ -12,12 +12,10 @@ use tests::{
     unique_namespace, unique_prefix, Proc,
 };
 
-fn with_ros2(config: &Path, domain: u16, namespace: &str, address: &str) {
-    let mut text = std::fs::read_to_string(config).unwrap();
-    text.push_str(&format!(
-        "\n[ros2]\ndomain_id = {domain}\nnamespace = \"{namespace}\"\ninterfaces = [\"{address}\"]\n"
-    ));
-    std::fs::write(config, text).unwrap();
+fn with_ros2(ros2: &mut protocol::app::Ros2Section, domain: u16, namespace: &str, address: &str) {
+    ros2.domain_id = Some(domain);
+    ros2.namespace = namespace.into();
+    ros2.interfaces = vec![address.parse().unwrap()];
 }
 
 fn pair_or_skip(tag: &str) -> Option<NetPair> {
@@ -40,14 +38,16 @@ fn pair_or_skip(tag: &str) -> Option<NetPair> {
 fn start_two_hosts(
     pair: &NetPair,
     dir: &Path,
-    control_cfg: &Path,
+    mut control: tests::ControlConfig,
     trajectories: u32,
 ) -> (Proc, Proc, PathBuf) {
     let domain = test_ros_domain();
     let ns = unique_namespace("twohost");
-    with_ros2(control_cfg, domain, &ns, &pair.addr_a);
-    let learner_cfg = small_learner_config(dir, trajectories);
-    with_ros2(&learner_cfg, domain, &ns, &pair.addr_b);
+    with_ros2(&mut control.ros2, domain, &ns, &pair.addr_a);
+    let control_cfg = &tests::write_config(&dir.join("control.toml"), &control);
+    let mut learner = tests::small_learner(trajectories);
+    with_ros2(&mut learner.ros2, domain, &ns, &pair.addr_b);
+    let learner_cfg = tests::write_config(&dir.join("learner.toml"), &learner);
     let mut control = Command::new(bin("control-node"));
     control
         .args(["serve", "--transport", "ros2", "--config"])
@@ -68,9 +68,7 @@ fn start_two_hosts(
     )
 }
 
-fn report(session: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap()).unwrap()
-}
+use tests::report;
 
 fn captures(session: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<_> = std::fs::read_dir(session.join("captures"))
@@ -112,8 +110,8 @@ fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
 
     let ros_dir = dir.join("ros2");
     std::fs::create_dir_all(&ros_dir).unwrap();
-    let control_cfg = small_control_config(&ros_dir, 0.0);
-    let (learner, control, session) = start_two_hosts(&pair, &ros_dir, &control_cfg, 3);
+    let (learner, control, session) =
+        start_two_hosts(&pair, &ros_dir, tests::small_control(0.0), 3);
     let (status, out) = learner.finish(Duration::from_secs(400));
     assert!(status.success(), "{out}");
     assert!(out.contains("| RLHF (ours) |"), "{out}");
@@ -137,11 +135,12 @@ fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
     let (ra, rb) = (report(&shm_dir.join("session")), report(&session));
     for policy in ["random", "coverage", "roi_nbv", "oracle"] {
         assert_eq!(
-            ra["policies"][policy], rb["policies"][policy],
+            tests::policy(&ra, policy),
+            tests::policy(&rb, policy),
             "{policy} differs between the transports"
         );
     }
-    assert_eq!(ra["preference_queries"], rb["preference_queries"]);
+    assert_eq!(ra.preference_queries, rb.preference_queries);
 
     // The control node saw the requests come over ROS 2 and stops cleanly.
     control.signal(libc::SIGINT);
@@ -158,8 +157,8 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     };
     let dir = tempdir("ros2-cut");
     // Real-time motion, so the session is mid-move when the cable is cut.
-    let control_cfg = small_control_config(&dir, 1.0);
-    let (mut learner, _control, session) = start_two_hosts(&pair, &dir, &control_cfg, 3);
+    let (mut learner, _control, session) =
+        start_two_hosts(&pair, &dir, tests::small_control(1.0), 3);
     // Mid-session: once the first captures are in.
     tests::wait_for_captures(&session, 2, Duration::from_secs(60));
     pair.set_link_a(false).unwrap();
@@ -183,7 +182,7 @@ fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     );
     // Nothing lost: every capture the session made is in its cache and in its recording.
     let r = report(&session);
-    assert_eq!(r["preference_queries"], 6, "{r}");
+    assert_eq!(r.preference_queries, 6, "{r:?}");
     let check = Command::new(bin("learner-node"))
         .args(["record", "check"])
         .arg(session.join("session.mcap"))
@@ -214,8 +213,7 @@ fn a_flapping_link_mid_session_loses_nothing() {
     println!("link flap: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it)");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let dir = tempdir("ros2-flap");
-    let control_cfg = small_control_config(&dir, 1.0);
-    let (learner, _control, session) = start_two_hosts(&pair, &dir, &control_cfg, 3);
+    let (learner, _control, session) = start_two_hosts(&pair, &dir, tests::small_control(1.0), 3);
     tests::wait_for_captures(&session, 2, Duration::from_secs(60));
     let started = std::time::Instant::now();
     let mut flaps = 0;
@@ -231,7 +229,7 @@ fn a_flapping_link_mid_session_loses_nothing() {
     let (status, out) = learner.finish(Duration::from_secs(600));
     assert!(status.success(), "{out}");
     let r = report(&session);
-    assert_eq!(r["preference_queries"], 6, "{r}");
+    assert_eq!(r.preference_queries, 6, "{r:?}");
     let (mut stored, mut recorded) = tests::answers_stored_and_recorded(&session);
     stored.sort();
     recorded.sort();
@@ -242,17 +240,16 @@ fn a_flapping_link_mid_session_loses_nothing() {
 
 /// A control config for the UR backend against `sim-arm` on loopback.
 fn ur_control_config(dir: &Path, domain: u16, connect_timeout_s: f64) -> PathBuf {
-    let p = small_control_config(dir, 0.2);
-    let mut text = std::fs::read_to_string(&p).unwrap();
-    text = text.replace("[arm]\n", "[arm]\nbackend = \"ur\"\n");
-    text.push_str(&format!(
-        "\n[ros2]\ndomain_id = {domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = {connect_timeout_s}\n\
-         # The shipped defaults, as on a real cell: states older than 1 s are\n\
-         # stale, an image must come within 2 s of settling.\n\
-         joint_states_max_age_s = 1.0\nimage_timeout_s = 2.0\n"
-    ));
-    std::fs::write(&p, text).unwrap();
-    p
+    let mut c = tests::small_control(0.2);
+    c.arm.backend = control_node::config::Backend::Ur;
+    c.ros2.domain_id = Some(domain);
+    c.ros2.interfaces = vec!["127.0.0.1".parse().unwrap()];
+    c.ur.connect_timeout_s = connect_timeout_s;
+    // The shipped defaults, as on a real cell: states older than 1 s are
+    // stale, an image must come within 2 s of settling.
+    c.ur.joint_states_max_age_s = 1.0;
+    c.ur.image_timeout_s = 2.0;
+    tests::write_config(&dir.join("control.toml"), &c)
 }
 
 #[test]
@@ -901,8 +898,9 @@ fn a_restarted_control_node_serves_on_while_the_dead_one_is_still_matched() {
     let dir = tempdir("ros2-restart");
     let namespace = unique_namespace("ros2-restart");
     let domain = test_ros_domain();
-    let control = small_control_config(&dir, 0.0);
-    with_ros2(&control, domain, &namespace, "127.0.0.1");
+    let mut config = tests::small_control(0.0);
+    with_ros2(&mut config.ros2, domain, &namespace, "127.0.0.1");
+    let control = tests::write_config(&dir.join("control.toml"), &config);
     let start = || {
         let mut c = Command::new(bin("control-node"));
         c.args(["serve", "--transport", "ros2", "--config"])

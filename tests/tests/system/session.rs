@@ -23,25 +23,30 @@ fn demo_runs_a_session_and_writes_its_directory() {
         out.contains("| RLHF (ours) |") && out.contains("| Oracle-greedy |"),
         "{out}"
     );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
-            .unwrap();
+    let report = tests::report(&session);
     for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
-        let p = &report["policies"][policy];
-        for key in ["path_length_m", "psnr", "ssim", "roi_psnr", "roi_ssim"] {
+        let p = tests::policy(&report, policy);
+        for (key, v) in [
+            ("path_length_m", Some(&p.path_length_m)),
+            ("psnr", Some(&p.psnr)),
+            ("ssim", Some(&p.ssim)),
+            ("roi_psnr", p.roi_psnr.as_ref()),
+            ("roi_ssim", p.roi_ssim.as_ref()),
+        ] {
+            let v = v.unwrap_or_else(|| panic!("{policy}.{key} missing: {p:?}"));
             assert!(
-                p[key]["mean"].is_number() && p[key]["std"].is_number(),
-                "{policy}.{key}: {p}"
+                v.mean.is_finite() && v.std.is_finite(),
+                "{policy}.{key}: {v:?}"
             );
         }
-        assert!(p["lpips"].is_null(), "LPIPS must be null without weights");
-        assert!(p["path_length_m"]["mean"].as_f64().unwrap() > 0.05);
+        assert!(p.lpips.is_none(), "LPIPS must be null without weights");
+        assert!(p.path_length_m.mean > 0.05);
     }
     // 4 initial questions + 2 in the online round.
-    assert_eq!(report["preference_queries"], 6);
-    assert_eq!(report["backend"], "grid");
-    assert_eq!(report["scene"], "tiles-3x3");
-    assert!(report["reward_model_accuracy"].is_number());
+    assert_eq!(report.preference_queries, 6);
+    assert_eq!(report.backend, "grid");
+    assert_eq!(report.scene, "tiles-3x3");
+    assert!(report.reward_model_accuracy.is_some_and(f64::is_finite));
     for f in ["convergence.png", "trajectories.png", "roi_crops.png"] {
         assert_eq!(
             &std::fs::read(session.join(f)).unwrap()[1..4],
@@ -52,10 +57,8 @@ fn demo_runs_a_session_and_writes_its_directory() {
     let md = std::fs::read_to_string(session.join("report.md")).unwrap();
     assert!(md.contains("| Policy | Path length (m) |"), "{md}");
     // One evaluation start: means, but no paired intervals, and the report says why.
-    assert!(
-        report["policies"]["rlhf"]["vs_random"].is_null(),
-        "{report}"
-    );
+    let rlhf = tests::policy(&report, "rlhf");
+    assert!(rlhf.vs_random.is_none(), "{rlhf:?}");
     assert!(
         md.contains("No confidence intervals: they need at least 2 paired evaluation starts"),
         "{md}"
@@ -121,7 +124,7 @@ fn demo_runs_a_session_and_writes_its_directory() {
     let grey = floors.iter().map(|f| f.0).sum::<f64>() / k;
     let mean_colour = floors.iter().map(|f| f.1).sum::<f64>() / k;
     for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
-        let psnr = report["policies"][policy]["psnr"]["mean"].as_f64().unwrap();
+        let psnr = tests::policy(&report, policy).psnr.mean;
         eprintln!(
             "{policy}: {psnr:.2} dB; flat mid-grey {grey:.2} dB, flat mean colour {mean_colour:.2} dB"
         );
@@ -456,11 +459,9 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
     );
     let (status, out) = run().finish(Duration::from_secs(300));
     assert!(status.success(), "resumed session failed:\n{out}");
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
-            .unwrap();
+    let report = tests::report(&session);
     // Nothing asked twice, nothing lost: exactly the configured questions.
-    assert_eq!(report["preference_queries"], 6, "{report}");
+    assert_eq!(report.preference_queries, 6, "{report:?}");
     // Resumed, not redone: every segment and answer from before the kill is
     // still there, unchanged and not repeated (a run started from scratch
     // would explore and ask again).
@@ -500,9 +501,7 @@ fn session_killed_at_any_point_resumes_from_its_directory() {
     ))
     .finish(Duration::from_secs(300));
     assert!(status.success(), "reference session failed:\n{out}");
-    let whole: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(reference.join("report.json")).unwrap())
-            .unwrap();
+    let whole = tests::report(&reference);
     tests::assert_same_fixed_rows(&report, &whole, 1e-9, "resumed, never killed");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -521,24 +520,21 @@ fn user_supplied_onnx_networks_give_lpips_and_features() {
         learner_node::onnx::testnets::tiny_cnn(64, 48),
     )
     .unwrap();
-    let cfg = small_learner_config(&dir, 3);
-    let mut text = std::fs::read_to_string(&cfg).unwrap();
-    text += &format!(
-        "\n[models]\nlpips_onnx = {:?}\nfeatures_onnx = {:?}\nfeatures_input = [64, 48]\n",
-        dir.join("lpips.onnx"),
-        dir.join("cnn.onnx")
-    );
-    std::fs::write(&cfg, text).unwrap();
+    let mut learner = tests::small_learner(3);
+    learner.models.lpips_onnx = Some(dir.join("lpips.onnx"));
+    learner.models.features_onnx = Some(dir.join("cnn.onnx"));
+    learner.models.features_input = [64, 48];
+    let cfg = tests::write_config(&dir.join("learner.toml"), &learner);
     let cmd = demo_command(&session, &cfg, &small_control_config(&dir, 0.0));
     let (status, out) = Proc::spawn(cmd).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
-            .unwrap();
+    let report = tests::report(&session);
     for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
-        let l = report["policies"][policy]["lpips"]["mean"]
-            .as_f64()
-            .unwrap_or_else(|| panic!("{policy} has no LPIPS: {report}"));
+        let l = tests::policy(&report, policy)
+            .lpips
+            .as_ref()
+            .unwrap_or_else(|| panic!("{policy} has no LPIPS: {report:?}"))
+            .mean;
         assert!(l > 0.0 && l < 4.0, "{policy}: {l}");
     }
     let md = std::fs::read_to_string(session.join("report.md")).unwrap();

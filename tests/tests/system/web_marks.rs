@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use tests::cdp::{chromium, Browser};
-use tests::{demo_command, page_address, small_learner_config, tempdir, Proc};
+use tests::{demo_command, page_address, tempdir, Proc};
 
 fn artifacts() -> std::path::PathBuf {
     let d = tests::bin_dir()
@@ -56,18 +56,16 @@ fn an_inspector_marks_damage_on_the_page_and_the_comparisons_highlight_it() {
     };
     let dir = tempdir("web-marks");
     let token = "marks-token-0123456789abcdef";
-    let learner_cfg = small_learner_config(&dir, 4);
-    let mut t = std::fs::read_to_string(&learner_cfg).unwrap();
-    t.push_str(&format!(
-        "\n[operator]\nkind = \"web\"\nanswer_timeout_s = 240\nmin_answers_before_training = 4\n\n[ui]\nport = 0\ntoken = \"{token}\"\n\n[roi]\nsource = \"operator\"\nimages = 3\n"
-    ));
-    std::fs::write(&learner_cfg, t).unwrap();
-    let control = dir.join("control.toml");
-    std::fs::write(
-        &control,
-        "[arm]\nsim_time_scale = 0.0\n\n[camera]\nwidth = 160\nheight = 120\n\n[viewpoints]\ncount = 20\nevaluation_count = 2\n",
-    )
-    .unwrap();
+    let mut config = tests::small_learner(4);
+    tests::web_operator(&mut config);
+    config.ui.token = token.into();
+    config.roi.source = learner_node::roi::RoiSource::Operator;
+    config.roi.images = 3;
+    let learner_cfg = tests::write_config(&dir.join("learner.toml"), &config);
+    // A camera big enough to see the damage (160x120).
+    let mut camera = tests::small_control(0.0);
+    (camera.camera.width, camera.camera.height) = (160, 120);
+    let control = tests::write_config(&dir.join("control.toml"), &camera);
     let session = dir.join("s");
     let mut learner = Proc::spawn(demo_command(&session, &learner_cfg, &control));
     let line = learner.wait_for_line("operator page: http", Duration::from_secs(120));
@@ -200,9 +198,11 @@ fn an_inspector_marks_damage_on_the_page_and_the_comparisons_highlight_it() {
         .filter(|m| m.channel.topic == learner_node::record::ROI_MARKS_TOPIC)
         .count();
     assert_eq!(recorded, 3);
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
-            .unwrap();
-    assert_eq!(report["roi"]["operator"], "web", "{report}");
+    let report = tests::report(&session);
+    let roi = report
+        .roi
+        .as_ref()
+        .expect("the report says where the ROI came from");
+    assert_eq!(roi.operator, "web", "{roi:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }

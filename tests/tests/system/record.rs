@@ -69,12 +69,10 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
     ] {
         assert_eq!(count(&report, topic), actions, "{topic}: {report}");
     }
-    let session_report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(session.join("report.json")).unwrap())
-            .unwrap();
+    let session_report = tests::report(&session);
     assert_eq!(
         count(&report, "/prefview/preference"),
-        session_report["preference_queries"].as_u64().unwrap()
+        session_report.preference_queries as u64
     );
     assert_eq!(count(&report, "/prefview/report"), 1);
     // The scene: a cloud per reconstruction, the viewpoints at the start and after each segment capture.
@@ -156,20 +154,16 @@ fn a_session_recording_is_complete_decodes_everywhere_and_replays() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let replayed: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out_dir.join("report.json")).unwrap())
-            .unwrap();
+    let replayed = tests::report(&out_dir);
     assert_eq!(
-        replayed["preference_queries"],
-        session_report["preference_queries"]
+        replayed.preference_queries,
+        session_report.preference_queries
     );
     // The policies that learn nothing from the answers replay to the same rows
     // as the live session (same captures, same seeds); RLHF retrains.
     tests::assert_same_fixed_rows(&session_report, &replayed, 1e-6, "live, replayed");
-    assert!(
-        replayed["policies"]["rlhf"]["psnr"]["mean"].is_number(),
-        "{replayed}"
-    );
+    let rlhf = tests::policy(&replayed, "rlhf");
+    assert!(rlhf.psnr.mean.is_finite(), "{rlhf:?}");
     assert!(out_dir.join("recorded-report.md").exists());
     // The rebuilt cache holds the recorded images byte for byte.
     let a = learner_node::imageio::read_png(&session.join("captures/vp0.png")).unwrap();

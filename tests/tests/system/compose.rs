@@ -41,14 +41,9 @@ fn json(text: &str) -> serde_json::Value {
 /// a new capture lands mid-move, and the session takes a third of the time
 /// real-time motion would (about 100 s).
 fn moving_control_config(dir: &Path, candidates: u32) -> std::path::PathBuf {
-    let control = small_control_config(dir, 0.3);
-    let text = std::fs::read_to_string(&control).unwrap();
-    std::fs::write(
-        &control,
-        text.replace("count = 20", &format!("count = {candidates}")),
-    )
-    .unwrap();
-    control
+    let mut control = tests::small_control(0.3);
+    control.viewpoints.count = candidates;
+    tests::write_config(&dir.join("control.toml"), &control)
 }
 
 /// SIGKILL to `service`'s main process from outside, as a crash or the OOM
@@ -187,10 +182,13 @@ fn one_host_compose_runs_a_session_over_iceoryx2_between_containers() {
     assert_eq!(tools.trim(), "", "build tools in the runtime image");
 
     // The session is in the named volume, and readable with `run`.
-    let report = json(&project.inspect_run(&["cat", "sessions/compose/report.json"]));
-    let host = json(&std::fs::read_to_string(host_session.join("report.json")).unwrap());
+    let report = tests::report_of(
+        &project.inspect_run(&["cat", "sessions/compose/report.json"]),
+        "the container's sessions/compose/report.json",
+    );
+    let host = tests::report(&host_session);
     tests::assert_same_fixed_rows(&host, &report, 1e-9, "host vs compose");
-    assert_eq!(host["preference_queries"], report["preference_queries"]);
+    assert_eq!(host.preference_queries, report.preference_queries);
     assert_recording_complete(&project, "compose", 6);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -284,21 +282,18 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     // takes 54 new ones (35 with 40 candidates), so new captures go on well
     // after the third fault (with 40 the learner's cut once came at capture
     // 34 of 35).
-    let control = moving_control_config(&configs, 60);
-    let learner = small_learner_config(&configs, 3);
-    let ros = "\n[ros2]\nnamespace = \"/prefview\"\nheartbeat_ms = 100\npeer_timeout_ms = 1000\n";
-    for (p, table) in [
-        (&control, "[link]\ntransport = \"ros2\"\n\n"),
-        (&learner, ""),
-    ] {
-        let mut text = std::fs::read_to_string(p).unwrap();
-        text = format!(
-            "{table}{}",
-            text.replace("[link]\n", "[link]\ntransport = \"ros2\"\n")
-        );
-        text.push_str(ros);
-        std::fs::write(p, text).unwrap();
+    let mut control = tests::small_control(0.3);
+    control.viewpoints.count = 60;
+    control.link.transport = protocol::app::TransportKind::Ros2;
+    let mut learner = tests::small_learner(3);
+    learner.link.transport = protocol::app::TransportKind::Ros2;
+    for ros2 in [&mut control.ros2, &mut learner.ros2] {
+        ros2.namespace = "/prefview".into();
+        ros2.heartbeat_ms = 100;
+        ros2.peer_timeout_ms = 1000;
     }
+    tests::write_config(&configs.join("control.toml"), &control);
+    tests::write_config(&configs.join("learner.toml"), &learner);
     readable(&configs);
     let (subnet, control_addr, learner_addr) = free_subnet();
     println!("arm LAN {subnet}: control node {control_addr}, learner {learner_addr}");
@@ -410,8 +405,11 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     learner_finishes(&project);
 
     // Nothing lost: every answer is in the report and in the recording.
-    let report = json(&project.inspect_run(&["cat", "sessions/two-host/report.json"]));
-    assert_eq!(report["preference_queries"], 6, "{report}");
+    let report = tests::report_of(
+        &project.inspect_run(&["cat", "sessions/two-host/report.json"]),
+        "the container's sessions/two-host/report.json",
+    );
+    assert_eq!(report.preference_queries, 6, "{report:?}");
     assert_recording_complete(&project, "two-host", 6);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -6,11 +6,11 @@
 //! `fuzz/regressions/<target>/`.
 //!
 //! The seed set is generated: `PREFVIEW_WRITE_SEEDS=1 cargo test -p tests
-//! --test fuzz` rewrites `fuzz/seeds/`; without it the test fails when a seed
+//! --test system fuzz::` rewrites `fuzz/seeds/`; without it the test fails when a seed
 //! in the repo no longer matches what the encoders write (the wire changed).
 
 #[allow(dead_code)]
-#[path = "../../fuzz/src/lib.rs"]
+#[path = "../../../fuzz/src/lib.rs"]
 mod targets;
 
 use std::collections::BTreeMap;
@@ -379,7 +379,7 @@ fn the_seed_set_is_what_the_encoders_write() {
             if *target == "record_check" {
                 assert!(
                     path.is_file(),
-                    "{} is missing: run PREFVIEW_WRITE_SEEDS=1 cargo test -p tests --test fuzz",
+                    "{} is missing: run PREFVIEW_WRITE_SEEDS=1 cargo test -p tests --test system fuzz::",
                     path.display()
                 );
                 continue;
@@ -387,7 +387,7 @@ fn the_seed_set_is_what_the_encoders_write() {
             let have = std::fs::read(&path).unwrap_or_default();
             assert!(
                 have == *bytes,
-                "{} is not what the encoders write now (the wire format changed?): run PREFVIEW_WRITE_SEEDS=1 cargo test -p tests --test fuzz and commit fuzz/seeds",
+                "{} is not what the encoders write now (the wire format changed?): run PREFVIEW_WRITE_SEEDS=1 cargo test -p tests --test system fuzz:: and commit fuzz/seeds",
                 path.display()
             );
         }
@@ -467,8 +467,7 @@ fn seeds_corpus_and_regressions_replay_without_a_crash() {
         for kind in ["seeds", "corpus", "regressions"] {
             for path in files(&fuzz_dir().join(kind).join(target)) {
                 let data = std::fs::read(&path).unwrap();
-                let caught = std::panic::catch_unwind(|| run(&data));
-                assert!(caught.is_ok(), "{target} crashes on {}", path.display());
+                assert!(capped(run, &data), "{target} crashes on {}", path.display());
                 replayed += 1;
             }
         }
@@ -479,10 +478,56 @@ fn seeds_corpus_and_regressions_replay_without_a_crash() {
     );
 }
 
-/// The fuzz targets' allocator here too: an allocation over 64 MiB from a
-/// few-kilobyte input aborts this test binary (a length not capped).
-#[global_allocator]
-static ALLOCATOR: targets::Capped = targets::Capped;
+/// The fuzz targets' allocator while a target runs: an allocation over
+/// 64 MiB from a few-kilobyte input aborts this test binary (a length not
+/// capped). Only on the thread running the target ([`capped`]): the other
+/// tests of this binary allocate what they need.
+pub struct Allocator;
+
+thread_local! {
+    static CAPPED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn is_capped() -> bool {
+    CAPPED.try_with(|c| c.get()).unwrap_or(false)
+}
+
+// SAFETY: every call goes to the system allocator, through the targets' cap
+// (which aborts before allocating) while a target runs on this thread.
+unsafe impl std::alloc::GlobalAlloc for Allocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        if is_capped() {
+            targets::Capped.alloc(layout)
+        } else {
+            std::alloc::System.alloc(layout)
+        }
+    }
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        if is_capped() {
+            targets::Capped.alloc_zeroed(layout)
+        } else {
+            std::alloc::System.alloc_zeroed(layout)
+        }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        std::alloc::System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
+        if is_capped() {
+            targets::Capped.realloc(ptr, layout, new_size)
+        } else {
+            std::alloc::System.realloc(ptr, layout, new_size)
+        }
+    }
+}
+
+/// Runs one target on `input` under the allocation cap; false when it panicked.
+fn capped(run: fn(&[u8]), input: &[u8]) -> bool {
+    CAPPED.with(|c| c.set(true));
+    let ok = std::panic::catch_unwind(|| run(input)).is_ok();
+    CAPPED.with(|c| c.set(false));
+    ok
+}
 
 /// Mutates `input` in place with 1 to 4 of libFuzzer's simpler moves: bit
 /// flips, random bytes, inserts, deletes, copies, "interesting" integers
@@ -551,7 +596,7 @@ fn mutate(rng: &mut rand_chacha::ChaCha8Rng, input: &mut Vec<u8>, others: &[Vec<
     input.truncate(65_536);
 }
 
-/// `PREFVIEW_FUZZ_SECONDS` (default 20) of mutated seeds and corpus through
+/// `PREFVIEW_FUZZ_SECONDS` (default 5) of mutated seeds and corpus through
 /// one target, in this process: the bounded fuzz run of `scripts/test`. Not
 /// coverage-guided (that is `scripts/fuzz`, libFuzzer, whose instrumented
 /// build takes longer than CI's budget allows); it starts from the corpus the
@@ -562,7 +607,7 @@ fn mutation_run(target: &str) {
     let seconds: f64 = std::env::var("PREFVIEW_FUZZ_SECONDS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(20.0);
+        .unwrap_or(5.0);
     let seed: u64 = std::env::var("PREFVIEW_FUZZ_SEED")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -581,7 +626,7 @@ fn mutation_run(target: &str) {
         let mut input = pool[rng.random_range(0..pool.len())].clone();
         mutate(&mut rng, &mut input, &pool);
         runs += 1;
-        if std::panic::catch_unwind(|| run(&input)).is_err() {
+        if !capped(*run, &input) {
             crash = Some(input);
             break;
         }

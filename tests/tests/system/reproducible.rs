@@ -7,63 +7,18 @@
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
-use learner_node::config::Config;
-use protocol::app::TomlConfig;
 use protocol::{memory, serve, ControlClient, ServeOptions, Timeouts};
-
-/// A whole session in seconds: few, small segments, tiny models, and three
-/// paired evaluation starts, so the bootstrap intervals are in the report too.
-const LEARNER: &str = "\
-[session]
-trajectories = 4
-steps = 4
-seed = 3
-save_images = false
-
-[rlhf]
-initial_queries = 4
-rounds = 1
-segments_per_round = 2
-queries_per_round = 2
-
-[recon.grid]
-inner_voxels = 16
-z_voxels = 6
-iterations = 30
-coarse_iterations = 10
-batch_rays = 512
-
-[ppo]
-learning_rate = 1e-3
-n_steps = 64
-updates_per_round = 2
-
-[evaluation]
-trajectories = 3
-oracle_candidates = 2
-oracle_iterations = 10
-";
-
-const CONTROL: &str = "\
-[arm]
-sim_time_scale = 0.0
-
-[camera]
-width = 64
-height = 48
-
-[viewpoints]
-count = 20
-evaluation_count = 2
-";
 
 /// Runs one session in `dir`; returns `report.json` without its wall-clock
 /// field, and `report.md`.
 fn session(dir: &Path) -> (String, String) {
-    let cfg = Config::parse(LEARNER, Path::new("reproducible.toml")).unwrap();
-    let control =
-        control_node::config::Config::parse(CONTROL, Path::new("reproducible-control.toml"))
-            .unwrap();
+    // The small session, with three paired evaluation starts so that the
+    // bootstrap intervals are in the report too.
+    let mut cfg = tests::small_learner(4);
+    cfg.session.save_images = false;
+    cfg.evaluation.trajectories = 3;
+    cfg.validate().unwrap();
+    let control = tests::small_control(0.0);
     let (client_end, server_end) = memory::pair();
     let mut service = control_node::rig::sim_service(&control).expect("simulated arm");
     let server = std::thread::spawn(move || {

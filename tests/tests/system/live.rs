@@ -6,16 +6,16 @@
 
 use std::time::{Duration, Instant};
 
-use tests::{demo_command, python, small_control_config, small_learner_config, tempdir, Proc};
+use tests::{demo_command, python, small_control_config, tempdir, Proc};
 
 /// `learner-node demo --live` in `dir` (a free port, images at most 4 a
 /// second, moves that take time so the session lasts long enough to
 /// rate-limit its images); the demo and its live view's URL once it serves.
 fn live_demo(dir: &std::path::Path) -> (Proc, String) {
-    let learner = small_learner_config(dir, 4);
-    let mut text = std::fs::read_to_string(&learner).unwrap();
-    text.push_str("\n[live]\nport = 0\nimage_hz = 4\n");
-    std::fs::write(&learner, text).unwrap();
+    let mut config = tests::small_learner(4);
+    config.live.port = 0;
+    config.live.image_hz = 4.0;
+    let learner = tests::write_config(&dir.join("learner.toml"), &config);
     let control = small_control_config(dir, 0.05);
     let mut cmd = demo_command(&dir.join("session"), &learner, &control);
     cmd.arg("--live");
@@ -163,10 +163,9 @@ fn a_taken_port_is_refused_with_the_fix() {
     let dir = tempdir("live-port");
     let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let port = taken.local_addr().unwrap().port();
-    let learner = small_learner_config(&dir, 4);
-    let mut text = std::fs::read_to_string(&learner).unwrap();
-    text.push_str(&format!("\n[live]\nport = {port}\n"));
-    std::fs::write(&learner, text).unwrap();
+    let mut config = tests::small_learner(4);
+    config.live.port = port;
+    let learner = tests::write_config(&dir.join("learner.toml"), &config);
     let mut cmd = demo_command(
         &dir.join("session"),
         &learner,

@@ -306,12 +306,10 @@ fn the_camera_path_renders_where_ns_render_puts_it() {
 #[test]
 fn failing_external_command_reports_its_stderr() {
     let dir = work("fail");
-    std::env::set_var("STANDIN_FAIL", "1");
-    let err = backend(&dir, &[])
+    let err = backend(&dir, &["--fail"])
         .fit(&views(), &JobControl::default())
         .err()
         .expect("a failing trainer succeeded");
-    std::env::remove_var("STANDIN_FAIL");
     match err {
         ReconError::External { reason, stderr } => {
             assert!(

@@ -11,28 +11,23 @@ use std::process::Command;
 use std::time::Duration;
 
 use protocol::app::TomlConfig;
-use tests::{bin, demo_command, serve_control, small_learner_config, tempdir, unique_prefix, Proc};
+use tests::{bin, demo_command, serve_control, tempdir, unique_prefix, Proc};
 
 /// The small session with the inspector's ROI (`roi.images` of its 4-capture segments).
-fn operator_config(dir: &Path, extra: &str) -> PathBuf {
-    let p = small_learner_config(dir, 4);
-    let mut t = std::fs::read_to_string(&p).unwrap();
-    t.push_str(&format!(
-        "\n[roi]\nsource = \"operator\"\nimages = 4\n{extra}"
-    ));
-    std::fs::write(&p, t).unwrap();
-    p
+/// `marks_file`: the inspector's marks from a file instead of a synthetic inspector.
+fn operator_config(dir: &Path, marks_file: Option<&Path>) -> PathBuf {
+    let mut config = tests::small_learner(4);
+    config.roi.source = learner_node::roi::RoiSource::Operator;
+    config.roi.images = 4;
+    config.roi.marks_file = marks_file.map(Path::to_path_buf);
+    tests::write_config(&dir.join("learner.toml"), &config)
 }
 
 /// A control node whose camera is big enough to see the damage (160×120).
-fn control_config(dir: &Path, extra: &str) -> PathBuf {
-    let p = dir.join("control.toml");
-    std::fs::write(
-        &p,
-        format!("[arm]\nsim_time_scale = 0.0\n\n[camera]\nwidth = 160\nheight = 120\n{extra}\n[viewpoints]\ncount = 20\nevaluation_count = 2\n"),
-    )
-    .unwrap();
-    p
+fn control_config() -> tests::ControlConfig {
+    let mut config = tests::small_control(0.0);
+    (config.camera.width, config.camera.height) = (160, 120);
+    config
 }
 
 fn json(path: &Path) -> serde_json::Value {
@@ -45,8 +40,8 @@ fn the_synthetic_inspector_marks_the_first_step_and_every_view_gets_its_roi() {
     let session = dir.join("s");
     let (status, out) = Proc::spawn(demo_command(
         &session,
-        &operator_config(&dir, ""),
-        &control_config(&dir, ""),
+        &operator_config(&dir, None),
+        &tests::write_config(&dir.join("control.toml"), &control_config()),
     ))
     .finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
@@ -88,15 +83,20 @@ fn the_synthetic_inspector_marks_the_first_step_and_every_view_gets_its_roi() {
         .unwrap()
         .count();
     assert_eq!(projected, views);
-    let report = json(&session.join("report.json"));
-    let roi = &report["roi"];
-    assert_eq!(roi["source"], "operator", "{report}");
-    assert_eq!(roi["marked_images"], 4);
-    let iou = roi["candidates_iou"][0].as_f64().unwrap();
+    let report = tests::report(&session);
+    let roi = report
+        .roi
+        .as_ref()
+        .expect("the report names the ROI's source");
+    assert_eq!(roi.source, "operator", "{roi:?}");
+    assert_eq!(roi.marked_images, 4);
+    let iou = roi
+        .candidates_iou
+        .expect("the camera's masks to compare with")[0];
     assert!(iou > 0.25, "projected masks' IoU {iou}");
     // The session scored in those masks: every policy has an ROI PSNR.
-    for (name, p) in report["policies"].as_object().unwrap() {
-        assert!(p["roi_psnr"]["mean"].as_f64().is_some(), "{name}: {p}");
+    for (name, p) in &report.policies {
+        assert!(p.roi_psnr.is_some(), "{name}: {p:?}");
     }
     let md = std::fs::read_to_string(session.join("report.md")).unwrap();
     assert!(md.contains("marked by the inspector (synthetic)"), "{md}");
@@ -171,16 +171,14 @@ fn the_ur_backend_runs_a_session_with_the_inspectors_roi_and_no_scene_masks() {
     let dir = tempdir("roi-ur");
     let domain = 170 + (std::process::id() % 25) as u16;
     // The camera sends no ROI mask: nothing about the damage comes from a scene file.
-    let cfg = control_config(&dir, "roi_mask = false\n");
-    let mut text = std::fs::read_to_string(&cfg).unwrap();
-    text = text.replace(
-        "[arm]\nsim_time_scale = 0.0",
-        "[arm]\nbackend = \"ur\"\nsim_time_scale = 0.2",
-    );
-    text.push_str(&format!(
-        "\n[ros2]\ndomain_id = {domain}\ninterfaces = [\"127.0.0.1\"]\n\n[ur]\nconnect_timeout_s = 20.0\n"
-    ));
-    std::fs::write(&cfg, text).unwrap();
+    let mut control = control_config();
+    control.camera.roi_mask = false;
+    control.arm.backend = control_node::config::Backend::Ur;
+    control.arm.sim_time_scale = 0.2;
+    control.ros2.domain_id = Some(domain);
+    control.ros2.interfaces = vec!["127.0.0.1".parse().unwrap()];
+    control.ur.connect_timeout_s = 20.0;
+    let cfg = tests::write_config(&dir.join("control.toml"), &control);
     let marks = dir.join("marks.json");
     marks_for_every_candidate(&cfg, &marks);
     let mut sim = Command::new(bin("sim-arm"));
@@ -195,10 +193,7 @@ fn the_ur_backend_runs_a_session_with_the_inspectors_roi_and_no_scene_masks() {
         .args(["session", "--prefix", &prefix, "--session-dir"])
         .arg(&session)
         .arg("--config")
-        .arg(operator_config(
-            &dir,
-            &format!("marks_file = {:?}\n", marks.display().to_string()),
-        ));
+        .arg(operator_config(&dir, Some(&marks)));
     let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
     // No capture came with a mask, every one has the inspector's.
@@ -211,18 +206,19 @@ fn the_ur_backend_runs_a_session_with_the_inspectors_roi_and_no_scene_masks() {
     let marks = store.marks().unwrap();
     assert_eq!(marks.len(), 4, "{marks:?}");
     assert!(marks.iter().all(|m| m.operator == "file"));
-    let report = json(&session.join("report.json"));
-    assert_eq!(report["roi"]["operator"], "file", "{report}");
-    assert!(
-        report["roi"]["candidates_iou"].is_null(),
-        "no truth to compare with"
-    );
+    let report = tests::report(&session);
+    let roi = report
+        .roi
+        .as_ref()
+        .expect("the report names the ROI's source");
+    assert_eq!(roi.operator, "file", "{roi:?}");
+    assert!(roi.candidates_iou.is_none(), "no truth to compare with");
     let masked = std::fs::read_dir(session.join("roi/masks"))
         .unwrap()
         .count();
     assert!(masked >= 12, "{masked} projected masks");
-    let roi_psnr = &report["policies"]["rlhf"]["roi_psnr"]["mean"];
-    assert!(roi_psnr.as_f64().is_some(), "{report}");
+    let rlhf = tests::policy(&report, "rlhf");
+    assert!(rlhf.roi_psnr.is_some(), "{rlhf:?}");
     control.signal(libc::SIGINT);
     let _ = control.finish(Duration::from_secs(10));
     sim.signal(libc::SIGINT);
