@@ -225,7 +225,19 @@ impl Project {
     /// directory) holds now.
     pub fn captures(&self, service: &str, session: &str) -> usize {
         let script = format!("ls {session}/captures 2>/dev/null | grep '\\.png$' | grep -vc -- '-roi\\.png$' || true");
-        self.exec(service, &["sh", "-c", &script])
+        let id = self.container(service);
+        let out = output(Command::new("docker").args(["exec", &id, "sh", "-c", &script]));
+        if !out.status.success() {
+            panic!(
+                "cannot count {session}'s captures in {service} ({}; state {}, exit code {}); its log:\n{}",
+                String::from_utf8_lossy(&out.stderr).trim(),
+                self.inspect(service, "{{.State.Status}}"),
+                self.inspect(service, "{{.State.ExitCode}}"),
+                self.logs(service)
+            );
+        }
+        String::from_utf8_lossy(&out.stdout)
+            .trim()
             .parse()
             .unwrap_or(0)
     }

@@ -247,14 +247,36 @@ pub fn small_control(time_scale: f64) -> ControlConfig {
     c
 }
 
+/// A node's configuration as the tests write it: every key, as TOML.
+pub trait ConfigFile:
+    serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug
+{
+    fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a configuration serialises as TOML")
+    }
+}
+
+impl ConfigFile for ControlConfig {}
+
+impl ConfigFile for LearnerConfig {
+    /// `ui.token` is never serialised (it must not land in a session's
+    /// config.json), so a configured one is put in the file here.
+    fn to_toml(&self) -> String {
+        let mut v = toml::Value::try_from(self).expect("a configuration serialises as TOML");
+        if !self.ui.token.is_empty() {
+            v["ui"]
+                .as_table_mut()
+                .expect("[ui] is a table")
+                .insert("token".into(), self.ui.token.clone().into());
+        }
+        toml::to_string(&v).expect("a TOML value serialises")
+    }
+}
+
 /// Writes `config` as a TOML file with every key; returns `path`. The text
 /// must read back to the same struct (nothing lost in the writing).
-pub fn write_config<T>(path: &Path, config: &T) -> PathBuf
-where
-    T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug,
-{
-    let text = toml::to_string(config)
-        .unwrap_or_else(|e| panic!("{} cannot be written as TOML: {e}", path.display()));
+pub fn write_config<T: ConfigFile>(path: &Path, config: &T) -> PathBuf {
+    let text = config.to_toml();
     let back: T = toml::from_str(&text)
         .unwrap_or_else(|e| panic!("{} does not read back ({e}):\n{text}", path.display()));
     assert_eq!(&back, config, "{} reads back differently", path.display());

@@ -2,6 +2,14 @@
 //! compose files and the image `scripts/docker-images` makes: one host over
 //! iceoryx2 (the same rows as the same session on the host), and two hosts
 //! over ROS 2 through a cut link and a crashed control node.
+//!
+//! A binary of its own, not a module of `system`: these sessions time their
+//! faults against the session's captures and its restarts against the
+//! clock, on both cores, as they always ran (as a module of `system` the
+//! two-host test failed in 2 of 7 runs: the learner's container was not
+//! running after the control node's crash; the cause is not yet found, and
+//! `Project::captures` now prints the container's state and log when it
+//! happens). `cargo test -p tests --test compose` runs them.
 
 use std::path::Path;
 use std::process::Command;
