@@ -229,7 +229,7 @@ fn nothing_out_of_limits_reaches_the_backend(
     let c = shared_cell();
     // Half the cases are intact plans, the rest carry one corruption each.
     let corruption = corruption.saturating_sub(CORRUPTIONS);
-    let Some((from, mut t, _via_home)) = planned(&target, pair, kind) else {
+    let Some((from, mut t, _via_home)) = planned(target, pair, kind) else {
         return Ok(()); // the planner refused the target (collision, limits): nothing to send
     };
     if t.times.len() < 3 {
