@@ -441,7 +441,22 @@ mod tests {
     use crate::scene::{SceneFile, Surface, Tile};
 
     /// The demo's restricted cell: `scene` with both shells and per-site evaluation.
-    fn cell(scene: &str) -> (Config, Scene, ViewpointSet) {
+    /// A shipped scene's cell and viewpoint set, built once for the tests
+    /// that read it (a restricted cell's set takes 20-30 s to build).
+    fn cell(scene: &str) -> &'static (Config, Scene, ViewpointSet) {
+        static GAPS: std::sync::OnceLock<(Config, Scene, ViewpointSet)> =
+            std::sync::OnceLock::new();
+        static BRICKS: std::sync::OnceLock<(Config, Scene, ViewpointSet)> =
+            std::sync::OnceLock::new();
+        let slot = match scene {
+            "tiles-gaps-3x3" => &GAPS,
+            "bricks-bored-2x3" => &BRICKS,
+            other => panic!("no cached cell for {other}: add one"),
+        };
+        slot.get_or_init(|| build_cell(scene))
+    }
+
+    fn build_cell(scene: &str) -> (Config, Scene, ViewpointSet) {
         let mut cfg = Config {
             scene: Some(scene.into()),
             ..Config::default()
@@ -460,8 +475,8 @@ mod tests {
     #[test]
     fn the_sightline_guard_refuses_a_site_nothing_sees() {
         let (cfg, scene, set) = cell("tiles-gaps-3x3");
-        let k = rig::intrinsics(&cfg);
-        check_sightlines(&scene, &k, &set, &cfg.viewpoints).unwrap();
+        let k = rig::intrinsics(cfg);
+        check_sightlines(scene, &k, set, &cfg.viewpoints).unwrap();
         // Wall the first site in: a box over it, 2 mm off its surface.
         let site = scene.sites()[0].clone();
         let mut walled = scene.clone();
@@ -476,11 +491,11 @@ mod tests {
             Vector3::new(0.03, 0.03, 0.002),
             99,
         ));
-        let e = check_sightlines(&walled, &k, &set, &cfg.viewpoints)
+        let e = check_sightlines(&walled, &k, set, &cfg.viewpoints)
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains(&site.describe(&scene)) && e.contains("by 0 candidate viewpoints"),
+            e.contains(&site.describe(scene)) && e.contains("by 0 candidate viewpoints"),
             "{e}"
         );
     }
@@ -594,7 +609,7 @@ mod tests {
         // In the shipped cell: no candidate is counted as seeing a bore-wall
         // site that its bore's rim hides.
         let (cfg, scene, set) = cell("bricks-bored-2x3");
-        let k = rig::intrinsics(&cfg);
+        let k = rig::intrinsics(cfg);
         let mut hidden = 0;
         for site in scene.sites().iter().filter(|s| s.roi == RoiKind::Bore) {
             for c in &set.candidates {
@@ -602,7 +617,7 @@ mod tests {
                 if !rim_leaves_free(&scene.tiles[site.tile], &site.point, &eye) {
                     hidden += 1;
                     assert!(sees(
-                        &scene,
+                        scene,
                         &k,
                         &c.world_from_camera,
                         &site.point,
