@@ -108,10 +108,7 @@ impl Default for ShmSection {
 impl ShmSection {
     /// The link's settings: this prefix and domain, iceoryx2's defaults otherwise.
     pub fn link(&self) -> protocol::shm::ShmConfig {
-        protocol::shm::ShmConfig {
-            domain: (!self.domain.is_empty()).then(|| self.domain.clone()),
-            ..protocol::shm::ShmConfig::new(&self.prefix)
-        }
+        protocol::shm::ShmConfig::new(&self.prefix).with_domain(&self.domain)
     }
 }
 

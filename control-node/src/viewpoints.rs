@@ -440,7 +440,6 @@ mod tests {
     use crate::rig;
     use crate::scene::{SceneFile, Surface, Tile};
 
-    /// The demo's restricted cell: `scene` with both shells and per-site evaluation.
     /// A shipped scene's cell and viewpoint set, built once for the tests
     /// that read it (a restricted cell's set takes 20-30 s to build).
     fn cell(scene: &str) -> &'static (Config, Scene, ViewpointSet) {
@@ -456,6 +455,7 @@ mod tests {
         slot.get_or_init(|| build_cell(scene))
     }
 
+    /// The demo's restricted cell: `scene` with both shells and per-site evaluation.
     fn build_cell(scene: &str) -> (Config, Scene, ViewpointSet) {
         let mut cfg = Config {
             scene: Some(scene.into()),

@@ -319,10 +319,7 @@ impl Default for LinkSection {
 impl LinkSection {
     /// The iceoryx2 link's settings: this prefix and domain, iceoryx2's defaults otherwise.
     pub fn shm(&self) -> protocol::shm::ShmConfig {
-        protocol::shm::ShmConfig {
-            domain: (!self.domain.is_empty()).then(|| self.domain.clone()),
-            ..protocol::shm::ShmConfig::new(&self.prefix)
-        }
+        protocol::shm::ShmConfig::new(&self.prefix).with_domain(&self.domain)
     }
 }
 

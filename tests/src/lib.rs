@@ -406,18 +406,10 @@ pub fn wait_for_captures(session: &std::path::Path, n: usize, timeout: std::time
 /// key, within `tolerance`.
 pub fn assert_same_fixed_rows(a: &Report, b: &Report, tolerance: f64, what: &str) {
     for p in ["random", "coverage", "roi_nbv", "oracle"] {
-        let (x, y) = (policy(a, p), policy(b, p));
-        let rows = [
-            (
-                "path_length_m",
-                Some(&x.path_length_m),
-                Some(&y.path_length_m),
-            ),
-            ("psnr", Some(&x.psnr), Some(&y.psnr)),
-            ("ssim", Some(&x.ssim), Some(&y.ssim)),
-            ("roi_psnr", x.roi_psnr.as_ref(), y.roi_psnr.as_ref()),
-            ("roi_ssim", x.roi_ssim.as_ref(), y.roi_ssim.as_ref()),
-        ];
+        let rows = metric_rows(policy(a, p))
+            .into_iter()
+            .zip(metric_rows(policy(b, p)))
+            .map(|((key, x), (_, y))| (key, x, y));
         for (key, x, y) in rows {
             let (x, y) = (
                 x.unwrap_or_else(|| panic!("{p}.{key} missing ({what})"))
@@ -430,7 +422,19 @@ pub fn assert_same_fixed_rows(a: &Report, b: &Report, tolerance: f64, what: &str
     }
 }
 
-pub use learner_node::results::{PolicyResult, Report};
+pub use learner_node::results::{MeanStd, PolicyResult, Report};
+
+/// A policy's five scored rows by their report.json keys (the ROI's are
+/// none without an ROI).
+pub fn metric_rows(p: &PolicyResult) -> [(&'static str, Option<&MeanStd>); 5] {
+    [
+        ("path_length_m", Some(&p.path_length_m)),
+        ("psnr", Some(&p.psnr)),
+        ("ssim", Some(&p.ssim)),
+        ("roi_psnr", p.roi_psnr.as_ref()),
+        ("roi_ssim", p.roi_ssim.as_ref()),
+    ]
+}
 
 /// `<session>/report.json`, read as the learner writes it.
 pub fn report(session: &Path) -> Report {

@@ -155,28 +155,36 @@ impl ShmConfig {
         }
     }
 
+    /// In iceoryx2 domain `domain` (a config's `domain` key: "" is iceoryx2's own).
+    pub fn with_domain(self, domain: &str) -> Self {
+        Self {
+            domain: (!domain.is_empty()).then(|| domain.to_string()),
+            ..self
+        }
+    }
+
     /// The iceoryx2 configuration of this link: its defaults, with the domain's prefix.
     fn iceoryx2(&self) -> Result<iceoryx2::config::Config, ControlError> {
         let mut c = iceoryx2::config::Config::default();
         if let Some(d) = &self.domain {
-            c.global.prefix = FileName::new(d.as_bytes()).map_err(|e| {
-                ControlError::transport(format!(
-                    "iceoryx2 domain '{d}' is not a valid file-name prefix ({e:?}): use letters, digits, '_', '-' or '.'"
-                ))
-            })?;
+            c.global.prefix = domain_prefix(d)?;
         }
         Ok(c)
     }
 }
 
+/// The file-name prefix of iceoryx2 domain `domain`, or why it cannot be one.
+fn domain_prefix(domain: &str) -> Result<FileName, ControlError> {
+    FileName::new(domain.as_bytes()).map_err(|e| {
+        ControlError::transport(format!(
+            "iceoryx2 domain '{domain}' is not a valid file-name prefix ({e:?}): use letters, digits, '_', '-' or '.'"
+        ))
+    })
+}
+
 /// Checks an iceoryx2 domain name the way the link will use it (for config loading).
 pub fn check_domain(domain: &str) -> Result<(), ControlError> {
-    ShmConfig {
-        domain: Some(domain.to_string()),
-        ..ShmConfig::new("check")
-    }
-    .iceoryx2()
-    .map(|_| ())
+    domain_prefix(domain).map(|_| ())
 }
 
 fn ice<E: std::fmt::Debug>(what: String) -> impl FnOnce(E) -> ControlError {

@@ -26,13 +26,7 @@ fn demo_runs_a_session_and_writes_its_directory() {
     let report = tests::report(&session);
     for policy in ["random", "coverage", "roi_nbv", "rlhf", "oracle"] {
         let p = tests::policy(&report, policy);
-        for (key, v) in [
-            ("path_length_m", Some(&p.path_length_m)),
-            ("psnr", Some(&p.psnr)),
-            ("ssim", Some(&p.ssim)),
-            ("roi_psnr", p.roi_psnr.as_ref()),
-            ("roi_ssim", p.roi_ssim.as_ref()),
-        ] {
+        for (key, v) in tests::metric_rows(p) {
             let v = v.unwrap_or_else(|| panic!("{policy}.{key} missing: {p:?}"));
             assert!(
                 v.mean.is_finite() && v.std.is_finite(),
