@@ -16,7 +16,7 @@ use crate::scene::ray::{self, Target};
 use crate::scene::{Damage, DamageKind, Scene, Surface, Tile};
 
 /// How images are rendered.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RenderOptions {
     /// Samples per pixel along each axis (2 → 4 samples per pixel).
@@ -261,9 +261,7 @@ pub fn true_depth(
     (0..w * h)
         .map(|i| {
             let (u, v) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-            let d = (world_from_camera.rotation
-                * Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0))
-            .normalize();
+            let d = (world_from_camera.rotation * k.direction(u, v)).normalize();
             trace(scene, &o, &d).map_or(0.0, |hit| hit.t as f32)
         })
         .collect()
@@ -282,10 +280,7 @@ pub fn render(
     let (w, h) = (k.width as usize, k.height as usize);
     let o = Point3::from(world_from_camera.translation.vector);
     let aa = options.antialias.max(1);
-    let ray = |u: f64, v: f64| {
-        (world_from_camera.rotation * Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0))
-            .normalize()
-    };
+    let ray = |u: f64, v: f64| (world_from_camera.rotation * k.direction(u, v)).normalize();
     let render_row = |y: usize, row: &mut [u8], mrow: Option<&mut [u8]>| {
         let mut mrow = mrow;
         for x in 0..w {
@@ -404,7 +399,7 @@ impl Camera for SimCamera {
 mod tests {
     use super::*;
     use crate::scene::SceneFile;
-    use crate::viewpoints::look_at;
+    use geometry::look_at;
 
     fn k(w: u32, h: u32) -> CameraIntrinsics {
         let s = w as f64 / 640.0;

@@ -38,12 +38,12 @@ const SELF_PAIRS: [(usize, usize); 8] = [
 ];
 
 /// Axis-aligned box in base_link that the tool and camera must stay inside.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Workspace {
-    /// Lower corner, metres.
+    /// Lower corner of the box the tool and camera stay inside, base_link, metres.
     pub min: [f64; 3],
-    /// Upper corner, metres.
+    /// Upper corner of that box, metres.
     pub max: [f64; 3],
 }
 

@@ -7,7 +7,7 @@ use anyhow::bail;
 use serde::{Deserialize, Serialize};
 
 /// Everything the control node can be configured with.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Which transport serves the learner.
@@ -15,7 +15,7 @@ pub struct Config {
     /// The one-host link (iceoryx2).
     pub shm: ShmSection,
     /// The ROS 2 graph: the learner link's and, for `arm.backend = "ur"`, the driver's.
-    pub ros2: protocol::app::Ros2Section,
+    pub ros2: protocol::settings::Ros2Section,
     /// ur_robot_driver and realsense2_camera names (`arm.backend = "ur"`).
     pub ur: crate::arm::ur::UrSection,
     /// Which arm and how it moves.
@@ -28,13 +28,15 @@ pub struct Config {
     pub hand_eye: HandEyeSection,
     /// Box the tool and camera must stay inside.
     pub workspace: crate::collision::Workspace,
-    /// The simulated scene: a scene file, the name of a shipped one
-    /// (`tiles-3x3`, `tiles-2x4`, `tiles-4x4-sparse`), or `tiles-3x3` when empty.
+    /// The simulated scene: a scene file, the name of a shipped one (open:
+    /// `tiles-3x3`, `tiles-2x4`, `tiles-4x4-sparse`; restricted sightlines:
+    /// `tiles-gaps-3x3`, `bricks-bored-2x3`, `castellated-2x2`), or
+    /// `tiles-3x3` when empty.
     pub scene: Option<PathBuf>,
 }
 
 /// `[hand_eye]`: `tool0_from_camera` in the optical frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct HandEyeSection {
     /// Camera optical centre in tool0, metres.
@@ -54,22 +56,28 @@ impl Default for HandEyeSection {
 }
 
 impl HandEyeSection {
-    /// As an isometry.
+    /// As a pose.
+    pub fn pose(&self) -> geometry::Pose {
+        geometry::Pose {
+            translation: self.translation,
+            rotation_xyzw: self.rotation_xyzw,
+        }
+    }
+
+    /// As an isometry (the rotation checked at load: [`Config::check`]).
     pub fn tool0_from_camera(&self) -> nalgebra::Isometry3<f64> {
-        let [x, y, z, w] = self.rotation_xyzw;
-        nalgebra::Isometry3::from_parts(
-            nalgebra::Translation3::from(nalgebra::Vector3::from(self.translation)),
-            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
-        )
+        self.pose()
+            .to_isometry()
+            .expect("hand_eye is checked when the config is loaded")
     }
 }
 
 /// `[link]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkSection {
     /// `shm` (iceoryx2, one host) or `ros2` (two hosts on the lab LAN).
-    pub transport: protocol::app::TransportKind,
+    pub transport: protocol::settings::TransportKind,
     /// One learner at a time: the first to move the arm holds it until its
     /// session ends, or until it has sent no request for this long, seconds.
     pub lease_s: f64,
@@ -85,7 +93,7 @@ impl Default for LinkSection {
 }
 
 /// `[shm]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ShmSection {
     /// Service-name prefix; the learner must use the same one.
@@ -113,7 +121,9 @@ impl ShmSection {
 }
 
 /// The arm backends.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
     /// The simulated arm and camera.
@@ -124,7 +134,7 @@ pub enum Backend {
 }
 
 /// `[arm]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ArmSection {
     /// `sim` or `ur`.
@@ -163,7 +173,7 @@ impl Default for ArmSection {
 }
 
 /// `[camera]`: RealSense D435i colour intrinsics by default.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraSection {
     /// Image width, pixels.
@@ -194,7 +204,7 @@ impl Default for CameraSection {
 }
 
 /// `[viewpoints]`: candidate camera poses on a spherical cap around `look_at`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ViewpointSection {
     /// Candidates generated (before reachability checks).
@@ -205,7 +215,9 @@ pub struct ViewpointSection {
     pub distance_m: [f64; 2],
     /// Elevation above the table plane, degrees, [min, max].
     pub elevation_deg: [f64; 2],
-    /// Azimuth range around `look_at`, degrees, [min, max] (0 = +x of base_link).
+    /// Azimuth range around `look_at`, degrees, [min, max]: 0 puts the
+    /// camera on the −x side of `look_at` looking along +x of base_link, 90
+    /// on its −y side (`geometry::orbit_eye`).
     pub azimuth_deg: [f64; 2],
     /// The point every camera looks at, in base_link, metres; the tile grid's centre when absent.
     pub look_at: Option<[f64; 3]>,
@@ -266,7 +278,7 @@ impl Default for ViewpointSection {
     }
 }
 
-impl protocol::app::TomlConfig for Config {
+impl startup::TomlConfig for Config {
     fn check(&self) -> anyhow::Result<()> {
         self.validate()
     }
@@ -365,9 +377,12 @@ impl Config {
         {
             bail!("camera.render.antialias must be within 1..=8 and camera.render.noise_std non-negative");
         }
-        let q = self.hand_eye.rotation_xyzw;
-        if ((q.iter().map(|v| v * v).sum::<f64>()).sqrt() - 1.0).abs() > 1e-3 {
-            bail!("hand_eye.rotation_xyzw must be a unit quaternion (got {q:?})");
+        if let Err(e) = self.hand_eye.pose().to_isometry() {
+            bail!(
+                "hand_eye must be a rigid transform: {e} (got translation {:?}, rotation_xyzw {:?})",
+                self.hand_eye.translation,
+                self.hand_eye.rotation_xyzw
+            );
         }
         for i in 0..3 {
             if self.workspace.min[i] >= self.workspace.max[i] {
@@ -391,7 +406,7 @@ impl Config {
                 }
             }
         }
-        if self.link.transport == protocol::app::TransportKind::Ros2 {
+        if self.link.transport == protocol::settings::TransportKind::Ros2 {
             self.ros2.resolve()?;
         }
         if self.shm.prefix.trim_matches('/').is_empty() {
@@ -413,8 +428,19 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use protocol::app::TomlConfig;
+    use startup::TomlConfig;
     use std::path::Path;
+
+    #[test]
+    fn the_configuration_reference_in_docs_is_the_structs_own() {
+        let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/configuration.md");
+        startup::reference::check_file::<Config>(
+            &docs,
+            "control-node",
+            &Config::default().to_toml(),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+    }
 
     #[test]
     fn defaults_round_trip_through_toml() {

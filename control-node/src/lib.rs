@@ -4,8 +4,9 @@
 //! [`service::ArmService`] implements the protocol's
 //! [`ControlService`](protocol::ControlService) over an [`arm::Arm`] backend.
 //!
-//! It may import `protocol` and nothing of the learner: what the learner
-//! knows of the cell reaches it through the link's messages.
+//! It may import `geometry`, `protocol` and `startup`, and nothing of the
+//! learner: what the learner knows of the cell reaches it through the
+//! link's messages.
 
 // NaN must fail every limit check, hence `!(a < b)`; joint-indexed loops
 // read as the maths does.

@@ -11,10 +11,11 @@ use control_node::config::{Backend, Config};
 use control_node::rig;
 use control_node::service::EVALUATION_ID_BASE;
 use control_node::viewpoints::ViewpointSet;
-use protocol::app::{TomlConfig, TransportKind};
 use protocol::ros2::Ros2Server;
+use protocol::settings::TransportKind;
 use protocol::shm::{ShmConfig, ShmServer};
 use protocol::{serve, Encoding, Image, ImageLayout, ServeOptions};
+use startup::TomlConfig;
 
 /// PrefView control node: arm motion and capture for the learner.
 #[derive(Parser)]
@@ -165,12 +166,23 @@ enum ConfigAction {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Print the reference of every key (its default and meaning, from the
+    /// config structs' doc comments) as a Markdown table.
+    Reference {
+        /// Write it into FILE's `<!-- begin control-node -->` block instead (how
+        /// docs/configuration.md is made: scripts/config-reference).
+        #[arg(long, value_name = "FILE")]
+        into: Option<PathBuf>,
+    },
+    /// Print the configuration's JSON Schema (for an editor that checks
+    /// TOML files against one, such as taplo).
+    Schema,
 }
 
 fn main() {
-    protocol::app::tune_allocator();
+    startup::tune_allocator();
     let cli = Cli::parse();
-    protocol::app::init_logging(cli.verbose);
+    startup::init_logging(cli.verbose);
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(2);
@@ -192,6 +204,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             action: ConfigAction::Show { config },
         } => {
             print!("{}", Config::load(config.as_deref())?.to_toml());
+            Ok(())
+        }
+        Command::Config {
+            action: ConfigAction::Reference { into },
+        } => startup::reference::print_or_splice::<Config>("control-node", into.as_deref()),
+        Command::Config {
+            action: ConfigAction::Schema,
+        } => {
+            println!("{:#}", startup::reference::schema::<Config>());
             Ok(())
         }
         Command::Serve {

@@ -5,13 +5,13 @@ use std::time::{Duration, Instant};
 
 use protocol::{
     ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlError, ControlService,
-    Description, FrameSink, JointInfo, MoveAndCapture, Viewpoint,
+    Description, FrameSink, JointInfo, MoveAndCapture, Pose, Viewpoint,
 };
 
 use crate::arm::{Arm, Camera};
 use crate::limits::{LimitedArm, StartRules};
 use crate::motion::Robot;
-use crate::viewpoints::{to_pose, ViewpointSet};
+use crate::viewpoints::ViewpointSet;
 
 /// Evaluation viewpoint ids start here, so they never collide with candidates.
 pub const EVALUATION_ID_BASE: u32 = 10_000;
@@ -123,7 +123,7 @@ impl ArmService {
     fn state(&mut self) -> Result<ArmState, ControlError> {
         let q = self.arm.joint_positions()?;
         Ok(ArmState {
-            world_from_camera: to_pose(&self.robot.camera_pose(&q)),
+            world_from_camera: Pose::from_isometry(&self.robot.camera_pose(&q)),
             joint_positions: q,
         })
     }
@@ -137,7 +137,7 @@ impl ControlService for ArmService {
                 .enumerate()
                 .map(|(i, r)| Viewpoint {
                     id: base + i as u32,
-                    world_from_camera: to_pose(&r.world_from_camera),
+                    world_from_camera: Pose::from_isometry(&r.world_from_camera),
                     roi_kind: r.roi.map(|k| k.as_str().to_string()),
                 })
                 .collect()
@@ -186,7 +186,7 @@ impl ControlService for ArmService {
             viewpoint_id: request.viewpoint_id,
             purpose,
             stamp_ns,
-            world_from_camera: to_pose(&achieved),
+            world_from_camera: Pose::from_isometry(&achieved),
             joint_positions: joints,
             path_length_m,
             move_duration_s,

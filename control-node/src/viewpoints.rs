@@ -6,8 +6,8 @@
 //! their distance from them. [`check_sightlines`] refuses a cell where a
 //! site is seen by too few candidates.
 
-use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use protocol::Pose;
+use geometry::{look_at, orbit_eye};
+use nalgebra::{Isometry3, Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -15,55 +15,6 @@ use crate::config::ViewpointSection;
 use crate::motion::Robot;
 use crate::scene::{ray, RoiKind, Scene, Site};
 use protocol::{CameraIntrinsics, ControlError};
-
-/// `world_from_camera` of a camera at `eye` looking at `target`, optical axes.
-pub fn look_at(eye: Point3<f64>, target: Point3<f64>) -> Isometry3<f64> {
-    let z = (target - eye).normalize();
-    // Right = forward × up; if looking straight down, use +x of base_link as "up".
-    let up = if z.cross(&Vector3::z()).norm() < 1e-6 {
-        Vector3::x()
-    } else {
-        Vector3::z()
-    };
-    let x = z.cross(&up).normalize();
-    let y = z.cross(&x);
-    let rot = Rotation3::from_basis_unchecked(&[x, y, z]);
-    Isometry3::from_parts(
-        Translation3::from(eye.coords),
-        UnitQuaternion::from_rotation_matrix(&rot),
-    )
-}
-
-/// An eye position on the cap: `distance` from `target`, at azimuth/elevation in degrees.
-pub fn cap_point(
-    target: Point3<f64>,
-    distance: f64,
-    azimuth_deg: f64,
-    elevation_deg: f64,
-) -> Point3<f64> {
-    let (az, el) = (azimuth_deg.to_radians(), elevation_deg.to_radians());
-    // Cameras sit on the far side of the target as seen from the base (x beyond
-    // the tiles looking back would face the arm): azimuth 0 = camera towards -x of the target.
-    target + Vector3::new(-el.cos() * az.cos(), -el.cos() * az.sin(), el.sin()) * distance
-}
-
-/// Converts to the wire type (quaternion x, y, z, w).
-pub fn to_pose(iso: &Isometry3<f64>) -> Pose {
-    let q = iso.rotation.quaternion();
-    Pose {
-        translation: [iso.translation.x, iso.translation.y, iso.translation.z],
-        rotation_xyzw: [q.i, q.j, q.k, q.w],
-    }
-}
-
-/// Converts from the wire type.
-pub fn from_pose(p: &Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(p.translation[0], p.translation[1], p.translation[2]),
-        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
-    )
-}
 
 /// `count` camera poses spread over the cap: stratified in azimuth and
 /// elevation (a jittered golden-angle spiral), distances drawn in range.
@@ -82,7 +33,7 @@ pub fn sample_cap(
             let el = cfg.elevation_deg[0] + u * (cfg.elevation_deg[1] - cfg.elevation_deg[0]);
             let az = cfg.azimuth_deg[0] + v * (cfg.azimuth_deg[1] - cfg.azimuth_deg[0]);
             let d = rng.random_range(cfg.distance_m[0]..=cfg.distance_m[1]);
-            look_at(cap_point(target, d, az, el), target)
+            look_at(orbit_eye(target, d, az, el), target)
         })
         .collect()
 }
@@ -174,7 +125,7 @@ pub fn sample_closeups(cfg: &ViewpointSection, scene: &Scene, seed: u64) -> Vec<
             let u = (q as f64 + rng.random_range(0.2..0.8)) / per as f64;
             let v = (q as f64 * golden + k as f64 * 0.37 + rng.random_range(-0.05..0.05))
                 .rem_euclid(1.0);
-            // cap_point's azimuth puts the eye at −(cos az, sin az) from the aim.
+            // orbit_eye's azimuth puts the eye at −(cos az, sin az) from the aim.
             let az_of = |h: Vector3<f64>| (-h.y).atan2(-h.x).to_degrees();
             let (az, el) = match (aim.along, aim.facing) {
                 (Some(l), _) => {
@@ -187,7 +138,7 @@ pub fn sample_closeups(cfg: &ViewpointSection, scene: &Scene, seed: u64) -> Vec<
             };
             let az = (az + 180.0).rem_euclid(360.0) - 180.0;
             let d = rng.random_range(cfg.closeup_distance_m[0]..=cfg.closeup_distance_m[1]);
-            look_at(cap_point(aim.point, d, az, el), aim.point)
+            look_at(orbit_eye(aim.point, d, az, el), aim.point)
         })
         .collect()
 }
@@ -277,7 +228,7 @@ pub fn sees(
     if c.z <= 0.01 {
         return None;
     }
-    let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+    let (u, v, _) = k.project(&c)?;
     let m = 2.0;
     if u < m || v < m || u > k.width as f64 - m || v > k.height as f64 - m {
         return None;
@@ -425,7 +376,7 @@ fn survey_evaluation(robot: &Robot, scene: &Scene, cfg: &ViewpointSection) -> Ve
         let d = rng.random_range(cfg.evaluation_distance_m[0]..=cfg.evaluation_distance_m[1]);
         let el = rng.random_range(cfg.elevation_deg[0].max(50.0)..=cfg.elevation_deg[1].max(55.0));
         let az = rng.random_range(cfg.azimuth_deg[0]..=cfg.azimuth_deg[1]);
-        let pose = look_at(cap_point(site, d, az, el), site);
+        let pose = look_at(orbit_eye(site, d, az, el), site);
         if let Ok(r) = reach(robot, u32::MAX, &pose) {
             evaluation.push(r);
         }
@@ -632,16 +583,6 @@ mod tests {
     }
 
     #[test]
-    fn look_at_uses_optical_axes() {
-        // Camera at the origin looking along +x of base_link: right is -y, down is -z.
-        let iso = look_at(Point3::origin(), Point3::new(1.0, 0.0, 0.0));
-        let r = iso.rotation.to_rotation_matrix();
-        assert!((r * Vector3::z() - Vector3::x()).norm() < 1e-12);
-        assert!((r * Vector3::x() + Vector3::y()).norm() < 1e-12);
-        assert!((r * Vector3::y() + Vector3::z()).norm() < 1e-12);
-    }
-
-    #[test]
     fn cap_samples_respect_ranges_and_look_at_target() {
         let cfg = ViewpointSection::default();
         let target = Point3::new(0.3, 0.0, 0.02);
@@ -659,9 +600,6 @@ mod tests {
             );
             let forward = iso.rotation * Vector3::z();
             assert!((forward - (target - eye).normalize()).norm() < 1e-9);
-            let back = from_pose(&to_pose(&iso));
-            assert!((back.translation.vector - iso.translation.vector).norm() < 1e-12);
-            assert!(back.rotation.angle_to(&iso.rotation) < 1e-9);
         }
     }
 }

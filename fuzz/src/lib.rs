@@ -284,7 +284,7 @@ pub fn web_bodies(data: &[u8]) {
 /// `config_toml`: the control node's and the learner's config files and a
 /// scene file. The first byte picks which; an error must name the file.
 pub fn config_toml(data: &[u8]) {
-    use protocol::app::TomlConfig;
+    use startup::TomlConfig;
     let Some((&which, rest)) = data.split_first() else {
         return;
     };

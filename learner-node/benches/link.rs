@@ -16,8 +16,8 @@ use std::time::{Duration, Instant};
 
 use learner_node::record::Recorder;
 use protocol::shm::{ShmClient, ShmConfig, ShmServer};
-use protocol::testing::PatternService;
 use protocol::{serve, ControlClient, ServeOptions, Timeouts};
+use test_support::PatternService;
 
 const WARMUP: usize = 50;
 const ROUNDS: usize = 600;

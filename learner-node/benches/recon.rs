@@ -54,7 +54,7 @@ fn config<T: serde::de::DeserializeOwned + Default>(var: &str) -> T {
 
 /// The `[recon.external]` of the learner config `PREFVIEW_BENCH_CONFIG` names.
 fn external() -> ExternalReconstructor {
-    use protocol::app::TomlConfig;
+    use startup::TomlConfig;
     let path = std::env::var("PREFVIEW_BENCH_CONFIG").expect(
         "the external backend needs PREFVIEW_BENCH_CONFIG=<learner config with [recon.external]>",
     );

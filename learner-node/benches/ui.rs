@@ -24,8 +24,8 @@ use std::time::{Duration, Instant};
 use learner_node::config::Config;
 use learner_node::demo::{DEMO_CONFIG, DEMO_CONTROL_CONFIG};
 use learner_node::session::run_session;
-use protocol::app::TomlConfig;
 use protocol::{memory, serve, ControlClient, ServeOptions, Timeouts};
+use startup::TomlConfig;
 
 const TOKEN: &str = "bench-token-0123456789abcdef";
 

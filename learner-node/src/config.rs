@@ -5,13 +5,13 @@ use anyhow::bail;
 use serde::{Deserialize, Serialize};
 
 /// Everything the learner can be configured with.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// How to reach the control node.
     pub link: LinkSection,
     /// The two-host link (ROS 2): domain, namespace, interfaces.
-    pub ros2: protocol::app::Ros2Section,
+    pub ros2: protocol::settings::Ros2Section,
     /// What one session does.
     pub session: SessionSection,
     /// Rounds, queries and their selection.
@@ -37,7 +37,7 @@ pub struct Config {
 }
 
 /// `[models]`: user-supplied ONNX files (nothing is downloaded).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelsSection {
     /// LPIPS network taking (in0, in1) [1, 3, H, W] in [-1, 1]; LPIPS is N/A without it.
@@ -82,7 +82,7 @@ impl Default for ModelsSection {
 }
 
 /// How pairs are chosen for the operator.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum QuerySelection {
     /// Uniformly random pairs (the paper's).
@@ -92,7 +92,7 @@ pub enum QuerySelection {
 }
 
 /// `[rlhf]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RlhfSection {
     /// Questions asked about the random exploration segments.
@@ -120,7 +120,19 @@ impl Default for RlhfSection {
 }
 
 /// `recon.backend`: which reconstruction a session fits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
     /// The built-in voxel radiance field (CPU).
@@ -163,7 +175,7 @@ impl std::str::FromStr for Backend {
 }
 
 /// `[recon]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReconSection {
     /// `grid` (built-in voxel grid, CPU), `gaussians` (built-in 3D Gaussian
@@ -249,7 +261,7 @@ impl ReconSection {
 }
 
 /// `[evaluation]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvaluationSection {
     /// Trajectories per policy (N), every policy from the same N starts; the
@@ -282,11 +294,11 @@ impl Default for EvaluationSection {
 }
 
 /// `[link]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkSection {
     /// `shm` (iceoryx2, one host) or `ros2` (two hosts on the lab LAN).
-    pub transport: protocol::app::TransportKind,
+    pub transport: protocol::settings::TransportKind,
     /// iceoryx2 service prefix of the control node (ignored by `demo`, which picks its own).
     pub prefix: String,
     /// iceoryx2 domain: the prefix of every file iceoryx2 makes in /dev/shm
@@ -324,7 +336,7 @@ impl LinkSection {
 }
 
 /// `[session]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct SessionSection {
     /// Random exploration trajectories (segments).
@@ -348,7 +360,7 @@ impl Default for SessionSection {
     }
 }
 
-impl protocol::app::TomlConfig for Config {
+impl startup::TomlConfig for Config {
     fn check(&self) -> anyhow::Result<()> {
         self.validate()
     }
@@ -468,8 +480,19 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use protocol::app::TomlConfig;
+    use startup::TomlConfig;
     use std::path::Path;
+
+    #[test]
+    fn the_configuration_reference_in_docs_is_the_structs_own() {
+        let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/configuration.md");
+        startup::reference::check_file::<Config>(
+            &docs,
+            "learner-node",
+            &Config::default().to_toml(),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+    }
 
     #[test]
     fn a_wrong_kind_fails_at_load_naming_the_file_the_key_and_the_choices() {

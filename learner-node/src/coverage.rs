@@ -42,7 +42,7 @@ impl Coverage {
                         if c.z <= 0.01 {
                             return None;
                         }
-                        let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                        let (u, v, _) = k.project(&c)?;
                         if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
                             return None;
                         }

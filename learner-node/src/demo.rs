@@ -10,8 +10,8 @@ use anyhow::{bail, Context};
 use protocol::shm::{ShmClient, ShmConfig};
 use std::sync::{Arc, Mutex};
 
-use protocol::app::TomlConfig;
 use protocol::{ClientTransport, ControlClient, ControlError, Timeouts};
+use startup::TomlConfig;
 
 use crate::config::Config;
 use crate::results::Report;

@@ -53,7 +53,7 @@ impl EnvData {
         fx: &dyn FeatureExtractor,
         inputs: RewardInputs,
     ) -> anyhow::Result<Self> {
-        let target = crate::pose::look_at_target(d);
+        let target = crate::recon::look_at_target(d);
         let mut data = EnvData {
             features: vec![],
             directions: vec![],
@@ -72,7 +72,9 @@ impl EnvData {
             })?;
             data.features
                 .push(fx.extract(&c.rgb, c.width as usize, c.height as usize));
-            let pose = crate::pose::from_wire(&v.world_from_camera)
+            let pose = v
+                .world_from_camera
+                .to_isometry()
                 .map_err(anyhow::Error::msg)
                 .with_context(|| format!("viewpoint {} has an invalid pose", v.id))?;
             let dir = pose.rotation * Vector3::z();

@@ -2,15 +2,16 @@
 //! reconstruction, the operator's preferences, evaluation and reports. It
 //! touches the arm only through a [`protocol::ControlClient`].
 //!
-//! It may import `protocol` and its own `recon` crate, never `control-node`
-//! (a dev-dependency for its tests and benches only, which make cells).
+//! It may import `geometry`, `protocol`, `startup` and its own `recon`
+//! crate, never `control-node` (a dev-dependency for its tests and benches
+//! only, which make cells) or `test-support`.
 
 // Kernels index channels and corners by number, as the maths does.
 #![allow(clippy::needless_range_loop)]
 
-// The reconstruction library and its image and pose helpers, under the
+// The reconstruction library and its image helpers, under the
 // paths the learner's modules name them by.
-pub use recon::{self, imageio, metrics, pose};
+pub use recon::{self, imageio, metrics};
 
 pub mod alive;
 pub mod cache;

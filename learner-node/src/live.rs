@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::record::channels as record;
 
 /// `[live]`: the live Foxglove view.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct LiveConfig {
     /// Serve the session live to Foxglove (`--live` sets it).

@@ -10,11 +10,11 @@ use clap::{Parser, Subcommand};
 use learner_node::config::Config;
 use learner_node::demo::{default_session_root, run_demo, DemoOptions};
 use learner_node::session::{new_session_dir, run_session};
-use protocol::app::TomlConfig;
-use protocol::app::TransportKind;
 use protocol::ros2::Ros2Client;
+use protocol::settings::TransportKind;
 use protocol::shm::ShmClient;
 use protocol::{ControlClient, Timeouts};
+use startup::TomlConfig;
 
 /// PrefView learner node: learns from an operator's preferences where the camera should look.
 #[derive(Parser)]
@@ -57,7 +57,7 @@ enum Command {
         prefix: Option<String>,
         /// Overrides `link.transport`: shm or ros2.
         #[arg(long)]
-        transport: Option<protocol::app::TransportKind>,
+        transport: Option<protocol::settings::TransportKind>,
         /// Overrides `ros2.namespace`.
         #[arg(long)]
         namespace: Option<String>,
@@ -178,12 +178,23 @@ enum ConfigAction {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Print the reference of every key (its default and meaning, from the
+    /// config structs' doc comments) as a Markdown table.
+    Reference {
+        /// Write it into FILE's `<!-- begin learner-node -->` block instead (how
+        /// docs/configuration.md is made: scripts/config-reference).
+        #[arg(long, value_name = "FILE")]
+        into: Option<PathBuf>,
+    },
+    /// Print the configuration's JSON Schema (for an editor that checks
+    /// TOML files against one, such as taplo).
+    Schema,
 }
 
 fn main() {
-    protocol::app::tune_allocator();
+    startup::tune_allocator();
     let cli = Cli::parse();
-    protocol::app::init_logging(cli.verbose);
+    startup::init_logging(cli.verbose);
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)) {
@@ -210,6 +221,12 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
         } => {
             print!("{}", Config::load(config.as_deref())?.to_toml());
         }
+        Command::Config {
+            action: ConfigAction::Reference { into },
+        } => startup::reference::print_or_splice::<Config>("learner-node", into.as_deref())?,
+        Command::Config {
+            action: ConfigAction::Schema,
+        } => println!("{:#}", startup::reference::schema::<Config>()),
         Command::Record {
             action: RecordAction::Check { file, out, json },
         } => {

@@ -42,7 +42,7 @@ pub struct Query {
 }
 
 /// `operator.kind`: who answers the questions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum OperatorKind {
     /// A simulated inspector judging by the scores (Boltzmann-rational).
@@ -54,7 +54,7 @@ pub enum OperatorKind {
 }
 
 /// Operator knobs (config `[operator]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct OperatorConfig {
     /// Who answers: `synthetic`, `file` or `web`.

@@ -16,16 +16,24 @@ use crate::env::ReplayEnv;
 use crate::nets::{cpu, init_rng, matrix, vars_named, Mlp};
 
 /// PPO knobs (config `[ppo]`); defaults from the paper's Table I.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
+    /// Adam learning rate of actor and critic (Table I).
     pub learning_rate: f64,
+    /// Minibatch size of an update (Table I).
     pub batch_size: usize,
+    /// Environment steps per rollout (Table I).
     pub n_steps: usize,
+    /// Discount factor γ (Table I).
     pub gamma: f64,
+    /// λ of generalised advantage estimation.
     pub gae_lambda: f64,
+    /// Weight of the value loss (Table I).
     pub value_coef: f64,
+    /// PPO's clip range ε (Table I).
     pub clip: f64,
+    /// Weight of the entropy bonus.
     pub entropy_coef: f64,
     /// Passes over each rollout.
     pub epochs: usize,

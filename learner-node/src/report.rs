@@ -417,7 +417,7 @@ fn roi_crops(
             .map(|c| View {
                 rgb: c.rgb.clone(),
                 mask: c.mask.clone(),
-                world_from_camera: crate::pose::from_wire(&c.meta.world_from_camera).expect("pose"),
+                world_from_camera: c.meta.world_from_camera.to_isometry().expect("pose"),
                 intrinsics: *k,
             })
             .collect();

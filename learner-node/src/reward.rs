@@ -27,7 +27,9 @@ use crate::nets::{cpu, init_rng, matrix, vars_named, Mlp};
 use crate::stats::{wilson, Estimate};
 
 /// What r̂ sees of each step (config `reward.inputs`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum RewardInputs {
     /// Where the camera is and looks, how new its direction is (among all
@@ -45,7 +47,7 @@ pub enum RewardInputs {
 }
 
 /// Reward-model knobs (config `[reward]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardConfig {
     /// Ensemble members.

@@ -63,10 +63,7 @@ pub fn frustum(
     let (w, h) = (k.width as f64, k.height as f64);
     let corners: Vec<Point3<f64>> = [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)]
         .iter()
-        .map(|(u, v)| {
-            world_from_camera
-                * Point3::new((u - k.cx) / k.fx * depth, (v - k.cy) / k.fy * depth, depth)
-        })
+        .map(|(u, v)| world_from_camera * Point3::from(k.direction(*u, *v) * depth))
         .collect();
     let apex = world_from_camera * Point3::origin();
     let mut lines = Vec::with_capacity(16);
@@ -81,7 +78,7 @@ pub fn frustum(
 /// highlighted, and the segment's path through them (in visiting order).
 /// Markers keep their ids from message to message, so each replaces the last.
 pub fn viewpoints(d: &Description, visited: &[u32], stamp: Time) -> MarkerArray {
-    let pose = |v: &Viewpoint| crate::pose::from_wire(&v.world_from_camera).ok();
+    let pose = |v: &Viewpoint| v.world_from_camera.to_isometry().ok();
     let mut markers = vec![];
     let mut frustums = |ns: &str, vps: &[Viewpoint], colour: fn(u32) -> ColorRgba| {
         for v in vps {
@@ -216,7 +213,7 @@ mod tests {
     fn visited_viewpoints_are_highlighted_and_joined() {
         let vp = |id, x| Viewpoint {
             id,
-            world_from_camera: crate::pose::to_wire(&Isometry3::translation(x, 0.0, 0.5)),
+            world_from_camera: protocol::Pose::from_isometry(&Isometry3::translation(x, 0.0, 0.5)),
             roi_kind: None,
         };
         let d = Description {

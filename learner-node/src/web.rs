@@ -32,7 +32,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3};
 use protocol::{CameraIntrinsics, Description};
 use serde::{Deserialize, Serialize};
 
@@ -65,7 +65,7 @@ fn security_headers() -> Vec<(String, String)> {
 }
 
 /// `[ui]`: where the page is served and how it renders.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct UiConfig {
     /// Address to bind; 127.0.0.1 keeps the page on this host. For the lab LAN
@@ -83,8 +83,9 @@ pub struct UiConfig {
     pub token_file: Option<PathBuf>,
     /// Extra `host[:port]` values accepted in the Host header (e.g. `inspect-pc.lab:8765`).
     pub allowed_hosts: Vec<String>,
-    /// Size of the rendered views, pixels.
+    /// Width of the rendered views, pixels.
     pub render_width: u32,
+    /// Height of the rendered views, pixels.
     pub render_height: u32,
     /// Request threads (renders run on rayon inside each).
     pub workers: usize,
@@ -130,22 +131,10 @@ impl UiConfig {
     }
 }
 
-/// A camera on an orbit around `target`: azimuth/elevation in degrees, distance in metres.
+/// A camera on an orbit around `target` in the cell's one convention
+/// ([`geometry::orbit_eye`]): azimuth/elevation in degrees, distance in metres.
 pub fn orbit_pose(target: Point3<f64>, az_deg: f64, el_deg: f64, dist: f64) -> Isometry3<f64> {
-    let (az, el) = (az_deg.to_radians(), el_deg.to_radians());
-    let eye = target + Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * dist;
-    crate::pose::look_at(eye, target)
-}
-
-/// The orbit (az, el, dist) that sees `target` from `eye`.
-pub fn orbit_of(target: Point3<f64>, eye: Point3<f64>) -> (f64, f64, f64) {
-    let v = eye - target;
-    let dist = v.norm().max(1e-6);
-    (
-        v.y.atan2(v.x).to_degrees(),
-        (v.z / dist).clamp(-1.0, 1.0).asin().to_degrees(),
-        dist,
-    )
+    geometry::look_at(geometry::orbit_eye(target, dist, az_deg, el_deg), target)
 }
 
 const ROI_CELL_M: f64 = 0.006;
@@ -372,17 +361,19 @@ impl App {
         // Opened once in full (integrity and schema checks); the pool's connections after it.
         let path = dir.join("preferences.sqlite");
         let store = Store::open(&path)?;
-        let target = crate::pose::look_at_target(&description);
+        let target = crate::recon::look_at_target(&description);
         let first = description
             .candidates
             .first()
             .context("the session's description has no candidate viewpoints")?;
-        let eye = crate::pose::from_wire(&first.world_from_camera)
+        let eye = first
+            .world_from_camera
+            .to_isometry()
             .map_err(anyhow::Error::msg)?
             .translation
             .vector;
         // Farther out than the cameras were, so their path is in front of the view.
-        let (az, el, d) = orbit_of(target, Point3::from(eye));
+        let (az, el, d) = geometry::orbit_of(target, Point3::from(eye));
         let initial = (az, el.max(45.0), d * 2.5);
         let s = cfg.render_width as f64 / description.intrinsics.width as f64;
         let k = CameraIntrinsics {
@@ -452,7 +443,10 @@ impl App {
             let Some((v, _)) = self.description.viewpoint(*vp) else {
                 continue;
             };
-            let pose = crate::pose::from_wire(&v.world_from_camera).map_err(anyhow::Error::msg)?;
+            let pose = v
+                .world_from_camera
+                .to_isometry()
+                .map_err(anyhow::Error::msg)?;
             path_points.push(Point3::from(pose.translation.vector));
             let Ok((mw, mh, 1, mask)) =
                 crate::imageio::read_png(&crate::roi::mask_file(&self.dir, *vp))
@@ -468,7 +462,7 @@ impl App {
                 for x in 0..mw as usize {
                     let j = y * mw as usize + x;
                     if mask[j] > 127 && r.opacity[j] > 0.5 {
-                        let (o, d) = crate::recon::ray(&pose, &kk, x as f64 + 0.5, y as f64 + 0.5);
+                        let (o, d) = kk.ray(&pose, x as f64 + 0.5, y as f64 + 0.5);
                         roi.insert(cell(&(o + d * (r.depth[j] / r.opacity[j]) as f64)));
                     }
                 }
@@ -502,7 +496,7 @@ impl App {
                     if r.opacity[j] < 0.5 {
                         continue;
                     }
-                    let (o, d) = crate::recon::ray(&pose, k, x as f64 + 0.5, y as f64 + 0.5);
+                    let (o, d) = k.ray(&pose, x as f64 + 0.5, y as f64 + 0.5);
                     // Σ weight·t over the opacity: the surface, not a point pulled towards the camera.
                     let (cx, cy, cz) = cell(&(o + d * (r.depth[j] / r.opacity[j]) as f64));
                     // One cell of slack: two models' surfaces differ by millimetres.
@@ -526,7 +520,9 @@ impl App {
             .iter()
             .map(|p| {
                 let c = camera_from_world * p;
-                (c.z > 1e-3).then(|| (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy))
+                k.project(&c)
+                    .filter(|&(_, _, z)| z > 1e-3)
+                    .map(|(u, v, _)| (u, v))
             })
             .collect();
         let mut put = |x: i64, y: i64, c: [u8; 3]| {
@@ -893,12 +889,13 @@ impl UiServer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
 
     #[test]
     fn orbit_round_trips_and_looks_at_the_target() {
         let target = Point3::new(0.4, 0.1, 0.05);
         let pose = orbit_pose(target, 30.0, 50.0, 0.35);
-        let (az, el, d) = orbit_of(target, Point3::from(pose.translation.vector));
+        let (az, el, d) = geometry::orbit_of(target, Point3::from(pose.translation.vector));
         assert!((az - 30.0).abs() < 1e-9 && (el - 50.0).abs() < 1e-9 && (d - 0.35).abs() < 1e-12);
         // Optical z points at the target.
         let fwd = pose.rotation * Vector3::z();
@@ -917,7 +914,7 @@ mod tests {
             let mut depth = vec![0f32; n];
             for y in 0..k.height as usize {
                 for x in 0..k.width as usize {
-                    let (o, d) = crate::recon::ray(pose, k, x as f64 + 0.5, y as f64 + 0.5);
+                    let (o, d) = k.ray(pose, x as f64 + 0.5, y as f64 + 0.5);
                     depth[y * k.width as usize + x] = (-o.z / d.z) as f32;
                 }
             }
@@ -937,9 +934,7 @@ mod tests {
     /// A page over `d` (its store `d/p.sqlite`) and the pattern service's description.
     fn app_in(d: &Path) -> App {
         use protocol::ControlService;
-        let description = protocol::testing::PatternService::default()
-            .describe()
-            .unwrap();
+        let description = test_support::PatternService::default().describe().unwrap();
         let k = CameraIntrinsics {
             width: 64,
             height: 48,

@@ -21,7 +21,6 @@ use std::net::{TcpListener, TcpStream};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use protocol::netns::NetPair;
 use protocol::ros2::{Ros2Client, Ros2Config, Ros2Server};
 use protocol::shm::{ShmClient, ShmConfig, ShmServer};
 use protocol::{
@@ -29,6 +28,7 @@ use protocol::{
     ControlService, Description, Encoding, FrameSink, ImageLayout, MoveAndCapture, Pose,
     ServeOptions, Timeouts,
 };
+use test_support::netns::NetPair;
 
 const SIZES: [(u32, u32); 2] = [(640, 480), (1280, 720)];
 const WARMUP: usize = 200;

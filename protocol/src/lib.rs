@@ -6,12 +6,14 @@
 //! [`ControlClient`] over any [`ClientTransport`], the control node hands its
 //! [`ControlService`] to [`serve`] with any [`ServerTransport`].
 //!
-//! It imports neither node: both depend on it, never the other way.
+//! It imports `geometry` (the poses and intrinsics its messages carry) and
+//! neither node: both depend on it, never the other way. Its test doubles
+//! are the `test-support` crate's; the nodes' start-up is `startup`'s.
 //!
 //! ```
 //! use std::time::Duration;
 //! use protocol::{memory, ControlClient, Timeouts, serve, ServeOptions};
-//! use protocol::testing::PatternService;
+//! use test_support::PatternService;
 //!
 //! let (client_end, server_end) = memory::pair();
 //! let server = std::thread::spawn(move || {
@@ -26,16 +28,14 @@
 //! server.join().unwrap();
 //! ```
 
-pub mod app;
 pub mod auth;
 pub mod client;
 pub mod error;
 pub mod image;
 pub mod messages;
-pub mod netns;
 pub mod ros;
 pub mod server;
-pub mod testing;
+pub mod settings;
 pub mod transport;
 
 pub use client::{ControlClient, Timeouts};

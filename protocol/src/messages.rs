@@ -9,30 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::image::Image;
 
-/// A rigid transform `a_from_b`: `point_in_a = rotation * point_in_b + translation`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Pose {
-    /// Translation in metres.
-    pub translation: [f64; 3],
-    /// Unit quaternion, ROS order x, y, z, w.
-    pub rotation_xyzw: [f64; 4],
-}
-
-impl Pose {
-    /// The identity transform.
-    pub const IDENTITY: Pose = Pose {
-        translation: [0.0; 3],
-        rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
-    };
-
-    /// Euclidean distance between the two translations, in metres.
-    pub fn distance_to(&self, other: &Pose) -> f64 {
-        let d: f64 = (0..3)
-            .map(|i| (self.translation[i] - other.translation[i]).powi(2))
-            .sum();
-        d.sqrt()
-    }
-}
+pub use geometry::{CameraIntrinsics, Pose};
 
 /// A camera pose the arm can be sent to.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,23 +23,6 @@ pub struct Viewpoint {
     /// reports break their results down by. None for candidates.
     #[serde(default)]
     pub roi_kind: Option<String>,
-}
-
-/// Pinhole intrinsics of the colour camera (as `sensor_msgs/msg/CameraInfo` K).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct CameraIntrinsics {
-    /// Image width in pixels.
-    pub width: u32,
-    /// Image height in pixels.
-    pub height: u32,
-    /// Focal length along x, pixels.
-    pub fx: f64,
-    /// Focal length along y, pixels.
-    pub fy: f64,
-    /// Principal point x, pixels.
-    pub cx: f64,
-    /// Principal point y, pixels.
-    pub cy: f64,
 }
 
 /// One joint of the arm with its limits.

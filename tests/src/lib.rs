@@ -2,6 +2,8 @@
 //!
 //! Helpers live here; the tests are in `tests/`. Every spawned process is
 //! killed when its [`Proc`] is dropped, so a failing test never leaves one behind.
+//! It may import every PrefView crate (it drives both nodes' binaries and
+//! reads their configs and reports); no shipped crate may import it.
 
 pub mod cdp;
 pub mod docker;

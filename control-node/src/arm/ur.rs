@@ -43,7 +43,7 @@ use crate::planner::JointTrajectory;
 use crate::scene::Scene;
 
 /// `[ur]`: where the driver and the camera are on the ROS graph.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct UrSection {
     /// The trajectory controller's action.

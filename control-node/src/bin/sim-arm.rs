@@ -39,7 +39,6 @@ use control_node::planner::CONTROLLER_DT;
 use control_node::rig;
 use futures::future::{select, Either};
 use futures::FutureExt;
-use protocol::app::TomlConfig;
 use protocol::ros::now_ns;
 use protocol::ros::{
     CameraInfo, Header, JointState, RosImage, Time, CAMERA_FRAME, CAMERA_INFO_TOPIC,
@@ -47,6 +46,7 @@ use protocol::ros::{
 use protocol::ros2::{absolute_name, best_effort, join, publisher, reliable};
 use ros2_client::action::{ActionServerQosPolicies, AsyncActionServer, GoalEndStatus};
 use ros2_client::{ActionTypeName, Publisher};
+use startup::TomlConfig;
 
 #[derive(Parser)]
 #[command(
@@ -100,7 +100,7 @@ struct State {
 
 fn main() {
     let cli = Cli::parse();
-    protocol::app::init_logging(cli.verbose);
+    startup::init_logging(cli.verbose);
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(2);

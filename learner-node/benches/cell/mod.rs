@@ -50,7 +50,7 @@ impl Cell {
     /// The demo's cell (`learner-node/assets/demo-control.toml`) in `scene`.
     #[allow(dead_code)] // not every bench that includes this module uses it
     pub fn demo(scene: &str) -> (Self, Config) {
-        use protocol::app::TomlConfig;
+        use startup::TomlConfig;
         let mut cfg = Config::parse(
             learner_node::demo::DEMO_CONTROL_CONFIG,
             std::path::Path::new("demo-control.toml"),

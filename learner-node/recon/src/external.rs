@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use super::{JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
 
 /// The external backend's configuration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ExternalConfig {
     /// Name in reports, e.g. `splatfacto`.

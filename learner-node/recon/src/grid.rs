@@ -21,18 +21,19 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{ray, sigmoid, JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
+use super::{sigmoid, JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
 
 /// Knobs of the grid backend (config `[recon.grid]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct GridConfig {
     /// Voxels across the inner box along x and y at the finest level.
     pub inner_voxels: u32,
     /// Voxels through the slab's height at the finest level.
     pub z_voxels: u32,
-    /// Optimisation steps in total, and how many of them at half resolution.
+    /// Optimisation steps in total.
     pub iterations: u32,
+    /// How many of `iterations` run at half resolution first.
     pub coarse_iterations: u32,
     /// Rays per step.
     pub batch_rays: u32,
@@ -44,8 +45,9 @@ pub struct GridConfig {
     pub roi_weight: f32,
     /// Ray-marching step in (finest) voxels.
     pub step_voxels: f32,
-    /// Slab below and above the look-at point, metres.
+    /// Slab below the look-at point, metres.
     pub below_m: f64,
+    /// Slab above the look-at point, metres.
     pub above_m: f64,
     /// Margin of the inner box beyond the views' look-at footprint, metres.
     pub margin_m: f64,
@@ -468,7 +470,7 @@ impl SceneModel for GridModel {
             .enumerate()
             .for_each(|(y, ((row, drow), orow))| {
                 for x in 0..w {
-                    let (o, d) = ray(world_from_camera, k, x as f64 + 0.5, y as f64 + 0.5);
+                    let (o, d) = k.ray(world_from_camera, x as f64 + 0.5, y as f64 + 0.5);
                     let (c, dep, op) = self.march(&o, &d, None);
                     for ch in 0..3 {
                         row[x * 3 + ch] = (c[ch].clamp(0.0, 1.0) * 255.0).round() as u8;

@@ -4,11 +4,11 @@
 //! save and load a model.
 //!
 //! It owns the backends, the image metrics a render is scored by
-//! ([`metrics`]), PNG reading and writing ([`imageio`]) and the wire-pose
-//! conversions ([`pose`]). It may import `protocol`'s message types and
-//! nothing of the learner: no configuration, store, session or page. It is
-//! the hot loops' crate: the workspace builds it at opt-level 3 even in
-//! debug builds.
+//! ([`metrics`]) and PNG reading and writing ([`imageio`]); poses, rays and
+//! intrinsics are the `geometry` crate's. It may import `geometry` and
+//! `protocol`'s message types, and nothing of the learner: no
+//! configuration, store, session or page. It is the hot loops' crate: the
+//! workspace builds it at opt-level 3 even in debug builds.
 //!
 //! Backends implement [`Reconstructor`]: [`grid`] is the built-in CPU voxel
 //! radiance field; [`gaussians`] is the built-in CPU 3D Gaussian splatting;
@@ -24,7 +24,6 @@ pub mod gaussians;
 pub mod grid;
 pub mod imageio;
 pub mod metrics;
-pub mod pose;
 #[cfg(test)]
 pub(crate) mod test_scenes;
 
@@ -80,7 +79,7 @@ pub struct View {
 impl View {
     /// World direction of the ray through pixel centre (u + 0.5, v + 0.5)... or any subpixel.
     pub fn ray(&self, u: f64, v: f64) -> (Point3<f64>, Vector3<f64>) {
-        ray(&self.world_from_camera, &self.intrinsics, u, v)
+        self.intrinsics.ray(&self.world_from_camera, u, v)
     }
 }
 
@@ -100,46 +99,28 @@ impl View {
                     .collect()
             }),
             world_from_camera: self.world_from_camera,
-            intrinsics: scaled_intrinsics(k, factor),
+            intrinsics: k.scaled(factor),
         }
     }
 }
 
-/// Intrinsics of the image downsampled by `factor`.
-pub fn scaled_intrinsics(k: &CameraIntrinsics, factor: u32) -> CameraIntrinsics {
-    let f = factor.max(1) as f64;
-    CameraIntrinsics {
-        width: k.width / factor.max(1),
-        height: k.height / factor.max(1),
-        fx: k.fx / f,
-        fy: k.fy / f,
-        cx: k.cx / f,
-        cy: k.cy / f,
-    }
-}
-
-/// Origin and unit direction of the ray through image point (u, v) (pixel units, corner at 0).
-pub fn ray(
-    world_from_camera: &Isometry3<f64>,
-    k: &CameraIntrinsics,
-    u: f64,
-    v: f64,
-) -> (Point3<f64>, Vector3<f64>) {
-    let d = world_from_camera.rotation * Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0);
-    (
-        Point3::from(world_from_camera.translation.vector),
-        d.normalize(),
-    )
-}
-
 /// The point nearest every view's optical axis, least squares (what the views look at).
 pub fn look_at_point(views: &[View]) -> Point3<f64> {
-    crate::pose::axes_meeting_point(views.iter().map(|v| v.world_from_camera)).unwrap_or_else(
-        || {
-            let (o, d) = views[0].ray(views[0].intrinsics.cx, views[0].intrinsics.cy);
-            o + d * 0.25
-        },
+    geometry::axes_meeting_point(views.iter().map(|v| v.world_from_camera)).unwrap_or_else(|| {
+        let (o, d) = views[0].ray(views[0].intrinsics.cx, views[0].intrinsics.cy);
+        o + d * 0.25
+    })
+}
+
+/// The point the candidate cameras of a description look at (the origin
+/// when their optical axes are all parallel).
+pub fn look_at_target(d: &protocol::Description) -> Point3<f64> {
+    geometry::axes_meeting_point(
+        d.candidates
+            .iter()
+            .filter_map(|v| v.world_from_camera.to_isometry().ok()),
     )
+    .unwrap_or_else(Point3::origin)
 }
 
 /// The logistic function (colour and opacity activations of the backends).
@@ -179,8 +160,14 @@ pub fn views_from_captures(
                 want: format!("{}×{} rgb8", k.width, k.height),
             });
         }
-        let pose = crate::pose::from_wire(&c.meta.world_from_camera)
-            .map_err(|reason| ReconError::DegeneratePose { index, reason })?;
+        let pose =
+            c.meta
+                .world_from_camera
+                .to_isometry()
+                .map_err(|e| ReconError::DegeneratePose {
+                    index,
+                    reason: e.to_string(),
+                })?;
         let packed = (img.width * 3) as usize;
         let rgb = if img.step as usize == packed {
             img.data.to_vec()

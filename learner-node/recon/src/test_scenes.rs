@@ -1,10 +1,10 @@
 //! Small synthetic scenes the backends' tests fit (test builds only).
 
-use control_node::viewpoints::look_at;
+use geometry::look_at;
 use nalgebra::Point3;
 use protocol::CameraIntrinsics;
 
-use super::{ray, View};
+use super::View;
 
 /// `n` views of the plane z = 0 painted by `paint` (world point → colour),
 /// from cameras 0.3 m up on a circle of 0.25 m, `step` radians apart,
@@ -26,7 +26,7 @@ fn plane_views(
             let mut rgb = vec![0u8; w * h * 3];
             for v in 0..h {
                 for u in 0..w {
-                    let (o, d) = ray(&pose, &k, u as f64 + 0.5, v as f64 + 0.5);
+                    let (o, d) = k.ray(&pose, u as f64 + 0.5, v as f64 + 0.5);
                     let c = paint(o + d * (-o.z / d.z));
                     rgb[(v * w + u) * 3..(v * w + u) * 3 + 3].copy_from_slice(&c);
                 }

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use super::lift::DepthView;
 
 /// `[roi.cells]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CellsConfig {
     /// Edge of an ROI cell, metres (a few of the model's millimetres: finer
@@ -274,7 +274,7 @@ mod tests {
     /// A camera at `eye` looking at `at`, with the exact depth of the plane z = H
     /// (opaque everywhere) and, where `wall`, of an opaque wall x = 0 for z ≥ H.
     fn view(eye: Point3<f64>, at: Point3<f64>, wall: bool) -> DepthView {
-        let pose = crate::pose::look_at(eye, at);
+        let pose = geometry::look_at(eye, at);
         let n = (K.width * K.height) as usize;
         let mut v = DepthView {
             world_from_camera: pose,

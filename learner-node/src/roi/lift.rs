@@ -16,10 +16,10 @@ use protocol::CameraIntrinsics;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::recon::{ray, Rendered};
+use crate::recon::Rendered;
 
 /// `[roi.lift]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct LiftConfig {
     /// Edge of an ROI voxel, metres (about a pixel's footprint on the tiles).
@@ -102,9 +102,8 @@ impl DepthView {
 
     pub(crate) fn ray_of(&self, i: usize) -> (Point3<f64>, Vector3<f64>) {
         let w = self.width();
-        ray(
+        self.intrinsics.ray(
             &self.world_from_camera,
-            &self.intrinsics,
             (i % w) as f64 + 0.5,
             (i / w) as f64 + 0.5,
         )
@@ -116,12 +115,8 @@ impl DepthView {
         if c.z <= 1e-4 {
             return None;
         }
-        let k = &self.intrinsics;
-        Some((
-            k.fx * c.x / c.z + k.cx,
-            k.fy * c.y / c.z + k.cy,
-            c.coords.norm(),
-        ))
+        let (u, v, _) = self.intrinsics.project(&c)?;
+        Some((u, v, c.coords.norm()))
     }
 
     /// Bilinear luminance at (u, v), pixel centres at +0.5; `None` off the image.
@@ -472,7 +467,6 @@ impl RoiSet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Translation3, UnitQuaternion};
 
     /// Texture of the plane z = 0 (graphite-like grain at millimetre scale).
     fn texture(p: &Point3<f64>) -> f32 {
@@ -494,23 +488,11 @@ mod tests {
             cx: 48.0,
             cy: 36.0,
         };
-        let z = (Point3::origin() - eye).normalize();
-        let up = if z.x.abs() < 0.9 {
-            Vector3::x()
-        } else {
-            Vector3::y()
-        };
-        let x = up.cross(&z).normalize();
-        let y = z.cross(&x);
-        let rot = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
-        let pose = Isometry3::from_parts(
-            Translation3::from(eye.coords),
-            UnitQuaternion::from_rotation_matrix(&rot),
-        );
+        let pose = geometry::look_at(eye, Point3::origin());
         let n = (k.width * k.height) as usize;
         let (mut depth, mut opacity, mut lum) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
         for i in 0..n {
-            let (o, d) = ray(&pose, &k, (i % 96) as f64 + 0.5, (i / 96) as f64 + 0.5);
+            let (o, d) = k.ray(&pose, (i % 96) as f64 + 0.5, (i / 96) as f64 + 0.5);
             if d.z < 0.0 {
                 let t = -o.z / d.z;
                 depth[i] = (t + error_m) as f32;

@@ -13,7 +13,7 @@ use super::segment::{iou, Segmenter};
 use super::Click;
 
 /// `[roi.marker]`: how the synthetic inspector clicks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct MarkerConfig {
     /// Standard deviation of a click's position, pixels.

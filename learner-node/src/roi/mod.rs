@@ -32,7 +32,9 @@ pub struct Click {
 }
 
 /// Where the session's ROI masks come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum RoiSource {
     /// The camera's mask (the simulator renders it from the scene file).
@@ -47,7 +49,7 @@ use marker::MarkerConfig;
 use segment::{ClickSegmenter, ClickSegmenterConfig, Segmenter};
 
 /// `[roi]`: where the ROI masks come from and how marks become masks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RoiConfig {
     /// `scene` (the camera's mask) or `operator` (the inspector's marks).

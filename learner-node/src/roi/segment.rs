@@ -18,7 +18,7 @@ pub trait Segmenter: Send + Sync {
 }
 
 /// Knobs of the built-in segmenter (config `[roi.segmenter]`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ClickSegmenterConfig {
     /// Side of the window around a click whose median is the local background,

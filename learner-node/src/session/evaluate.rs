@@ -63,7 +63,7 @@ impl<T: ClientTransport> Session<'_, T> {
 
     /// Scores at each evaluation view, at 1/`downsample` of the camera's resolution.
     fn score_views_at(&self, model: &dyn SceneModel, downsample: u32) -> Vec<Scores> {
-        let k = crate::recon::scaled_intrinsics(&self.k, downsample);
+        let k = self.k.scaled(downsample);
         let poses: Vec<Isometry3<f64>> = self.eval.iter().map(|e| e.pose).collect();
         let renders = model.render_all(&poses, &k);
         let per: Vec<Scores> = self
@@ -140,12 +140,12 @@ impl<T: ClientTransport> Session<'_, T> {
             .description
             .candidates
             .iter()
-            .map(|v| crate::pose::from_wire(&v.world_from_camera).expect("pose"))
+            .map(|v| v.world_from_camera.to_isometry().expect("pose"))
             .collect();
         let coverage = Coverage::new(
             &poses,
             &self.k,
-            crate::pose::look_at_target(&self.description),
+            crate::recon::look_at_target(&self.description),
             0.12,
             40,
         );

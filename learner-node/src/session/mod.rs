@@ -114,8 +114,7 @@ impl<'a, T: ClientTransport> Session<'a, T> {
                 View {
                     rgb: c.rgb.clone(),
                     mask: c.mask.clone(),
-                    world_from_camera: crate::pose::from_wire(&c.meta.world_from_camera)
-                        .expect("valid pose"),
+                    world_from_camera: c.meta.world_from_camera.to_isometry().expect("valid pose"),
                     intrinsics: self.k,
                 }
             })
@@ -384,7 +383,7 @@ fn session_in<T: ClientTransport>(
         .map(|v| {
             let c = s.cache.get(v.id).unwrap();
             EvalView {
-                pose: crate::pose::from_wire(&c.meta.world_from_camera).expect("pose"),
+                pose: c.meta.world_from_camera.to_isometry().expect("pose"),
                 rgb: c.rgb.clone(),
                 mask: c.mask.clone(),
                 roi_kind: v.roi_kind.clone(),
@@ -475,7 +474,7 @@ fn session_in<T: ClientTransport>(
         fidelity: Some(Fidelity {
             full: [s.k.width, s.k.height],
             quick: {
-                let q = crate::recon::scaled_intrinsics(&s.k, cfg.evaluation.quick_downsample);
+                let q = s.k.scaled(cfg.evaluation.quick_downsample);
                 [q.width, q.height]
             },
             quick_iterations: cfg.evaluation.oracle_iterations,

@@ -7,8 +7,8 @@
 
 use protocol::ros2::{Ros2Config, Ros2Server};
 use protocol::shm::{ShmConfig, ShmServer};
-use protocol::testing::PatternService;
 use protocol::{serve, ServeOptions};
+use test_support::PatternService;
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()

@@ -154,7 +154,7 @@ impl Run {
 }
 
 fn main() {
-    protocol::app::tune_allocator();
+    startup::tune_allocator();
     let a = args();
     std::fs::create_dir_all(&a.out)
         .unwrap_or_else(|e| fail(&format!("cannot create {}: {e}", a.out.display())));

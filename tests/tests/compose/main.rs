@@ -292,9 +292,9 @@ fn two_host_compose_survives_a_cut_link_and_a_crashed_control_node() {
     // 34 of 35).
     let mut control = tests::small_control(0.3);
     control.viewpoints.count = 60;
-    control.link.transport = protocol::app::TransportKind::Ros2;
+    control.link.transport = protocol::settings::TransportKind::Ros2;
     let mut learner = tests::small_learner(3);
-    learner.link.transport = protocol::app::TransportKind::Ros2;
+    learner.link.transport = protocol::settings::TransportKind::Ros2;
     for ros2 in [&mut control.ros2, &mut learner.ros2] {
         ros2.namespace = "/prefview".into();
         ros2.heartbeat_ms = 100;

@@ -9,11 +9,11 @@ use std::time::{Duration, Instant};
 use protocol::memory::{self, MemoryClient};
 use protocol::ros2::{Ros2Client, Ros2Config};
 use protocol::shm::{ShmClient, ShmConfig};
-use protocol::testing::{
-    first_pattern_mismatch, PatternService, HANGING_VIEWPOINT, LARGE_VIEWPOINT, SMALL_VIEWPOINTS,
-};
 use protocol::{
     serve, ClientTransport, ControlClient, ControlError, Encoding, ServeOptions, Timeouts,
+};
+use test_support::{
+    first_pattern_mismatch, PatternService, HANGING_VIEWPOINT, LARGE_VIEWPOINT, SMALL_VIEWPOINTS,
 };
 use tests::{bin, test_ros_domain, unique_namespace, unique_prefix, Proc};
 

@@ -8,7 +8,7 @@ use learner_node::metrics::psnr;
 use learner_node::recon::external::{
     export_dataset, import_poses, ExternalConfig, ExternalReconstructor,
 };
-use learner_node::recon::{ray, JobControl, ReconError, Reconstructor, View};
+use learner_node::recon::{JobControl, ReconError, Reconstructor, View};
 use nalgebra::{Isometry3, Point3};
 use protocol::CameraIntrinsics;
 use tests::bin;
@@ -24,7 +24,7 @@ const K: CameraIntrinsics = CameraIntrinsics {
 
 /// A camera at `eye` looking at the origin (the project's own `look_at`).
 fn look(eye: Point3<f64>) -> Isometry3<f64> {
-    control_node::viewpoints::look_at(eye, Point3::origin())
+    geometry::look_at(eye, Point3::origin())
 }
 
 /// A checkerboard with a distinct corner mark on the plane z = 0, seen from `pose`.
@@ -32,7 +32,7 @@ fn truth(pose: &Isometry3<f64>) -> Vec<u8> {
     let mut img = vec![0u8; 64 * 48 * 3];
     for v in 0..48 {
         for u in 0..64 {
-            let (o, d) = ray(pose, &K, u as f64 + 0.5, v as f64 + 0.5);
+            let (o, d) = K.ray(pose, u as f64 + 0.5, v as f64 + 0.5);
             let p = o + d * (-o.z / d.z);
             let on = ((p.x / 0.05).floor() as i64 + (p.y / 0.05).floor() as i64).rem_euclid(2) == 0;
             let c = if p.x > 0.03 && p.y > 0.03 {
@@ -476,7 +476,7 @@ fn gaussian_models_are_standard_3dgs_ply_files() {
 /// every capture trained on, and PNG renders.
 #[test]
 fn shipped_trainer_configs_load_and_keep_what_nerfstudio_needs() {
-    use protocol::app::TomlConfig;
+    use startup::TomlConfig;
     let dir = tests::docker::repo().join("deploy/recon");
     let mut seen = 0;
     for entry in std::fs::read_dir(&dir).unwrap() {

@@ -101,7 +101,7 @@ fn ros_image(p: Option<&(ImageLayout, Vec<u8>)>) -> RosImage {
 
 /// The seed set: real messages of each decoder's input, by target and name.
 fn seeds() -> BTreeMap<&'static str, Vec<(String, Vec<u8>)>> {
-    let mut service = protocol::testing::PatternService::default();
+    let mut service = test_support::PatternService::default();
     let description = service.describe().unwrap();
     let mut sink = Discard(vec![], vec![]);
     let captured = service
@@ -442,7 +442,7 @@ fn every_seed_decodes() {
         };
         assert!(ok, "{}", String::from_utf8_lossy(body));
     }
-    use protocol::app::TomlConfig;
+    use startup::TomlConfig;
     for (name, f) in &s["config_toml"] {
         let text = std::str::from_utf8(&f[1..]).unwrap();
         let origin = Path::new("seed.toml");

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use protocol::app::TomlConfig;
+use startup::TomlConfig;
 use tests::{bin, demo_command, serve_control, tempdir, unique_prefix, Proc};
 
 /// The small session with the inspector's ROI (`roi.images` of its 4-capture segments).

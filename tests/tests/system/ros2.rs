@@ -6,13 +6,18 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use protocol::netns::NetPair;
+use test_support::netns::NetPair;
 use tests::{
     bin, serve_control, small_control_config, small_learner_config, tempdir, test_ros_domain,
     unique_namespace, unique_prefix, Proc,
 };
 
-fn with_ros2(ros2: &mut protocol::app::Ros2Section, domain: u16, namespace: &str, address: &str) {
+fn with_ros2(
+    ros2: &mut protocol::settings::Ros2Section,
+    domain: u16,
+    namespace: &str,
+    address: &str,
+) {
     ros2.domain_id = Some(domain);
     ros2.namespace = namespace.into();
     ros2.interfaces = vec![address.parse().unwrap()];

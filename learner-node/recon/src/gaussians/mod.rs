@@ -33,7 +33,7 @@ use tiled::{RasterLevers, TilePlanes, TiledFrame, TILE_PX};
 use super::{JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
 
 /// Knobs of the Gaussian backend (config `[recon.gaussians]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct GaussianConfig {
     /// Optimisation steps; each renders one training view whole.
@@ -44,17 +44,24 @@ pub struct GaussianConfig {
     pub init_opacity: f32,
     /// Their scale: this fraction of their block's footprint (z: 0.3 of that).
     pub init_scale: f32,
-    /// Adam learning rates: mean (times the scene extent; decays 100× over
-    /// the fit), log-scale, quaternion, opacity logit, SH DC, SH degree 1.
+    /// Adam learning rate of the means, times the scene extent (decays 100×
+    /// over the fit).
     pub lr_mean: f32,
+    /// Adam learning rate of the log-scales.
     pub lr_scale: f32,
+    /// Adam learning rate of the rotation quaternions.
     pub lr_rotation: f32,
+    /// Adam learning rate of the opacity logits.
     pub lr_opacity: f32,
+    /// Adam learning rate of the colours (SH degree 0).
     pub lr_sh_dc: f32,
+    /// Adam learning rate of the SH degree-1 coefficients.
     pub lr_sh_rest: f32,
-    /// Densify every `densify_every` steps between `densify_from` and `densify_until`.
+    /// First step at which Gaussians are densified.
     pub densify_from: u32,
+    /// Last step at which Gaussians are densified.
     pub densify_until: u32,
+    /// Densify every this many steps between `densify_from` and `densify_until`.
     pub densify_every: u32,
     /// Mean screen-space (NDC) position gradient above which a Gaussian is densified.
     pub densify_grad: f32,
@@ -156,7 +163,7 @@ impl GaussianConfig {
 }
 
 /// How the Gaussians are initialised (`[recon.gaussians] init`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Init {
     Grid,

@@ -32,7 +32,7 @@ pub const TILE_PX: usize = TILE * TILE;
 
 /// The fast path's levers (config `[recon.gaussians.raster]`), each measured
 /// on and off by `scripts/recon-levers`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RasterLevers {
     /// Composite with the CPU's SIMD lanes (false: one pixel at a time

@@ -1,4 +1,7 @@
-//! The layout holds: no import circle among the files of any shipped crate.
+//! The layout holds: the crates depend on each other only as the crate
+//! graph allows, no shipped crate depends on test support, each opens by
+//! saying what it owns and may import, and no import circle among the files
+//! of any shipped crate.
 //!
 //! A file's imports are the paths in its code (comments, string and char
 //! literals blanked; `#[cfg(test)]` modules cut) that start at `crate::`,
@@ -15,6 +18,27 @@ use std::path::{Path, PathBuf};
 
 type Module = Vec<String>;
 
+/// The shipped crates, bottom layer first, with the PrefView crates each
+/// may depend on (the README's crate graph).
+const SHIPPED: [(&str, &str, &[&str]); 6] = [
+    ("geometry", "geometry", &[]),
+    ("startup", "startup", &[]),
+    ("protocol", "protocol", &["geometry"]),
+    ("recon", "learner-node/recon", &["geometry", "protocol"]),
+    (
+        "control-node",
+        "control-node",
+        &["geometry", "protocol", "startup"],
+    ),
+    (
+        "learner-node",
+        "learner-node",
+        &["geometry", "protocol", "startup", "recon"],
+    ),
+];
+
+/// Shipped crates whose sources are more than a file or two (the circle
+/// check's sanity floor applies to them).
 const CRATES: [&str; 4] = [
     "protocol/src",
     "control-node/src",
@@ -467,4 +491,90 @@ fn the_checker_sees_a_circle_and_a_use_group() {
     let c = circles(&g);
     assert_eq!(c.len(), 1, "{c:?}");
     assert_eq!(c[0].len(), 3);
+}
+
+fn manifest(dir: &str) -> toml::Table {
+    let path = repo().join(dir).join("Cargo.toml");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.parse()
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The workspace's members, as the root Cargo.toml lists them.
+fn members() -> Vec<String> {
+    let root = manifest(".");
+    root["workspace"]["members"]
+        .as_array()
+        .expect("workspace.members")
+        .iter()
+        .map(|m| m.as_str().expect("a member path").to_string())
+        .collect()
+}
+
+#[test]
+fn crates_depend_only_down_the_crate_graph_and_never_on_test_support() {
+    let ours: Vec<String> = members()
+        .iter()
+        .map(|m| manifest(m)["package"]["name"].as_str().unwrap().to_string())
+        .collect();
+    for (name, dir, allowed) in SHIPPED {
+        assert!(
+            ours.contains(&name.to_string()),
+            "{name} is not a workspace member"
+        );
+        let m = manifest(dir);
+        assert_eq!(
+            m["package"]["name"].as_str(),
+            Some(name),
+            "{dir}/Cargo.toml"
+        );
+        for section in ["dependencies", "build-dependencies"] {
+            let Some(deps) = m.get(section).and_then(|d| d.as_table()) else {
+                continue;
+            };
+            for dep in deps.keys().filter(|d| ours.contains(d)) {
+                assert!(
+                    allowed.contains(&dep.as_str()),
+                    "{dir}/Cargo.toml [{section}] names {dep}: {name} may depend on {allowed:?} \
+                     only (test support belongs in [dev-dependencies]; see the README's crate graph)"
+                );
+            }
+        }
+    }
+    // Every member is either shipped or test support (tests, test-support).
+    for n in &ours {
+        assert!(
+            SHIPPED.iter().any(|(s, _, _)| s == n) || n == "tests" || n == "test-support",
+            "workspace member {n} has no place in the crate graph: add it to SHIPPED"
+        );
+    }
+}
+
+#[test]
+fn each_crate_opens_saying_what_it_owns_and_may_import_and_the_readme_draws_it() {
+    let readme = std::fs::read_to_string(repo().join("README.md")).expect("README.md");
+    let graph = readme
+        .split("<!-- crate-graph -->")
+        .nth(1)
+        .and_then(|s| s.split("<!-- /crate-graph -->").next())
+        .expect("the README's <!-- crate-graph --> block");
+    for member in members() {
+        let lib = repo().join(&member).join("src/lib.rs");
+        let text =
+            std::fs::read_to_string(&lib).unwrap_or_else(|e| panic!("{}: {e}", lib.display()));
+        let opening: String = text
+            .lines()
+            .take_while(|l| l.starts_with("//!"))
+            .collect::<Vec<_>>()
+            .join(" ");
+        assert!(
+            opening.len() > 80 && opening.contains("import"),
+            "{}: the crate's doc comment must open by saying what it owns and what it may import",
+            lib.display()
+        );
+        assert!(
+            graph.contains(&format!("{member}/")),
+            "the README's crate graph does not show {member}/"
+        );
+    }
 }

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use crate::{
+use protocol::{
     ArmState, CameraIntrinsics, CaptureMeta, CapturePurpose, ControlError, ControlService,
     Description, Encoding, FrameSink, ImageLayout, JointInfo, MoveAndCapture, Pose, Viewpoint,
 };
