@@ -566,7 +566,7 @@ fn capture(cfg: &Config, viewpoint: u32, out: &Path) -> anyhow::Result<()> {
         &mut img,
         Some(&mut mask),
     );
-    write_png(
+    pictures::write_png(
         out,
         &Image::new(ImageLayout::packed(k.width, k.height, Encoding::Rgb8), img)?,
     )?;
@@ -576,7 +576,7 @@ fn capture(cfg: &Config, viewpoint: u32, out: &Path) -> anyhow::Result<()> {
             .and_then(|s| s.to_str())
             .unwrap_or("capture")
     ));
-    write_png(
+    pictures::write_png(
         &mask_path,
         &Image::new(
             ImageLayout::packed(k.width, k.height, Encoding::Mono8),
@@ -584,19 +584,5 @@ fn capture(cfg: &Config, viewpoint: u32, out: &Path) -> anyhow::Result<()> {
         )?,
     )?;
     eprintln!("wrote {} and {}", out.display(), mask_path.display());
-    Ok(())
-}
-
-fn write_png(path: &Path, image: &Image) -> anyhow::Result<()> {
-    let file =
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), image.width, image.height);
-    enc.set_color(if image.encoding == Encoding::Rgb8 {
-        png::ColorType::Rgb
-    } else {
-        png::ColorType::Grayscale
-    });
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&image.data)?;
     Ok(())
 }

@@ -13,15 +13,6 @@ use crate::recon::{JobControl, Reconstructor, View};
 use crate::results::{EvalView, MeanStd, Report, VsRandom};
 use crate::stats::Estimate;
 
-static FONT: &[u8] = include_bytes!("../../control-node/assets/fonts/DejaVuSans.ttf");
-
-pub(crate) fn register_font() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-    });
-}
-
 pub(crate) const ORDER: [(&str, &str); 5] = [
     ("random", "Random"),
     ("coverage", "Coverage NBV"),
@@ -241,125 +232,123 @@ pub fn verdict(v: &VsRandom) -> String {
 }
 
 fn convergence(path: &Path, r: &Report) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (1200, 450)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let (left, right) = root.split_horizontally(600);
-    let acc: Vec<(f64, f64)> = r
-        .rounds
-        .iter()
-        .map(|x| {
+    pictures::plot(path, (1200, 450), |root| {
+        root.fill(&WHITE)?;
+        let (left, right) = root.split_horizontally(600);
+        let acc: Vec<(f64, f64)> = r
+            .rounds
+            .iter()
+            .map(|x| {
+                (
+                    x.round as f64,
+                    x.reward_holdout_accuracy.unwrap_or(x.reward_train_accuracy),
+                )
+            })
+            .collect();
+        let max_round = r.rounds.iter().map(|x| x.round).max().unwrap_or(0) as f64 + 0.5;
+        let mut c = ChartBuilder::on(&left)
+            .caption("reward-model accuracy per round", ("sans-serif", 20))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(-0.5..max_round, 0.0..1.05)?;
+        c.configure_mesh()
+            .x_desc("round")
+            .y_desc("accuracy")
+            .label_style(("sans-serif", 13))
+            .draw()?;
+        c.draw_series(LineSeries::new(acc.clone(), BLUE.stroke_width(2)))?;
+        c.draw_series(acc.iter().map(|&p| Circle::new(p, 5, BLUE.filled())))?;
+        let rets: Vec<(f64, f64)> = r
+            .rounds
+            .iter()
+            .flat_map(|x| x.ppo_returns.iter().copied())
+            .enumerate()
+            .map(|(i, v)| (i as f64, v))
+            .collect();
+        let (lo, hi) = rets
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+                (a.0.min(p.1), a.1.max(p.1))
+            });
+        let (lo, hi) = if lo.is_finite() {
             (
-                x.round as f64,
-                x.reward_holdout_accuracy.unwrap_or(x.reward_train_accuracy),
+                lo - 0.1 * (hi - lo).abs() - 1e-3,
+                hi + 0.1 * (hi - lo).abs() + 1e-3,
             )
-        })
-        .collect();
-    let max_round = r.rounds.iter().map(|x| x.round).max().unwrap_or(0) as f64 + 0.5;
-    let mut c = ChartBuilder::on(&left)
-        .caption("reward-model accuracy per round", ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(45)
-        .build_cartesian_2d(-0.5..max_round, 0.0..1.05)?;
-    c.configure_mesh()
-        .x_desc("round")
-        .y_desc("accuracy")
-        .label_style(("sans-serif", 13))
-        .draw()?;
-    c.draw_series(LineSeries::new(acc.clone(), BLUE.stroke_width(2)))?;
-    c.draw_series(acc.iter().map(|&p| Circle::new(p, 5, BLUE.filled())))?;
-    let rets: Vec<(f64, f64)> = r
-        .rounds
-        .iter()
-        .flat_map(|x| x.ppo_returns.iter().copied())
-        .enumerate()
-        .map(|(i, v)| (i as f64, v))
-        .collect();
-    let (lo, hi) = rets
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
-            (a.0.min(p.1), a.1.max(p.1))
-        });
-    let (lo, hi) = if lo.is_finite() {
-        (
-            lo - 0.1 * (hi - lo).abs() - 1e-3,
-            hi + 0.1 * (hi - lo).abs() + 1e-3,
-        )
-    } else {
-        (0.0, 1.0)
-    };
-    let mut c = ChartBuilder::on(&right)
-        .caption("PPO mean episode return", ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(55)
-        .build_cartesian_2d(0.0..(rets.len().max(2) as f64), lo..hi)?;
-    c.configure_mesh()
-        .x_desc("PPO update (all rounds)")
-        .y_desc("return (r̂)")
-        .label_style(("sans-serif", 13))
-        .draw()?;
-    c.draw_series(LineSeries::new(rets, RED.stroke_width(2)))?;
-    root.present()
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+        } else {
+            (0.0, 1.0)
+        };
+        let mut c = ChartBuilder::on(&right)
+            .caption("PPO mean episode return", ("sans-serif", 20))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(55)
+            .build_cartesian_2d(0.0..(rets.len().max(2) as f64), lo..hi)?;
+        c.configure_mesh()
+            .x_desc("PPO update (all rounds)")
+            .y_desc("return (r̂)")
+            .label_style(("sans-serif", 13))
+            .draw()?;
+        c.draw_series(LineSeries::new(rets, RED.stroke_width(2)))?;
+        Ok(())
+    })
 }
 
 fn trajectories(path: &Path, r: &Report, d: &Description) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (700, 650)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let pos = |id: u32| {
-        d.viewpoint(id)
-            .map(|v| {
-                (
-                    v.0.world_from_camera.translation[0],
-                    v.0.world_from_camera.translation[1],
-                )
-            })
-            .unwrap_or((0.0, 0.0))
-    };
-    let all: Vec<(f64, f64)> = d.candidates.iter().map(|v| pos(v.id)).collect();
-    let (x0, x1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
-        (a.0.min(p.0), a.1.max(p.0))
-    });
-    let (y0, y1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
-        (a.0.min(p.1), a.1.max(p.1))
-    });
-    let mut c = ChartBuilder::on(&root)
-        .caption(
-            "camera trajectories, top view (x, y) [m]",
-            ("sans-serif", 20),
-        )
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(50)
-        .build_cartesian_2d(x0 - 0.03..x1 + 0.03, y0 - 0.03..y1 + 0.03)?;
-    c.configure_mesh().label_style(("sans-serif", 13)).draw()?;
-    c.draw_series(
-        all.iter()
-            .map(|&p| Circle::new(p, 3, BLACK.mix(0.3).filled())),
-    )?;
-    for (key, color) in [("random", RED), ("rlhf", BLUE)] {
-        if let Some(t) = r.policies.get(key).and_then(|p| p.trajectories.first()) {
-            let pts: Vec<(f64, f64)> = t.iter().map(|&id| pos(id)).collect();
-            let len = r.policies[key].path_length_m.mean;
-            c.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
-                .label(format!("{key} (mean {len:.2} m)"))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
-                });
-            c.draw_series(pts.iter().map(|&p| Circle::new(p, 5, color.filled())))?;
+    pictures::plot(path, (700, 650), |root| {
+        root.fill(&WHITE)?;
+        let pos = |id: u32| {
+            d.viewpoint(id)
+                .map(|v| {
+                    (
+                        v.0.world_from_camera.translation[0],
+                        v.0.world_from_camera.translation[1],
+                    )
+                })
+                .unwrap_or((0.0, 0.0))
+        };
+        let all: Vec<(f64, f64)> = d.candidates.iter().map(|v| pos(v.id)).collect();
+        let (x0, x1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+            (a.0.min(p.0), a.1.max(p.0))
+        });
+        let (y0, y1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+            (a.0.min(p.1), a.1.max(p.1))
+        });
+        let mut c = ChartBuilder::on(root)
+            .caption(
+                "camera trajectories, top view (x, y) [m]",
+                ("sans-serif", 20),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(50)
+            .build_cartesian_2d(x0 - 0.03..x1 + 0.03, y0 - 0.03..y1 + 0.03)?;
+        c.configure_mesh().label_style(("sans-serif", 13)).draw()?;
+        c.draw_series(
+            all.iter()
+                .map(|&p| Circle::new(p, 3, BLACK.mix(0.3).filled())),
+        )?;
+        for (key, color) in [("random", RED), ("rlhf", BLUE)] {
+            if let Some(t) = r.policies.get(key).and_then(|p| p.trajectories.first()) {
+                let pts: Vec<(f64, f64)> = t.iter().map(|&id| pos(id)).collect();
+                let len = r.policies[key].path_length_m.mean;
+                c.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+                    .label(format!("{key} (mean {len:.2} m)"))
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                    });
+                c.draw_series(pts.iter().map(|&p| Circle::new(p, 5, color.filled())))?;
+            }
         }
-    }
-    c.configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()?;
-    root.present()
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
+    })
 }
 
 /// Crops around the ROI of the evaluation view with most ROI: ground truth | random | RLHF, 3× enlarged.
@@ -434,34 +423,38 @@ fn roi_crops(
     let s = (240 / side).max(1);
     let (cell, label, gap) = (side * s, 28usize, 6usize);
     let (ow, oh) = (panels.len() * (cell + gap), cell + label + 22);
-    let root = BitMapBackend::new(path, (ow as u32, oh as u32)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let style = ("sans-serif", 18).into_font().color(&BLACK);
-    for (p, (name, img)) in panels.iter().enumerate() {
-        let mut buf = vec![0u8; cell * cell * 3];
-        for y in 0..cell {
-            for x in 0..cell {
-                let src = ((y0 + y / s) * w + x0 + x / s) * 3;
-                buf[(y * cell + x) * 3..(y * cell + x) * 3 + 3].copy_from_slice(&img[src..src + 3]);
+    pictures::plot(path, (ow as u32, oh as u32), |root| {
+        root.fill(&WHITE)?;
+        let style = ("sans-serif", 18).into_font().color(&BLACK);
+        for (p, (name, img)) in panels.iter().enumerate() {
+            let mut buf = vec![0u8; cell * cell * 3];
+            for y in 0..cell {
+                for x in 0..cell {
+                    let src = ((y0 + y / s) * w + x0 + x / s) * 3;
+                    buf[(y * cell + x) * 3..(y * cell + x) * 3 + 3]
+                        .copy_from_slice(&img[src..src + 3]);
+                }
             }
+            let left = (p * (cell + gap)) as i32;
+            root.draw_text(name, &style, (left + 4, 5))?;
+            let bitmap = BitMapElement::with_owned_buffer(
+                (left, label as i32),
+                (cell as u32, cell as u32),
+                buf,
+            )
+            .context("ROI crop buffer")?;
+            root.draw(&bitmap)?;
         }
-        let left = (p * (cell + gap)) as i32;
-        root.draw_text(name, &style, (left + 4, 5))?;
-        let bitmap =
-            BitMapElement::with_owned_buffer((left, label as i32), (cell as u32, cell as u32), buf)
-                .context("ROI crop buffer")?;
-        root.draw(&bitmap)?;
-    }
-    root.draw_text(
-        &format!(
-            "{}×{} render, {} backend, first evaluation trajectory of each policy",
-            w, h, r.backend
-        ),
-        &("sans-serif", 14).into_font().color(&BLACK),
-        (4, (cell + label + 3) as i32),
-    )?;
-    root.present()?;
-    Ok(())
+        root.draw_text(
+            &format!(
+                "{}×{} render, {} backend, first evaluation trajectory of each policy",
+                w, h, r.backend
+            ),
+            &("sans-serif", 14).into_font().color(&BLACK),
+            (4, (cell + label + 3) as i32),
+        )?;
+        Ok(())
+    })
 }
 
 /// Writes the figures into `dir`.
@@ -474,7 +467,6 @@ pub fn plots(
     backend: &dyn Reconstructor,
     eval: &[EvalView],
 ) -> anyhow::Result<()> {
-    register_font();
     convergence(&dir.join("convergence.png"), r)?;
     trajectories(&dir.join("trajectories.png"), r, d)?;
     roi_crops(&dir.join("roi_crops.png"), r, k, cache, backend, eval)?;

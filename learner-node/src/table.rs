@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Backend, Config};
 use crate::demo::{run_demo, DemoOptions};
 use crate::files::write_json;
-use crate::report::{cell, paired_rows, plain, register_font, signed, verdict, ORDER};
+use crate::report::{cell, paired_rows, plain, signed, verdict, ORDER};
 use crate::results::{MeanStd, PerStart, Report, VsRandom};
 use crate::stats::{wilson, Estimate};
 
@@ -800,67 +800,65 @@ fn query_curve(path: &Path, t: &Table) -> anyhow::Result<()> {
     if pts.is_empty() {
         return Ok(());
     }
-    register_font();
-    let root = BitMapBackend::new(path, (1200, 450)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let (left, right) = root.split_horizontally(600);
-    let x_max = pts.iter().map(|p| p.0).fold(0.0, f64::max) * 1.1 + 1.0;
-    let lo = pts.iter().map(|p| p.1.ci95[0]).fold(0.0, f64::min) - 0.2;
-    let hi = pts.iter().map(|p| p.1.ci95[1]).fold(0.0, f64::max) + 0.2;
-    let mut c = ChartBuilder::on(&left)
-        .caption("RLHF − random, ROI PSNR (dB, 95 % CI)", ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(45)
-        .build_cartesian_2d(0.0..x_max, lo..hi)?;
-    c.configure_mesh().x_desc("preference queries").draw()?;
-    c.draw_series(LineSeries::new(
-        [(0.0, 0.0), (x_max, 0.0)],
-        BLACK.mix(0.4).stroke_width(1),
-    ))?;
-    c.draw_series(LineSeries::new(
-        pts.iter().map(|p| (p.0, p.1.mean)),
-        BLUE.stroke_width(2),
-    ))?;
-    c.draw_series(pts.iter().map(|p| {
-        PathElement::new(
-            vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
+    pictures::plot(path, (1200, 450), |root| {
+        root.fill(&WHITE)?;
+        let (left, right) = root.split_horizontally(600);
+        let x_max = pts.iter().map(|p| p.0).fold(0.0, f64::max) * 1.1 + 1.0;
+        let lo = pts.iter().map(|p| p.1.ci95[0]).fold(0.0, f64::min) - 0.2;
+        let hi = pts.iter().map(|p| p.1.ci95[1]).fold(0.0, f64::max) + 0.2;
+        let mut c = ChartBuilder::on(&left)
+            .caption("RLHF − random, ROI PSNR (dB, 95 % CI)", ("sans-serif", 20))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(0.0..x_max, lo..hi)?;
+        c.configure_mesh().x_desc("preference queries").draw()?;
+        c.draw_series(LineSeries::new(
+            [(0.0, 0.0), (x_max, 0.0)],
+            BLACK.mix(0.4).stroke_width(1),
+        ))?;
+        c.draw_series(LineSeries::new(
+            pts.iter().map(|p| (p.0, p.1.mean)),
             BLUE.stroke_width(2),
-        )
-    }))?;
-    c.draw_series(
-        pts.iter()
-            .map(|p| Circle::new((p.0, p.1.mean), 4, BLUE.filled())),
-    )?;
-    let acc: Vec<(f64, Estimate)> = t
-        .curve
-        .iter()
-        .filter_map(|p| p.reward_holdout.map(|e| (p.queries as f64, e)))
-        .collect();
-    let mut c = ChartBuilder::on(&right)
-        .caption("reward model, cross-validated accuracy", ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(45)
-        .build_cartesian_2d(0.0..x_max, 0.0..1.05)?;
-    c.configure_mesh().x_desc("preference queries").draw()?;
-    c.draw_series(LineSeries::new(
-        acc.iter().map(|p| (p.0, p.1.mean)),
-        RED.stroke_width(2),
-    ))?;
-    c.draw_series(acc.iter().map(|p| {
-        PathElement::new(
-            vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
+        ))?;
+        c.draw_series(pts.iter().map(|p| {
+            PathElement::new(
+                vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
+                BLUE.stroke_width(2),
+            )
+        }))?;
+        c.draw_series(
+            pts.iter()
+                .map(|p| Circle::new((p.0, p.1.mean), 4, BLUE.filled())),
+        )?;
+        let acc: Vec<(f64, Estimate)> = t
+            .curve
+            .iter()
+            .filter_map(|p| p.reward_holdout.map(|e| (p.queries as f64, e)))
+            .collect();
+        let mut c = ChartBuilder::on(&right)
+            .caption("reward model, cross-validated accuracy", ("sans-serif", 20))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(0.0..x_max, 0.0..1.05)?;
+        c.configure_mesh().x_desc("preference queries").draw()?;
+        c.draw_series(LineSeries::new(
+            acc.iter().map(|p| (p.0, p.1.mean)),
             RED.stroke_width(2),
-        )
-    }))?;
-    c.draw_series(
-        acc.iter()
-            .map(|p| Circle::new((p.0, p.1.mean), 4, RED.filled())),
-    )?;
-    root.present()
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+        ))?;
+        c.draw_series(acc.iter().map(|p| {
+            PathElement::new(
+                vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
+                RED.stroke_width(2),
+            )
+        }))?;
+        c.draw_series(
+            acc.iter()
+                .map(|p| Circle::new((p.0, p.1.mean), 4, RED.filled())),
+        )?;
+        Ok(())
+    })
 }
 
 #[cfg(test)]

@@ -350,96 +350,95 @@ fn halves_growth(values: &[f64]) -> f64 {
 
 fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
     use plotters::prelude::*;
-    control_node::plot::register_font();
-    let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let (top, bottom) = root.split_vertically(300);
-    let t_max = samples.last().map_or(1.0, |s| s.t_s).max(1.0);
-    let mb = |kb: u64| kb as f64 / 1024.0;
-    let y_max = samples
-        .iter()
-        .map(|s| {
-            mb(s.control.0)
-                .max(mb(s.learner.0))
-                .max(if a.transport == "shm" {
-                    s.shm as f64 / 1048576.0
-                } else {
-                    0.0
-                })
-        })
-        .fold(1.0, f64::max)
-        * 1.15;
-    let mut c = ChartBuilder::on(&top)
-        .caption(
-            format!("soak over {}: memory", a.transport),
-            ("sans-serif", 18),
-        )
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..t_max, 0.0..y_max)?;
-    c.configure_mesh().x_desc("s").y_desc("MiB").draw()?;
-    for (name, colour, get) in [
-        (
-            "control-node RSS",
-            RED,
-            (|s: &Sample| s.control.0 as f64 / 1024.0) as fn(&Sample) -> f64,
-        ),
-        ("learner RSS", BLUE, |s: &Sample| {
-            s.learner.0 as f64 / 1024.0
-        }),
-        ("iceoryx2 /dev/shm", GREEN, |s: &Sample| {
-            s.shm as f64 / 1048576.0
-        }),
-    ] {
-        if name.starts_with("iceoryx2") && a.transport != "shm" {
-            continue;
+    pictures::plot(path, (1000, 600), |root| {
+        root.fill(&WHITE)?;
+        let (top, bottom) = root.split_vertically(300);
+        let t_max = samples.last().map_or(1.0, |s| s.t_s).max(1.0);
+        let mb = |kb: u64| kb as f64 / 1024.0;
+        let y_max = samples
+            .iter()
+            .map(|s| {
+                mb(s.control.0)
+                    .max(mb(s.learner.0))
+                    .max(if a.transport == "shm" {
+                        s.shm as f64 / 1048576.0
+                    } else {
+                        0.0
+                    })
+            })
+            .fold(1.0, f64::max)
+            * 1.15;
+        let mut c = ChartBuilder::on(&top)
+            .caption(
+                format!("soak over {}: memory", a.transport),
+                ("sans-serif", 18),
+            )
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..t_max, 0.0..y_max)?;
+        c.configure_mesh().x_desc("s").y_desc("MiB").draw()?;
+        for (name, colour, get) in [
+            (
+                "control-node RSS",
+                RED,
+                (|s: &Sample| s.control.0 as f64 / 1024.0) as fn(&Sample) -> f64,
+            ),
+            ("learner RSS", BLUE, |s: &Sample| {
+                s.learner.0 as f64 / 1024.0
+            }),
+            ("iceoryx2 /dev/shm", GREEN, |s: &Sample| {
+                s.shm as f64 / 1048576.0
+            }),
+        ] {
+            if name.starts_with("iceoryx2") && a.transport != "shm" {
+                continue;
+            }
+            c.draw_series(LineSeries::new(
+                samples.iter().map(|s| (s.t_s, get(s))),
+                colour,
+            ))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
         }
-        c.draw_series(LineSeries::new(
-            samples.iter().map(|s| (s.t_s, get(s))),
-            colour,
-        ))?
-        .label(name)
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
-    }
-    c.configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    let fd_max = samples
-        .iter()
-        .map(|s| s.control.1.max(s.learner.1))
-        .max()
-        .unwrap_or(1) as f64
-        * 1.2;
-    let mut c = ChartBuilder::on(&bottom)
-        .caption("open file descriptors", ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..t_max, 0.0..fd_max)?;
-    c.configure_mesh().x_desc("s").draw()?;
-    for (name, colour, get) in [
-        (
-            "control-node",
-            RED,
-            (|s: &Sample| s.control.1 as f64) as fn(&Sample) -> f64,
-        ),
-        ("learner", BLUE, |s: &Sample| s.learner.1 as f64),
-    ] {
-        c.draw_series(LineSeries::new(
-            samples.iter().map(|s| (s.t_s, get(s))),
-            colour,
-        ))?
-        .label(name)
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
-    }
-    c.configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+        let fd_max = samples
+            .iter()
+            .map(|s| s.control.1.max(s.learner.1))
+            .max()
+            .unwrap_or(1) as f64
+            * 1.2;
+        let mut c = ChartBuilder::on(&bottom)
+            .caption("open file descriptors", ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..t_max, 0.0..fd_max)?;
+        c.configure_mesh().x_desc("s").draw()?;
+        for (name, colour, get) in [
+            (
+                "control-node",
+                RED,
+                (|s: &Sample| s.control.1 as f64) as fn(&Sample) -> f64,
+            ),
+            ("learner", BLUE, |s: &Sample| s.learner.1 as f64),
+        ] {
+            c.draw_series(LineSeries::new(
+                samples.iter().map(|s| (s.t_s, get(s))),
+                colour,
+            ))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+        Ok(())
+    })
 }
 
 #[cfg(test)]

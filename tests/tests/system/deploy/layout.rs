@@ -20,20 +20,25 @@ type Module = Vec<String>;
 
 /// The shipped crates, bottom layer first, with the PrefView crates each
 /// may depend on (the README's crate graph).
-const SHIPPED: [(&str, &str, &[&str]); 6] = [
+const SHIPPED: [(&str, &str, &[&str]); 7] = [
     ("geometry", "geometry", &[]),
     ("startup", "startup", &[]),
     ("protocol", "protocol", &["geometry"]),
-    ("recon", "learner-node/recon", &["geometry", "protocol"]),
+    ("pictures", "pictures", &["protocol"]),
+    (
+        "recon",
+        "learner-node/recon",
+        &["geometry", "protocol", "pictures"],
+    ),
     (
         "control-node",
         "control-node",
-        &["geometry", "protocol", "startup"],
+        &["geometry", "protocol", "startup", "pictures"],
     ),
     (
         "learner-node",
         "learner-node",
-        &["geometry", "protocol", "startup", "recon"],
+        &["geometry", "protocol", "startup", "pictures", "recon"],
     ),
 ];
 
