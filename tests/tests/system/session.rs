@@ -238,6 +238,40 @@ fn config_show_prints_effective_defaults() {
     );
 }
 
+#[test]
+fn config_reference_writes_into_its_block_and_config_schema_is_json_schema() {
+    let dir = tempdir("cfgref");
+    let doc = dir.join("configuration.md");
+    std::fs::write(
+        &doc,
+        "intro\n<!-- begin learner-node -->\nold\n<!-- end learner-node -->\nafter\n",
+    )
+    .unwrap();
+    let mut l = Command::new(bin("learner-node"));
+    l.args(["config", "reference", "--into"]).arg(&doc);
+    let (status, out) = Proc::spawn(l).finish(Duration::from_secs(10));
+    assert!(status.success(), "{out}");
+    let text = std::fs::read_to_string(&doc).unwrap();
+    assert!(text.starts_with("intro\n<!-- begin learner-node -->\n| key | default | meaning |"));
+    assert!(text.ends_with("<!-- end learner-node -->\nafter\n") && !text.contains("\nold\n"));
+    assert!(text.contains("| `session.steps` | `10` |"), "{text}");
+    // A file without the block is refused, naming the block, and left as it was.
+    let mut c = Command::new(bin("control-node"));
+    c.args(["config", "reference", "--into"]).arg(&doc);
+    let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
+    assert!(!status.success() && out.contains("<!-- begin control-node -->"), "{out}");
+    assert_eq!(std::fs::read_to_string(&doc).unwrap(), text);
+
+    let mut c = Command::new(bin("control-node"));
+    c.args(["config", "schema"]);
+    let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
+    assert!(status.success(), "{out}");
+    let schema: serde_json::Value = serde_json::from_str(&out).expect("config schema prints JSON");
+    assert!(schema["$schema"].as_str().unwrap_or("").contains("json-schema.org"), "{out}");
+    assert!(schema["properties"]["viewpoints"].is_object(), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Real-time motion, so the session is mid-flight when we interfere.
 fn slow_control_config(dir: &std::path::Path) -> std::path::PathBuf {
     small_control_config(dir, 1.0)
