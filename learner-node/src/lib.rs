@@ -3,7 +3,7 @@
 //! touches the arm only through a [`protocol::ControlClient`].
 //!
 //! It may import `geometry`, `protocol`, `startup` and its own `recon`
-//! crate, never `control-node` (a dev-dependency for its tests and benches
+//! and `store` crates, never `control-node` (a dev-dependency for its tests and benches
 //! only, which make cells) or `test-support`.
 
 // Kernels index channels and corners by number, as the maths does.
@@ -12,6 +12,8 @@
 // The reconstruction library and its image helpers, under the
 // paths the learner's modules name them by.
 pub use recon::{self, imageio, metrics};
+// The preference store, under the path the learner's modules name it by.
+pub use store;
 
 pub mod alive;
 pub mod cache;
@@ -35,6 +37,5 @@ pub mod roi;
 pub mod scene;
 pub mod session;
 pub mod stats;
-pub mod store;
 pub mod table;
 pub mod web;

@@ -21,15 +21,8 @@ pub mod segment;
 
 use serde::{Deserialize, Serialize};
 
-/// One click on an image, pixel coordinates with the corner at 0 (a pixel's
-/// centre is at +0.5), as the page and the MCAP record it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Click {
-    pub x: f64,
-    pub y: f64,
-    /// `true`: inside a region of interest; `false`: not.
-    pub positive: bool,
-}
+/// One click on an image: the store keeps the inspector's marks, so the type is its.
+pub use store::Click;
 
 /// Where the session's ROI masks come from.
 #[derive(

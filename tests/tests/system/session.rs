@@ -259,7 +259,10 @@ fn config_reference_writes_into_its_block_and_config_schema_is_json_schema() {
     let mut c = Command::new(bin("control-node"));
     c.args(["config", "reference", "--into"]).arg(&doc);
     let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
-    assert!(!status.success() && out.contains("<!-- begin control-node -->"), "{out}");
+    assert!(
+        !status.success() && out.contains("<!-- begin control-node -->"),
+        "{out}"
+    );
     assert_eq!(std::fs::read_to_string(&doc).unwrap(), text);
 
     let mut c = Command::new(bin("control-node"));
@@ -267,7 +270,13 @@ fn config_reference_writes_into_its_block_and_config_schema_is_json_schema() {
     let (status, out) = Proc::spawn(c).finish(Duration::from_secs(10));
     assert!(status.success(), "{out}");
     let schema: serde_json::Value = serde_json::from_str(&out).expect("config schema prints JSON");
-    assert!(schema["$schema"].as_str().unwrap_or("").contains("json-schema.org"), "{out}");
+    assert!(
+        schema["$schema"]
+            .as_str()
+            .unwrap_or("")
+            .contains("json-schema.org"),
+        "{out}"
+    );
     assert!(schema["properties"]["viewpoints"].is_object(), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -20,7 +20,7 @@ type Module = Vec<String>;
 
 /// The shipped crates, bottom layer first, with the PrefView crates each
 /// may depend on (the README's crate graph).
-const SHIPPED: [(&str, &str, &[&str]); 7] = [
+const SHIPPED: [(&str, &str, &[&str]); 8] = [
     ("geometry", "geometry", &[]),
     ("startup", "startup", &[]),
     ("protocol", "protocol", &["geometry"]),
@@ -30,6 +30,7 @@ const SHIPPED: [(&str, &str, &[&str]); 7] = [
         "learner-node/recon",
         &["geometry", "protocol", "pictures"],
     ),
+    ("store", "learner-node/store", &["recon"]),
     (
         "control-node",
         "control-node",
@@ -38,7 +39,9 @@ const SHIPPED: [(&str, &str, &[&str]); 7] = [
     (
         "learner-node",
         "learner-node",
-        &["geometry", "protocol", "startup", "pictures", "recon"],
+        &[
+            "geometry", "protocol", "startup", "pictures", "recon", "store",
+        ],
     ),
 ];
 

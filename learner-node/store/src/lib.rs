@@ -1,10 +1,29 @@
-//! The preference store: SQLite in WAL mode with synchronous=FULL, so every
-//! answer is on disk before it is acknowledged or used.
+//! The preference store: what the operator and the session must not lose —
+//! the segments and their scores, the questions asked, the operator's
+//! answers (preferences) and the inspector's ROI marks ([`Click`]s) — in
+//! SQLite with WAL and synchronous=FULL, so every answer is on disk before it
+//! is acknowledged or used, and a repeated answer (same idempotency key) is
+//! stored once.
+//!
+//! It may import `recon` (for the image [`Scores`] a segment is kept with)
+//! and nothing else of PrefView: no configuration, session, page or
+//! recording; those import it.
 
 use std::path::{Path, PathBuf};
 
+pub use recon::metrics::Scores;
 use rusqlite::{params, Connection, OptionalExtension};
 use serde::{Deserialize, Serialize};
+
+/// One click on an image, pixel coordinates with the corner at 0 (a pixel's
+/// centre is at +0.5), as the page and the MCAP record it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Click {
+    pub x: f64,
+    pub y: f64,
+    /// `true`: inside a region of interest; `false`: not.
+    pub positive: bool,
+}
 
 /// A store error, naming the file.
 #[derive(Debug, thiserror::Error)]
@@ -37,7 +56,7 @@ pub struct Segment {
     /// Saved reconstruction.
     pub model_path: Option<String>,
     /// Mean scores at the evaluation viewpoints (`psnr`, `ssim`, `roi_psnr`, `roi_ssim`).
-    pub scores: Option<crate::metrics::Scores>,
+    pub scores: Option<Scores>,
 }
 
 /// One stored answer: which of two segments the operator preferred.
@@ -208,7 +227,7 @@ impl Store {
         &self,
         id: i64,
         model_path: &str,
-        scores: &crate::metrics::Scores,
+        scores: &Scores,
     ) -> Result<(), StoreError> {
         self.conn
             .execute(
@@ -462,7 +481,7 @@ impl Store {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StoredMark {
     pub viewpoint: u32,
-    pub clicks: Vec<crate::roi::Click>,
+    pub clicks: Vec<Click>,
     /// Who marked (`synthetic`, `file`, `web`).
     pub operator: String,
     /// Unix seconds.
@@ -511,7 +530,7 @@ impl Store {
     pub fn put_mark(
         &mut self,
         viewpoint: u32,
-        clicks: &[crate::roi::Click],
+        clicks: &[Click],
         operator: &str,
         key: &str,
     ) -> Result<MarkOutcome, StoreError> {
@@ -665,7 +684,6 @@ mod tests {
 
     #[test]
     fn marks_are_stored_once_per_key_replaced_by_a_new_key_and_survive_reopening() {
-        use crate::roi::Click;
         let path = tmp("marks");
         let mut s = Store::open(&path).unwrap();
         let a = [Click {
