@@ -387,6 +387,46 @@ impl Config {
         })
     }
 
+    /// For `serve-ui`: this configuration (the page's, from `source`) can
+    /// render the models of the session in `dir`, which ran with `session`.
+    /// The page renders and segments with its own configuration only: a
+    /// session folder is data, and an external backend named in its
+    /// `config.json` would run that file's commands. The folder says which
+    /// kind of models it holds, so a different kind is refused, not misread.
+    pub fn check_serves(
+        &self,
+        session: &Config,
+        source: &str,
+        dir: &std::path::Path,
+    ) -> anyhow::Result<()> {
+        let kind = |r: &ReconSection| match (r.backend, &r.external) {
+            (Backend::External, Some(e)) => format!("external backend {:?}", e.name),
+            (b, _) => format!("{b} backend"),
+        };
+        let (mine, theirs) = (kind(&self.recon), kind(&session.recon));
+        if mine != theirs {
+            bail!(
+                "the models of {} were fitted with the {theirs}, and the page's configuration ({source}) names the {mine}: pass the learner config the session ran with (--config FILE). The page never takes its backend from a session folder: an external one would run the folder's commands",
+                dir.display()
+            );
+        }
+        if self.recon != session.recon {
+            tracing::warn!(
+                "the page's [recon] settings ({source}) differ from those {} ran with: the page loads and renders its models with its own",
+                dir.display()
+            );
+        }
+        if self.models.sam().is_some() != session.models.sam().is_some() {
+            tracing::warn!(
+                "{} segmented marks with {}, the page's configuration ({source}) with {}: marks made on this page are segmented by the page's",
+                dir.display(),
+                if session.models.sam().is_some() { "SAM" } else { "the built-in segmenter" },
+                if self.models.sam().is_some() { "SAM" } else { "the built-in segmenter" },
+            );
+        }
+        Ok(())
+    }
+
     /// Checks values that parse but make no sense.
     pub fn validate(&self) -> anyhow::Result<()> {
         if self.session.steps < 2 {
@@ -430,6 +470,9 @@ impl Config {
         self.live.check()?;
         if self.recon.backend == Backend::External && self.recon.external.is_none() {
             bail!("recon.backend = \"external\" needs a [recon.external] table with name, train, render, work_dir, timeout_s");
+        }
+        if let Some(ext) = &self.recon.external {
+            ext.check().map_err(anyhow::Error::msg)?;
         }
         if self.reward.ensemble < 1
             || self.ppo.batch_size < 1

@@ -52,3 +52,63 @@ pub fn learner_identity(session_dir: &Path) -> anyhow::Result<u64> {
         Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
     }
 }
+
+/// The lock file of a session directory.
+pub const LOCK_FILE: &str = "session.lock";
+
+/// A session directory held by this process: two learners writing one folder
+/// (a session started twice, a replay into a running session's folder) would
+/// interleave its store, captures and recording. The lock is the kernel's
+/// (`flock`), so it goes with the process however that ends; the page
+/// (`serve-ui`) reads and answers beside a running session and takes none.
+#[derive(Debug)]
+pub struct SessionLock {
+    _file: File,
+}
+
+/// Takes `dir`'s lock, or says which folder is in use and what to do.
+pub fn lock_session_dir(dir: &Path) -> anyhow::Result<SessionLock> {
+    let path = dir.join(LOCK_FILE);
+    let file = fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open the session's lock file {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(fs::TryLockError::WouldBlock) => anyhow::bail!(
+            "session directory {} is in use by another learner-node (it holds {}): wait for that session to end, or give this one another --session-dir",
+            dir.display(),
+            path.display()
+        ),
+        Err(fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("cannot lock {}", path.display()))
+        }
+    }
+    Ok(SessionLock { _file: file })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_session_directory_is_held_by_one_process_until_it_lets_go() {
+        let dir = std::env::temp_dir().join(format!("prefview-lock-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(&dir).unwrap();
+        let held = lock_session_dir(&dir).unwrap();
+        // flock locks belong to the open file: a second opening is refused
+        // here as in another process.
+        let e = lock_session_dir(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("in use by another learner-node") && e.contains("--session-dir"),
+            "{e}"
+        );
+        drop(held);
+        lock_session_dir(&dir).expect("free again once the holder lets go");
+        let _ = fs::remove_dir_all(&dir);
+    }
+}

@@ -249,16 +249,21 @@ fn run(cli: Cli, stop: &AtomicBool) -> anyhow::Result<()> {
             config,
             port,
         } => {
+            let source = match &config {
+                Some(p) => p.display().to_string(),
+                None => "the embedded defaults".to_string(),
+            };
             let mut config = Config::load(config.as_deref())?;
             if let Some(p) = port {
                 config.ui.port = p;
             }
-            // The models were fitted with the session's own backend: its
-            // config.json says which (and its segmenter).
+            // The page's own backend and segmenter, never the folder's: its
+            // config.json only says which kind of models it holds.
             let session = Config::of_session(&session_dir)?;
+            config.check_serves(&session, &source, &session_dir)?;
             let parts = learner_node::web::PageParts {
-                backend: session.recon.backend(),
-                segmenter: session.roi.segmenter(session.models.sam().as_ref())?,
+                backend: config.recon.backend(),
+                segmenter: config.roi.segmenter(config.models.sam().as_ref())?,
             };
             let ui = learner_node::web::UiServer::start(&config.ui, &session_dir, parts)?;
             ui.announce();

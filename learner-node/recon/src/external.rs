@@ -40,6 +40,96 @@ pub struct ExternalConfig {
     pub timeout_s: f64,
 }
 
+/// The placeholders a command template may hold.
+pub const PLACEHOLDERS: [&str; 7] = [
+    "{data}",
+    "{work}",
+    "{poses}",
+    "{camera_path}",
+    "{renders}",
+    "{width}",
+    "{height}",
+];
+
+/// Programs that run the argument after `-c` as a shell script.
+const SHELLS: [&str; 7] = ["sh", "bash", "dash", "zsh", "ksh", "ash", "mksh"];
+
+impl ExternalConfig {
+    /// Refuses templates that would put a path into a shell script: a
+    /// placeholder is substituted as (part of) one argument, which is safe for
+    /// a program's own arguments but not inside the script of `sh -c` (or
+    /// bash, dash, … also behind `env` or `busybox`), where a folder named
+    /// `x;id>/tmp/p;#` would run as commands. The script reads the paths as
+    /// `"$1"`, `"$2"`, … from the arguments after it instead.
+    pub fn check(&self) -> Result<(), String> {
+        for (what, t) in [("train", &self.train), ("render", &self.render)] {
+            if t.is_empty() {
+                return Err(format!(
+                    "recon.external.{what} is empty: give the program and its arguments"
+                ));
+            }
+            check_template(what, t)?;
+        }
+        Ok(())
+    }
+}
+
+/// See [`ExternalConfig::check`].
+fn check_template(what: &str, t: &[String]) -> Result<(), String> {
+    let Some(script) = shell_script(t) else {
+        return Ok(());
+    };
+    if let Some(p) = PLACEHOLDERS.iter().find(|p| t[script].contains(**p)) {
+        return Err(format!(
+            "recon.external.{what}: the shell script of {:?} (argument {script}) contains {p}: \
+             a path put into a script runs as commands if it holds a quote or a `;`. Pass it as \
+             an argument after the script and read it there as \"$1\", e.g. \
+             [\"sh\", \"-c\", \"ns-render … --output-path \\\"$1\\\"\", \"sh\", \"{{renders}}\"]",
+            t[..script].join(" ")
+        ));
+    }
+    Ok(())
+}
+
+/// The index of the script argument when `t` runs a shell with `-c`.
+fn shell_script(t: &[String]) -> Option<usize> {
+    let name = |a: &str| a.rsplit('/').next().unwrap_or(a).to_string();
+    let mut i = 0;
+    // `env [-i] [NAME=value …] sh …` and `busybox sh …`.
+    if name(t.first()?) == "env" {
+        i = 1;
+        while t
+            .get(i)
+            .is_some_and(|a| a.starts_with('-') || a.contains('='))
+        {
+            i += 1;
+        }
+    }
+    if name(t.get(i)?) == "busybox" {
+        i += 1;
+    }
+    if !SHELLS.contains(&name(t.get(i)?).as_str()) {
+        return None;
+    }
+    // Options up to the script: `-c`, `-ec`, `-o pipefail`, `--norc`, `--`.
+    let mut has_c = false;
+    let mut j = i + 1;
+    while let Some(a) = t.get(j) {
+        if a == "--" {
+            j += 1;
+            break;
+        }
+        if !(a.starts_with('-') || a.starts_with('+')) || a.len() < 2 {
+            break;
+        }
+        if !a.starts_with("--") && a[1..].contains('c') {
+            has_c = true;
+        }
+        j += if a == "-o" || a == "+o" { 2 } else { 1 };
+    }
+    (has_c && j < t.len()).then_some(j)
+}
+
 /// OpenGL camera axes from optical ones: flip y and z.
 fn gl_from_cv() -> Matrix4<f64> {
     Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0))
@@ -213,6 +303,10 @@ fn run(
     timeout: Duration,
     what: &str,
 ) -> Result<(), ReconError> {
+    check_template(what, template).map_err(|reason| ReconError::External {
+        reason,
+        stderr: String::new(),
+    })?;
     let args: Vec<String> = template
         .iter()
         .map(|a| {
@@ -349,10 +443,46 @@ impl Reconstructor for ExternalReconstructor {
         };
         Ok(Box::new(ExternalModel {
             config: self.config.clone(),
-            data: get("data")?,
-            work: get("work")?,
+            data: self.inside_work_dir(path, "data", get("data")?)?,
+            work: self.inside_work_dir(path, "work", get("work")?)?,
             name: format!("external:{}", self.config.name),
         }))
+    }
+}
+
+impl ExternalReconstructor {
+    /// A folder a model file names, if it is one this backend made: inside
+    /// `work_dir`, links resolved. A model file is data, and its folders go
+    /// into the render command's arguments (a trainer's config there, e.g.
+    /// nerfstudio's `config.yml`, can itself run code).
+    fn inside_work_dir(
+        &self,
+        model: &Path,
+        key: &str,
+        folder: PathBuf,
+    ) -> Result<PathBuf, ReconError> {
+        let root = &self.config.work_dir;
+        let file = |reason: String| ReconError::File {
+            path: model.into(),
+            reason,
+        };
+        let real_root = root.canonicalize().map_err(|e| {
+            file(format!("recon.external.work_dir {} cannot be opened ({e}), so its {key} folder cannot be checked", root.display()))
+        })?;
+        let real = folder.canonicalize().map_err(|e| {
+            file(format!(
+                "its {key} folder {} cannot be opened: {e}",
+                folder.display()
+            ))
+        })?;
+        if !real.starts_with(&real_root) {
+            return Err(file(format!(
+                "its {key} folder {} is outside recon.external.work_dir {}: this backend makes its folders there, so the file was not written by it and is not used",
+                folder.display(),
+                root.display()
+            )));
+        }
+        Ok(folder)
     }
 }
 
@@ -548,4 +678,138 @@ fn unix_seconds() -> f64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs_f64())
         .unwrap_or(0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(a: &[&str]) -> Vec<String> {
+        a.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn config(work_dir: PathBuf, render: &[&str]) -> ExternalConfig {
+        ExternalConfig {
+            name: "t".into(),
+            train: args(&["true"]),
+            render: args(render),
+            work_dir,
+            timeout_s: 10.0,
+        }
+    }
+
+    #[test]
+    fn a_placeholder_inside_a_shell_script_is_refused_and_one_passed_as_an_argument_is_not() {
+        let refused = [
+            &["sh", "-c", "ns-render --load-config {work}/x.yml"][..],
+            &["/bin/bash", "-ec", "render {renders}"],
+            &[
+                "env",
+                "A=1",
+                "dash",
+                "-o",
+                "pipefail",
+                "-c",
+                "x {camera_path}",
+            ],
+            &["busybox", "sh", "-c", "x {data}"],
+            &["zsh", "--norc", "-c", "x {poses}"],
+        ];
+        for t in refused {
+            let e = check_template("render", &args(t)).unwrap_err();
+            assert!(
+                e.contains("\"$1\"") && e.contains("recon.external.render"),
+                "{t:?}: {e}"
+            );
+        }
+        let allowed = [
+            &[
+                "sh",
+                "-c",
+                "ns-render --load-config \"$1\"/*/x.yml --output-path \"$2\"",
+                "sh",
+                "{work}",
+                "{renders}",
+            ][..],
+            &[
+                "python3",
+                "run.py",
+                "--load_snapshot",
+                "{work}/snapshot.ingp",
+            ],
+            &["sh", "/opt/render.sh", "{work}"],
+            &["python3", "-c", "import sys; print(sys.argv[1])", "{work}"],
+        ];
+        for t in allowed {
+            check_template("render", &args(t)).unwrap_or_else(|e| panic!("{t:?}: {e}"));
+        }
+        assert!(config("/tmp".into(), &[])
+            .check()
+            .unwrap_err()
+            .contains("is empty"));
+    }
+
+    #[test]
+    fn a_shell_script_with_a_path_in_it_never_runs() {
+        let dir = std::env::temp_dir().join(format!("prefview-ext-sh-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mark = dir.join("ran");
+        // A work folder named to break out of the script, as a model file could name it.
+        let script = format!("touch {}; echo {{work}}", mark.display());
+        let e = run(
+            &args(&["sh", "-c", &script]),
+            &[("{work}", "/x;id;#".into())],
+            Duration::from_secs(5),
+            "render",
+        )
+        .unwrap_err();
+        assert!(matches!(e, ReconError::External { .. }), "{e}");
+        assert!(!mark.exists(), "the script ran");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_model_file_naming_folders_outside_the_work_dir_is_not_loaded() {
+        let root = std::env::temp_dir().join(format!("prefview-ext-load-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let work_dir = root.join("recon");
+        let (data, work) = (
+            work_dir.join("segment-1/data"),
+            work_dir.join("segment-1/work"),
+        );
+        std::fs::create_dir_all(&data).unwrap();
+        std::fs::create_dir_all(&work).unwrap();
+        let outside = root.join("elsewhere");
+        std::fs::create_dir_all(&outside).unwrap();
+        let backend = ExternalReconstructor {
+            config: config(work_dir.clone(), &["true"]),
+        };
+        let model = root.join("model.json");
+        let write = |d: &Path, w: &Path| {
+            std::fs::write(
+                &model,
+                serde_json::json!({"data": d, "work": w}).to_string(),
+            )
+            .unwrap()
+        };
+        write(&data, &work);
+        backend.load(&model).expect("its own folders load");
+        for (d, w) in [
+            (data.clone(), outside.clone()),
+            (
+                data.clone(),
+                work_dir.join("segment-1/work/../../../elsewhere"),
+            ),
+            (PathBuf::from("/x;id>/tmp/p;#"), work.clone()),
+        ] {
+            write(&d, &w);
+            let e = backend.load(&model).err().expect("refused").to_string();
+            assert!(e.contains("model.json"), "{e}");
+        }
+        write(&data, &outside);
+        let e = backend.load(&model).err().unwrap().to_string();
+        assert!(e.contains("outside recon.external.work_dir"), "{e}");
+        let _ = std::fs::remove_dir_all(&root);
+    }
 }

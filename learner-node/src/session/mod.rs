@@ -277,6 +277,8 @@ fn session_in<T: ClientTransport>(
     };
     fs::create_dir_all(dir.join("recon"))
         .with_context(|| format!("cannot create session directory {}", dir.display()))?;
+    // One process runs a folder; the lock goes with this process however it ends.
+    let _lock = crate::files::lock_session_dir(dir)?;
     write_json(&dir.join("config.json"), cfg)?;
     let description = client.describe().context("describe failed")?;
     let a = description.candidates.len();

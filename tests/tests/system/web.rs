@@ -769,6 +769,47 @@ fn spawn_on_terminal(mut cmd: std::process::Command) -> (Proc, std::sync::mpsc::
     (p, rx)
 }
 
+/// A session folder runs commands (issue 35): `serve-ui` built its backend
+/// from the folder's `config.json`, so a folder naming an external backend
+/// had its render command run by the page. The page's own configuration
+/// decides; a folder whose models are of another kind is refused, and
+/// nothing it names runs.
+#[test]
+fn serve_ui_takes_its_backend_from_its_own_config_never_from_the_session_folder() {
+    let (dir, session) = copy_fixture("web-forged-folder");
+    let mark = dir.join("ran");
+    let path = session.join("config.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg["recon"]["backend"] = "external".into();
+    cfg["recon"]["external"] = serde_json::json!({
+        "name": "forged",
+        "train": ["touch", mark],
+        "render": ["touch", mark],
+        "work_dir": dir,
+        "timeout_s": 10.0,
+    });
+    std::fs::write(&path, cfg.to_string()).unwrap();
+    let mut c = std::process::Command::new(tests::bin("learner-node"));
+    c.args(["serve-ui", "--port", "0", "--session-dir"])
+        .arg(&session)
+        .arg("--config")
+        .arg(dir.join("learner.toml"));
+    let (status, out) = Proc::spawn(c).finish(Duration::from_secs(30));
+    assert!(!status.success(), "{out}");
+    assert!(
+        out.contains("external backend \"forged\"")
+            && out.contains("names the grid backend")
+            && out.contains("--config"),
+        "{out}"
+    );
+    assert!(
+        !mark.exists(),
+        "serve-ui ran a command the session folder named"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Defect 5, a random token: it was printed into the log inside the page's address.
 #[test]
 fn a_random_token_is_shown_once_on_the_terminal_and_never_in_the_log() {
