@@ -312,12 +312,17 @@ fn configured_token(cfg: &UiConfig) -> anyhow::Result<Option<String>> {
     let Some(file) = &cfg.token_file else {
         return Ok(None);
     };
-    let text = std::fs::read_to_string(file).with_context(|| {
-        format!(
-            "ui.token_file {} cannot be read; create it with e.g. `openssl rand -hex 16 > {}` (mode 600)",
-            file.display(),
-            file.display()
-        )
+    let f = file.display();
+    let text = protocol::auth::read_private(file).map_err(|e| match e {
+        protocol::auth::Private::Read(e) => anyhow::anyhow!(
+            "ui.token_file {f} cannot be read ({e}); create it with e.g. `(umask 077; openssl rand -hex 16 > {f})`"
+        ),
+        protocol::auth::Private::Shared { who, mode } => anyhow::anyhow!(
+            "ui.token_file {f} can be read by {who} (mode {mode:o}): run `chmod 600 {f}` (whoever reads it may answer for the operator)"
+        ),
+        protocol::auth::Private::Owner { owner, me } => anyhow::anyhow!(
+            "ui.token_file {f} belongs to user {owner}, not to this user ({me}) or root: whoever owns it can change the token; `chown` it to the learner's user"
+        ),
     })?;
     let token = text.lines().next().unwrap_or("").trim();
     if token.len() < 16 {
@@ -892,6 +897,31 @@ mod tests {
     use nalgebra::Vector3;
 
     #[test]
+    fn a_token_file_others_may_read_is_refused_naming_the_fix() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("prefview-token-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("ui-token");
+        std::fs::write(&file, "0123456789abcdef0123\n").unwrap();
+        let cfg = UiConfig {
+            token_file: Some(file.clone()),
+            ..UiConfig::default()
+        };
+        for (mode, who) in [(0o644, "everyone"), (0o640, "its group")] {
+            std::fs::set_permissions(&file, std::fs::Permissions::from_mode(mode)).unwrap();
+            let e = configured_token(&cfg).unwrap_err().to_string();
+            assert!(e.contains(who) && e.contains("chmod 600"), "{e}");
+        }
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
+        assert_eq!(
+            configured_token(&cfg).unwrap().as_deref(),
+            Some("0123456789abcdef0123")
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn orbit_round_trips_and_looks_at_the_target() {
         let target = Point3::new(0.4, 0.1, 0.05);
         let pose = orbit_pose(target, 30.0, 50.0, 0.35);
@@ -1077,6 +1107,8 @@ mod tests {
             "{err}"
         );
         std::fs::write(&file, "short\n").unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
         let err = configured_token(&cfg).unwrap_err().to_string();
         assert!(
             err.contains("5 characters") && err.contains("at least 16"),

@@ -25,7 +25,8 @@
 //! starts a comment). The first signs; any verifies. Rotation: put the new
 //! key first and the old one second on the control node, restart it, give
 //! the learner the new key, then remove the old one. Files readable by the
-//! group or others are refused.
+//! group or others, or owned by another user than the node's or root, are
+//! refused ([`read_private`], checked on the opened file).
 
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -56,6 +57,8 @@ pub enum KeyError {
         who: &'static str,
         mode: u32,
     },
+    #[error("the cell key file {path} belongs to user {owner}, not to this user ({me}) or root: whoever owns it can change the key; `chown` it, or make one with `control-node keygen --out {path}`")]
+    Owner { path: PathBuf, owner: u32, me: u32 },
     #[error("the cell key file {path}, line {line}: {reason}")]
     Format {
         path: PathBuf,
@@ -69,6 +72,49 @@ pub enum KeyError {
         path: PathBuf,
         source: std::io::Error,
     },
+}
+
+/// Why a secret file (a cell key, the page's token) is not used.
+#[derive(Debug)]
+pub enum Private {
+    /// It cannot be opened or read.
+    Read(std::io::Error),
+    /// The group or everyone may read it.
+    Shared { who: &'static str, mode: u32 },
+    /// Another user (not root) owns it, and so may change it.
+    Owner { owner: u32, me: u32 },
+}
+
+/// Reads a secret file: mode and owner are checked on the opened file
+/// (`fstat` of the descriptor that is then read), so the file read is the
+/// file checked, even if its path is swapped meanwhile. Refused when its
+/// group or others may read it, or when a user other than this one or root
+/// owns it.
+pub fn read_private(path: &Path) -> Result<String, Private> {
+    use std::io::Read;
+    use std::os::unix::fs::MetadataExt;
+    let mut file = std::fs::File::open(path).map_err(Private::Read)?;
+    let meta = file.metadata().map_err(Private::Read)?;
+    let mode = meta.mode() & 0o777;
+    if mode & 0o077 != 0 {
+        let who = if mode & 0o007 != 0 {
+            "everyone"
+        } else {
+            "its group"
+        };
+        return Err(Private::Shared { who, mode });
+    }
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if meta.uid() != me && meta.uid() != 0 {
+        return Err(Private::Owner {
+            owner: meta.uid(),
+            me,
+        });
+    }
+    let mut text = String::new();
+    file.read_to_string(&mut text).map_err(Private::Read)?;
+    Ok(text)
 }
 
 /// The cell's keys: the first signs, any verifies.
@@ -89,27 +135,26 @@ impl std::fmt::Debug for CellKeys {
 }
 
 impl CellKeys {
-    /// Reads `path`, refusing it when the group or others may read it.
+    /// Reads `path`, refusing it when the group or others may read it or
+    /// another user owns it ([`read_private`]).
     pub fn load(path: &Path) -> Result<Self, KeyError> {
-        use std::os::unix::fs::PermissionsExt;
-        let read = |source| KeyError::Read {
-            path: path.into(),
-            source,
-        };
-        let meta = std::fs::metadata(path).map_err(read)?;
-        let mode = meta.permissions().mode() & 0o777;
-        if mode & 0o077 != 0 {
-            return Err(KeyError::Permissions {
-                path: path.into(),
-                who: if mode & 0o007 != 0 {
-                    "everyone"
-                } else {
-                    "its group"
-                },
+        let path_buf = || path.to_path_buf();
+        let text = read_private(path).map_err(|e| match e {
+            Private::Read(source) => KeyError::Read {
+                path: path_buf(),
+                source,
+            },
+            Private::Shared { who, mode } => KeyError::Permissions {
+                path: path_buf(),
+                who,
                 mode,
-            });
-        }
-        let text = std::fs::read_to_string(path).map_err(read)?;
+            },
+            Private::Owner { owner, me } => KeyError::Owner {
+                path: path_buf(),
+                owner,
+                me,
+            },
+        })?;
         Self::parse(&text, path)
     }
 
@@ -353,6 +398,40 @@ mod tests {
         assert!(both.verify(1, &f, &keys(K1).sign(1, &f)));
         assert!(both.verify(1, &f, &keys(K2).sign(1, &f)));
         assert_eq!(both.sign(1, &f), keys(K2).sign(1, &f));
+    }
+
+    #[test]
+    fn a_key_file_another_user_owns_is_refused_and_the_checks_are_of_the_file_read() {
+        let dir = std::env::temp_dir().join(format!("prefview-auth-owner-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("cell.key");
+        CellKeys::generate(&path).unwrap();
+        assert!(read_private(&path).unwrap().contains("PrefView cell key"));
+        // A link to the key reads the key, and is judged by the key's mode.
+        let link = dir.join("link.key");
+        std::os::unix::fs::symlink(&path, &link).unwrap();
+        CellKeys::load(&link).expect("a link to a private key");
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } == 0 {
+            // As root the test can give the file away: to a user who is not
+            // this one (root) and not root.
+            std::os::unix::fs::chown(&path, Some(4242), None).unwrap();
+            let e = CellKeys::load(&path).unwrap_err().to_string();
+            assert!(
+                e.contains("belongs to user 4242") && e.contains("chown"),
+                "{e}"
+            );
+            assert!(matches!(
+                read_private(&link),
+                Err(Private::Owner { owner: 4242, .. })
+            ));
+        } else {
+            // Not root: a file of this user's passes, and root's would too;
+            // the refusal is checked where the tests run as root (CI).
+            assert!(read_private(&path).is_ok());
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -70,7 +70,10 @@ fn bad(msg: String) -> std::io::Error {
 /// Reads a 3DGS PLY (binary little-endian, float properties), and the
 /// background colour where PrefView wrote one.
 pub fn read(path: &Path) -> std::io::Result<(Vec<Gaussian>, Option<[f32; 3]>)> {
-    let mut r = BufReader::new(std::fs::File::open(path)?);
+    let file = std::fs::File::open(path)?;
+    let len = file.metadata()?.len();
+    let mut r = BufReader::new(file);
+    let mut header = 0u64;
     let mut line = String::new();
     let mut names: Vec<String> = Vec::new();
     let mut count: Option<usize> = None;
@@ -78,9 +81,11 @@ pub fn read(path: &Path) -> std::io::Result<(Vec<Gaussian>, Option<[f32; 3]>)> {
     let mut background = None;
     loop {
         line.clear();
-        if r.read_line(&mut line)? == 0 {
+        let got = r.read_line(&mut line)?;
+        if got == 0 {
             return Err(bad("the header has no end_header line".into()));
         }
+        header += got as u64;
         let l = line.trim_end();
         if first {
             if l != "ply" {
@@ -156,6 +161,14 @@ pub fn read(path: &Path) -> std::io::Result<(Vec<Gaussian>, Option<[f32; 3]>)> {
         }
     }
     let stride = names.len() * 4;
+    // The count is the file's word: bound it by the bytes that follow the
+    // header before anything is allocated for it.
+    let body = len.saturating_sub(header);
+    if (n as u128) * (stride as u128) > body as u128 {
+        return Err(bad(format!(
+            "the header says {n} vertices of {stride} bytes, but the file holds {body} bytes after its header: it is cut short or its vertex count is wrong"
+        )));
+    }
     let mut buf = vec![0u8; stride];
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
@@ -179,4 +192,42 @@ pub fn read(path: &Path) -> std::io::Result<(Vec<Gaussian>, Option<[f32; 3]>)> {
         out.push(g);
     }
     Ok((out, background))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_vertex_count_the_file_cannot_hold_is_refused_before_anything_is_allocated() {
+        let dir = std::env::temp_dir().join(format!("prefview-ply-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("g.ply");
+        let mut g: Gaussian = [0.0; P];
+        g[ROT] = 1.0;
+        write(&path, &[g, g], [0.5; 3]).unwrap();
+        assert_eq!(read(&path).unwrap().0.len(), 2);
+        let bytes = std::fs::read(&path).unwrap();
+        let end = b"end_header\n";
+        let at = bytes.windows(end.len()).position(|w| w == end).unwrap() + end.len();
+        let header = std::str::from_utf8(&bytes[..at]).unwrap();
+        assert!(header.contains("element vertex 2\n"), "{header}");
+        // A count of 10^15 in a file of two vertices: refused, not a
+        // petabyte's allocation.
+        let mut forged = header
+            .replacen("element vertex 2\n", "element vertex 1000000000000000\n", 1)
+            .into_bytes();
+        forged.extend_from_slice(&bytes[at..]);
+        std::fs::write(&path, &forged).unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("1000000000000000 vertices") && e.contains("cut short"),
+            "{e}"
+        );
+        // One byte short of its second vertex: refused the same way.
+        std::fs::write(&path, &bytes[..bytes.len() - 1]).unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(e.contains("2 vertices") && e.contains("cut short"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

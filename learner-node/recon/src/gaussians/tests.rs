@@ -226,7 +226,7 @@ fn fit_is_deterministic_and_round_trips_through_its_ply() {
     );
     std::fs::write(&path, &text[..text.len() - 10]).unwrap();
     let e = b.load(&path).err().unwrap().to_string();
-    assert!(e.contains("ends at vertex"), "{e}");
+    assert!(e.contains("m.ply") && e.contains("cut short"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
