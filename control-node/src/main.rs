@@ -181,8 +181,12 @@ enum ConfigAction {
 
 fn main() {
     startup::tune_allocator();
+    let open_files = startup::raise_open_file_limit();
     let cli = Cli::parse();
     startup::init_logging(cli.verbose);
+    if let Some((before, now)) = open_files {
+        tracing::debug!("open files: soft limit {now} (was {before})");
+    }
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(2);

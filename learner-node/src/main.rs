@@ -193,8 +193,12 @@ enum ConfigAction {
 
 fn main() {
     startup::tune_allocator();
+    let open_files = startup::raise_open_file_limit();
     let cli = Cli::parse();
     startup::init_logging(cli.verbose);
+    if let Some((before, now)) = open_files {
+        tracing::debug!("open files: soft limit {now} (was {before})");
+    }
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)) {

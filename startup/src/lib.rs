@@ -61,6 +61,37 @@ pub fn tune_allocator() {
     }
 }
 
+/// Raises the soft limit on open files to the hard one, and returns both
+/// (soft before, soft now), or `None` where the limit cannot be read.
+///
+/// A node holds a descriptor per iceoryx2 port and event, per DDS socket,
+/// per page connection and per open recording; many systems start
+/// processes with a soft limit of 1,024 under a hard one of 524,288, so a
+/// busy page or a long soak would meet "too many open files" long before
+/// the system's limit. The hard limit stays what the administrator set
+/// (`LimitNOFILE=` in the systemd units, `ulimits` in compose). Call it at
+/// the start of `main`.
+pub fn raise_open_file_limit() -> Option<(u64, u64)> {
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit/setrlimit read and write the struct passed; no other preconditions.
+    unsafe {
+        if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) != 0 {
+            return None;
+        }
+        let before = lim.rlim_cur as u64;
+        if lim.rlim_cur < lim.rlim_max {
+            lim.rlim_cur = lim.rlim_max;
+            if libc::setrlimit(libc::RLIMIT_NOFILE, &lim) != 0 {
+                return Some((before, before));
+            }
+        }
+        Some((before, lim.rlim_cur as u64))
+    }
+}
+
 /// Logs to stderr: `info` by default, `-v` debug, `-vv` trace; `RUST_LOG` overrides.
 pub fn init_logging(verbose: u8) {
     let default = match verbose {
@@ -82,4 +113,30 @@ pub fn init_logging(verbose: u8) {
         .with_writer(std::io::stderr)
         .with_target(false)
         .init();
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_open_file_limit_is_raised_to_the_hard_one() {
+        let mut lim = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: reads and writes the struct passed.
+        unsafe {
+            assert_eq!(libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim), 0);
+            // Start from a low soft limit, as many systems do.
+            let low = libc::rlimit {
+                rlim_cur: lim.rlim_max.min(256),
+                rlim_max: lim.rlim_max,
+            };
+            assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &low), 0);
+        }
+        let (before, after) = super::raise_open_file_limit().expect("the limit reads");
+        assert_eq!(before, lim.rlim_max.min(256) as u64);
+        assert_eq!(after, lim.rlim_max as u64, "raised to the hard limit");
+        // Raising again changes nothing.
+        assert_eq!(super::raise_open_file_limit(), Some((after, after)));
+    }
 }
