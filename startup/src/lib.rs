@@ -81,14 +81,14 @@ pub fn raise_open_file_limit() -> Option<(u64, u64)> {
         if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) != 0 {
             return None;
         }
-        let before = lim.rlim_cur as u64;
+        let before = lim.rlim_cur;
         if lim.rlim_cur < lim.rlim_max {
             lim.rlim_cur = lim.rlim_max;
             if libc::setrlimit(libc::RLIMIT_NOFILE, &lim) != 0 {
                 return Some((before, before));
             }
         }
-        Some((before, lim.rlim_cur as u64))
+        Some((before, lim.rlim_cur))
     }
 }
 
@@ -134,8 +134,8 @@ mod tests {
             assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &low), 0);
         }
         let (before, after) = super::raise_open_file_limit().expect("the limit reads");
-        assert_eq!(before, lim.rlim_max.min(256) as u64);
-        assert_eq!(after, lim.rlim_max as u64, "raised to the hard limit");
+        assert_eq!(before, lim.rlim_max.min(256));
+        assert_eq!(after, lim.rlim_max, "raised to the hard limit");
         // Raising again changes nothing.
         assert_eq!(super::raise_open_file_limit(), Some((after, after)));
     }
