@@ -714,6 +714,37 @@ struct Heard {
     beat: Heartbeat,
 }
 
+/// Samples on the heartbeat or reply topic that did not decode: dropped and
+/// counted, never fatal (any peer on the domain can publish on those
+/// topics), and named in the error when no control node is heard at all.
+#[derive(Debug, Default)]
+struct Undecodable {
+    count: u64,
+    last: Option<String>,
+}
+
+impl Undecodable {
+    fn note(&mut self, what: String) {
+        self.count += 1;
+        // Logged at 1, 2, 4, 8, …: a flood does not flood the log.
+        if self.count.is_power_of_two() {
+            tracing::warn!(dropped = self.count, "{what}; dropped");
+        }
+        self.last = Some(what);
+    }
+
+    /// For an error message: "" or "; N samples … did not decode (the last: …)".
+    fn summary(&self) -> String {
+        match &self.last {
+            None => String::new(),
+            Some(last) => format!(
+                "; {} sample(s) on its topics did not decode and were dropped (the last: {last})",
+                self.count
+            ),
+        }
+    }
+}
+
 /// The learner's end: calls the control node's `<ns>/control` service.
 pub struct Ros2Client {
     config: Ros2Config,
@@ -731,6 +762,7 @@ pub struct Ros2Client {
     watch: InterfaceWatch,
     /// Signs each request when the cell has a key.
     keys: Option<Arc<CellKeys>>,
+    undecodable: Undecodable,
 }
 
 impl Ros2Client {
@@ -762,9 +794,10 @@ impl Ros2Client {
                 };
                 return Err(ControlError::Timeout {
                     what: format!(
-                        "a control node's heartbeat on {} in ROS 2 domain {}{why}: is the control node running with the same domain (ROS_DOMAIN_ID) and namespace?",
+                        "a control node's heartbeat on {} in ROS 2 domain {}{why}: is the control node running with the same domain (ROS_DOMAIN_ID) and namespace?{}",
                         config.topic("heartbeat"),
-                        config.domain_id
+                        config.domain_id,
+                        me.undecodable.summary()
                     ),
                     after_ms: wait.as_millis() as u64,
                 });
@@ -848,11 +881,13 @@ impl Ros2Client {
             last: None,
             watch: InterfaceWatch::new(&config.only_networks),
             keys: None,
+            undecodable: Undecodable::default(),
         })
     }
 
     fn drain_heartbeats(&mut self) -> Result<(), ControlError> {
-        loop {
+        // Bounded: a flood on the topic cannot keep the caller here.
+        for _ in 0..4096 {
             match self.heartbeat.take() {
                 Ok(Some((beat, _info))) => {
                     let newer = self.last.as_ref().is_none_or(|s| {
@@ -866,22 +901,16 @@ impl Ros2Client {
                     }
                 }
                 Ok(None) => return Ok(()),
-                Err(e) => {
-                    // RustDDS matches readers and writers by topic name only, so a
-                    // peer of another type gets here: say which one, where we can.
-                    let conflicts = type_conflicts(&self.context, &expected_types(&self.config));
-                    let why = if conflicts.is_empty() {
-                        "a peer with another interface version?".to_string()
-                    } else {
-                        conflicts.join("; ")
-                    };
-                    return Err(ControlError::malformed(format!(
-                        "a message on {} does not decode as {INTERFACE_PACKAGE}/msg/Heartbeat ({why}): {e:?}",
-                        self.config.topic("heartbeat")
-                    )));
-                }
+                // RustDDS matches readers and writers by topic name only, so a
+                // peer of another type gets here, as does anyone's garbage:
+                // dropped, counted, and named if no control node is heard.
+                Err(e) => self.undecodable.note(format!(
+                    "a message on {} does not decode as {INTERFACE_PACKAGE}/msg/Heartbeat (a peer with another interface version, or not a control node): {e:?}",
+                    self.config.topic("heartbeat")
+                )),
             }
         }
+        Ok(())
     }
 
     fn alive(&self) -> bool {
@@ -912,10 +941,11 @@ impl ClientTransport for Ros2Client {
         }
         if !self.alive() {
             return Err(ControlError::peer_gone(format!(
-                "no heartbeat from the control node on {} for {} (stopped, crashed or unreachable) — '{}' not sent",
+                "no heartbeat from the control node on {} for {} (stopped, crashed or unreachable) — '{}' not sent{}",
                 self.config.topic("heartbeat"),
                 self.silent_for(),
-                request.name()
+                request.name(),
+                self.undecodable.summary()
             )));
         }
         let instance = self.last.as_ref().map(|s| s.beat.instance_id);
@@ -957,22 +987,30 @@ impl ClientTransport for Ros2Client {
         let mut poll = Duration::from_micros(100);
         loop {
             match self.replies.take() {
-                Ok(Some((ServiceSample { body: r, .. }, _))) if r.client_id == self.client_id && r.request_id == id => {
+                Ok(Some((ServiceSample { body: r, .. }, _)))
+                    if r.client_id == self.client_id && r.request_id == id =>
+                {
                     return response_from_ros(r, &topic)
                 }
                 Ok(Some(_)) => continue, // another learner's, or a late answer to a timed-out request
                 Ok(None) => {}
+                // Anyone may publish on the reply topic: one sample that does
+                // not decode is not this request's answer; the timeout stands.
                 Err(e) => {
-                    return Err(ControlError::malformed(format!(
-                        "the reply to '{}' on {topic} does not decode as {INTERFACE_PACKAGE}/srv/Control: {e:?} (a control node with another interface version?)",
-                        request.name()
-                    )))
+                    self.undecodable.note(format!(
+                        "a reply on {topic} does not decode as {INTERFACE_PACKAGE}/srv/Control (a control node with another interface version?): {e:?}"
+                    ));
+                    continue;
                 }
             }
             let elapsed = started.elapsed();
             if elapsed >= timeout {
                 return Err(ControlError::Timeout {
-                    what: format!("'{}' on {topic}", request.name()),
+                    what: format!(
+                        "'{}' on {topic}{}",
+                        request.name(),
+                        self.undecodable.summary()
+                    ),
                     after_ms: timeout.as_millis() as u64,
                 });
             }

@@ -645,6 +645,48 @@ fn wrong_interface_type_and_undecodable_messages_are_named_not_hung() {
     );
 }
 
+/// Issue 35: one undecodable sample on the heartbeat topic ended the
+/// learner's call (Malformed), so any peer on the domain could end a
+/// session. A third participant floods the topic with garbage of our type
+/// name at 1 kHz beside a real control node: every call is answered.
+#[test]
+fn garbage_on_the_heartbeat_topic_is_dropped_and_the_calls_go_on() {
+    use protocol::ros2::{Ros2Client, Ros2Config};
+    use protocol::{ControlClient, Timeouts};
+    let config = Ros2Config::loopback(test_ros_domain(), unique_namespace("garbage"));
+    let domain = config.domain_id.to_string();
+    let mut peer = Command::new(bin("conformance-peer"));
+    peer.args(["ros2", &domain, &config.namespace]);
+    let mut peer = Proc::spawn(peer);
+    peer.wait_for_line("ready on", Duration::from_secs(20));
+    let (_node, publisher) = fake_heartbeat_peer(&config, "prefview_interfaces", "Heartbeat");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    let flood = std::thread::spawn(move || {
+        let mut sent = 0u64;
+        while !s2.load(std::sync::atomic::Ordering::Relaxed) {
+            let _ = publisher.publish(Short { x: 1 });
+            sent += 1;
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        sent
+    });
+    // Let the flood match before the learner joins, so it meets it from the start.
+    std::thread::sleep(Duration::from_millis(500));
+    let t =
+        Ros2Client::connect(&config, Duration::from_secs(20)).expect("connects beside the flood");
+    let mut client = ControlClient::new(t, Timeouts::default());
+    for i in 0..20 {
+        client
+            .describe()
+            .unwrap_or_else(|e| panic!("call {i} beside the flood: {e}"));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let sent = flood.join().unwrap();
+    assert!(sent > 500, "the flood sent only {sent} samples");
+}
+
 #[test]
 fn ur_backend_reports_a_protective_stop_as_an_arm_fault_and_recovers() {
     use protocol::ControlError;
