@@ -1,7 +1,8 @@
 //! Reconstruction of a k-capture segment into a 3D scene representation,
 //! and rendering it back at other poses: PrefView's reconstruction library,
 //! usable alone: fit [`View`]s ([`Reconstructor::fit`]), render poses,
-//! save and load a model.
+//! save and load a model (`examples/fit_and_render.rs` does all four on a
+//! scene it ray-traces itself).
 //!
 //! It owns the backends, the image metrics a render is scored by
 //! ([`metrics`]) and PNG reading and writing ([`imageio`]); poses, rays and

@@ -1,7 +1,7 @@
 //! The layout holds: the crates depend on each other only as the crate
 //! graph allows, no shipped crate depends on test support, each opens by
 //! saying what it owns and may import, and no import circle among the files
-//! of any shipped crate.
+//! of any shipped crate; and `recon` is usable alone, its example running.
 //!
 //! A file's imports are the paths in its code (comments, string and char
 //! literals blanked; `#[cfg(test)]` modules cut) that start at `crate::`,
@@ -585,4 +585,35 @@ fn each_crate_opens_saying_what_it_owns_and_may_import_and_the_readme_draws_it()
             "the README's crate graph does not show {member}/"
         );
     }
+}
+
+/// `recon` is a library usable alone: its example (built by `cargo test`
+/// with every crate's examples) fits eight views of a scene it ray-traces
+/// itself, renders a pose none of them saw, and loads the saved model back.
+#[test]
+fn recon_is_usable_alone_and_its_example_fits_renders_and_reloads() {
+    let exe = tests::bin_dir().join("examples/fit_and_render");
+    assert!(
+        exe.exists(),
+        "{} is missing: build it with `cargo build -p recon --example fit_and_render` (cargo test builds it)",
+        exe.display()
+    );
+    let out = std::env::temp_dir().join(format!("prefview-recon-example-{}", std::process::id()));
+    let run = std::process::Command::new(&exe).arg(&out).output().unwrap();
+    let text =
+        String::from_utf8_lossy(&run.stdout).to_string() + &String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{text}");
+    let psnr: f64 = text
+        .split("PSNR ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("no held-out PSNR in {text}"));
+    // The grid on 96x72 views of a 10 mm checker: 22.8 dB when written.
+    assert!(psnr > 20.0, "held-out PSNR {psnr} dB: {text}");
+    assert!(text.contains("loaded it back: the same render"), "{text}");
+    for f in ["model.safetensors", "truth.png", "render.png"] {
+        assert!(out.join(f).exists(), "{f} not written: {text}");
+    }
+    let _ = std::fs::remove_dir_all(&out);
 }
