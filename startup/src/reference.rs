@@ -22,7 +22,7 @@ pub fn markdown<T: schemars::JsonSchema + Serialize + Default>() -> String {
     let root = schema::<T>();
     let defaults = serde_json::to_value(T::default()).expect("a config serialises");
     let mut rows = Vec::new();
-    walk(&root, &root, "", &defaults, None, &mut rows);
+    walk(&root, &root, "", &defaults, None, false, &mut rows);
     rows.sort_by(|a, b| a.0.cmp(&b.0));
     let mut out = String::from("| key | default | meaning |\n|---|---|---|\n");
     for (key, default, meaning) in rows {
@@ -65,23 +65,35 @@ fn is_section(s: &Value) -> bool {
     s.get("properties").is_some_and(Value::is_object)
 }
 
+/// One row per leaf key; `required`: the key has no default inside its
+/// section (an optional table whose keys must all be given when it is).
 fn walk(
     root: &Value,
     s: &Value,
     prefix: &str,
     value: &Value,
     description: Option<&str>,
+    required: bool,
     rows: &mut Vec<(String, String, String)>,
 ) {
     let s = unwrap_option(root, s);
     if !is_section(s) {
         let key = prefix.trim_end_matches('.').to_string();
         let meaning = meaning(root, s, description);
-        rows.push((key, format_default(value), meaning));
+        let default = match value {
+            Value::Null if required => "required in its table".to_string(),
+            v => format_default(v),
+        };
+        rows.push((key, default, meaning));
         return;
     }
     let empty = Map::new();
     let props = s["properties"].as_object().unwrap_or(&empty);
+    let needed: Vec<&str> = s
+        .get("required")
+        .and_then(Value::as_array)
+        .map(|r| r.iter().filter_map(Value::as_str).collect())
+        .unwrap_or_default();
     for (name, p) in props {
         let v = value
             .get(name)
@@ -89,7 +101,8 @@ fn walk(
             .cloned()
             .unwrap_or(Value::Null);
         let d = p.get("description").and_then(Value::as_str);
-        walk(root, p, &format!("{prefix}{name}."), &v, d, rows);
+        let req = needed.contains(&name.as_str());
+        walk(root, p, &format!("{prefix}{name}."), &v, d, req, rows);
     }
 }
 
@@ -326,11 +339,21 @@ mod tests {
         Ur,
     }
 
+    /// An optional table whose keys must all be given when it is.
+    #[derive(Serialize, Deserialize, schemars::JsonSchema)]
+    #[serde(deny_unknown_fields)]
+    struct Extra {
+        /// Its command.
+        command: Vec<String>,
+    }
+
     #[derive(Serialize, Deserialize, schemars::JsonSchema, Default)]
     #[serde(default, deny_unknown_fields)]
     struct Top {
         /// Which backend.
         kind: Kind,
+        /// Absent unless given.
+        extra: Option<Extra>,
         /// The inner section.
         inner: Inner,
         /// A name.
@@ -344,6 +367,7 @@ mod tests {
         assert_eq!(
             rows,
             [
+                "| `extra.command` | required in its table | Its command. |",
                 "| `inner.distance_m` | `[0.1, 0.2]` | Metres \\| and more, on two lines. |",
                 "| `inner.file` | unset | The file, if any. |",
                 "| `inner.rate` | `0.0002` | A rate. |",

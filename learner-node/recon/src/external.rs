@@ -30,9 +30,13 @@ use super::{JobControl, ReconError, Reconstructor, Rendered, SceneModel, View};
 pub struct ExternalConfig {
     /// Name in reports, e.g. `splatfacto`.
     pub name: String,
-    /// Training command (program and arguments, with placeholders).
+    /// Training command: program and arguments, with placeholders (`{data}`,
+    /// `{work}`), run without a shell; a placeholder inside a `sh -c` script
+    /// is refused (pass it after the script and read it as `"$1"`).
     pub train: Vec<String>,
-    /// Render command (program and arguments, with placeholders).
+    /// Render command: program and arguments, with placeholders (`{data}`, `{work}`,
+    /// `{poses}`, `{camera_path}`, `{renders}`, `{width}`, `{height}`), as
+    /// `train`.
     pub render: Vec<String>,
     /// Where datasets and outputs go.
     pub work_dir: PathBuf,
