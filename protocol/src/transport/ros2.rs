@@ -984,13 +984,27 @@ impl ClientTransport for Ros2Client {
         let started = Instant::now();
         let mut sent_at = started;
         let mut acknowledged = false;
+        // A refusal under our ids, held while the heartbeat may still show
+        // that the control node accepted our (signed) request: anyone can
+        // send an unsigned request with our client and next request id and
+        // so draw an `Unauthorized` reply under them, or publish one.
+        let mut held: Option<(ControlResponse, Instant)> = None;
+        let grace = self.config.heartbeat_period * 4;
         let mut poll = Duration::from_micros(100);
         loop {
             match self.replies.take() {
                 Ok(Some((ServiceSample { body: r, .. }, _)))
                     if r.client_id == self.client_id && r.request_id == id =>
                 {
-                    return response_from_ros(r, &topic)
+                    if self.keys.is_some() && is_unauthorized(&r) {
+                        if acknowledged {
+                            forged_refusal(request, id);
+                        } else if held.is_none() {
+                            held = Some((r, Instant::now()));
+                        }
+                        continue;
+                    }
+                    return response_from_ros(r, &topic);
                 }
                 Ok(Some(_)) => continue, // another learner's, or a late answer to a timed-out request
                 Ok(None) => {}
@@ -1034,6 +1048,13 @@ impl ClientTransport for Ros2Client {
                     acknowledged = true;
                 }
             }
+            match held.take() {
+                // Accepted after all: the refusal was drawn by another's request.
+                Some(_) if acknowledged => forged_refusal(request, id),
+                // No receipt for ours within the grace: the refusal is ours.
+                Some((r, at)) if at.elapsed() >= grace => return response_from_ros(r, &topic),
+                other => held = other,
+            }
             // Written before the two ends matched (discovery after a restart or a
             // cut link): say it again; the control node drops duplicates.
             if !acknowledged && sent_at.elapsed() > self.config.heartbeat_period * 4 {
@@ -1053,6 +1074,24 @@ impl ClientTransport for Ros2Client {
 
 /// What the learner makes of a decoded `Control` response: the reply or the
 /// control node's error, and the images checked against their layouts.
+/// A refusal for want of the cell's key (see [`Ros2Client::call`]).
+fn is_unauthorized(r: &ControlResponse) -> bool {
+    !r.ok
+        && matches!(
+            decode::<ControlError>(&r.reply, "error"),
+            Ok(ControlError::Unauthorized { .. })
+        )
+}
+
+/// Says that a refusal under this learner's ids was not for its request.
+fn forged_refusal(request: &Request, id: u64) {
+    tracing::warn!(
+        request = request.name(),
+        id,
+        "a refusal under this learner's ids answered a request it did not send (the control node accepted its own): ignored; someone on the LAN sends requests in its name"
+    );
+}
+
 pub fn response_from_ros(r: ControlResponse, topic: &str) -> Result<Response, ControlError> {
     if !r.ok {
         let error: ControlError = decode(&r.reply, "error")

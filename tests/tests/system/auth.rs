@@ -287,6 +287,46 @@ fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Issue 35, finding 3: an unsigned request with a learner's client id and
+/// its next request id drew an `Unauthorized` reply under those ids, which
+/// the learner took as the answer to its own (signed) request, ending its
+/// session. The learner holds such a refusal while the control node's
+/// heartbeat may still show its own request accepted, and then ignores it.
+#[test]
+fn a_refusal_drawn_under_a_learners_ids_by_another_peer_does_not_end_its_call() {
+    let dir = tempdir("auth-forged-refusal");
+    let cell = key(&dir, "cell.key");
+    let ns = unique_namespace("auth-forged");
+    let mut control = serve(&dir, &ns, Some(&cell));
+    control.wait_for_line(
+        "only requests signed with the cell's key",
+        Duration::from_secs(30),
+    );
+    let mut learner =
+        Ros2Client::connect(&config(&ns, Some(&cell)), Duration::from_secs(20)).unwrap();
+    assert_eq!(capture(&mut learner, 0).unwrap(), 0);
+    // The heartbeat names the learner and its last request id: all anyone
+    // on the LAN needs to aim at its next one.
+    let mut peer = Peer::join(&config(&ns, None));
+    let beat = peer.beat(|b| b.last_client_id != 0);
+    let forged = request(
+        beat.last_client_id,
+        beat.last_request_id + 1,
+        "move_and_capture",
+        1,
+    );
+    let refusal = peer
+        .send(&forged, Duration::from_secs(10))
+        .expect("the control node answers the unsigned request");
+    assert!(unauthorized(&refusal).contains("not signed"));
+    // The learner's next call carries exactly those ids: served all the same.
+    assert_eq!(
+        capture(&mut learner, 1).expect("the forged refusal is not this call's answer"),
+        1
+    );
+    control.poll_lines();
+}
+
 #[test]
 fn a_key_file_others_can_read_is_refused_at_start_naming_the_fix() {
     use std::os::unix::fs::PermissionsExt;
