@@ -105,6 +105,14 @@ impl<T: ClientTransport> ControlClient<T> {
             self.timeouts.move_and_capture,
         )?;
         match response.reply? {
+            // A capture of another viewpoint is not this request's answer
+            // (a late or forged reply): it must not enter the cache as this one.
+            Reply::Captured(meta) if meta.viewpoint_id != viewpoint_id => {
+                Err(ControlError::malformed(format!(
+                    "the capture for viewpoint {viewpoint_id} came back as viewpoint {}: not this request's answer, so it is not used",
+                    meta.viewpoint_id
+                )))
+            }
             Reply::Captured(meta) => {
                 let image = response.image.ok_or_else(|| {
                     ControlError::malformed(format!(
@@ -152,5 +160,53 @@ impl<T: ClientTransport> ControlClient<T> {
             Reply::Pong(l) => Ok(l),
             other => Err(Self::unexpected("ping", &other)),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{CaptureMeta, CapturePurpose, Encoding, Image, ImageLayout, Pose, Response};
+
+    /// Answers every call with a capture of viewpoint 9.
+    struct Nine;
+
+    impl ClientTransport for Nine {
+        fn call(&mut self, _: &Request, _: Duration) -> Result<Response, ControlError> {
+            let layout = ImageLayout {
+                width: 2,
+                height: 1,
+                encoding: Encoding::Rgb8,
+                step: 6,
+            };
+            Ok(Response {
+                reply: Ok(Reply::Captured(CaptureMeta {
+                    sequence: 0,
+                    viewpoint_id: 9,
+                    purpose: CapturePurpose::Train,
+                    stamp_ns: 0,
+                    world_from_camera: Pose {
+                        translation: [0.0; 3],
+                        rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+                    },
+                    joint_positions: vec![0.0; 6],
+                    path_length_m: 0.0,
+                    move_duration_s: 0.0,
+                })),
+                image: Some(Image::new(layout, vec![0u8; 6]).unwrap()),
+                mask: None,
+            })
+        }
+    }
+
+    #[test]
+    fn a_capture_of_another_viewpoint_is_not_taken_as_the_answer() {
+        let mut c = ControlClient::new(Nine, Timeouts::default());
+        assert_eq!(c.move_and_capture(9).unwrap().meta.viewpoint_id, 9);
+        let e = c.move_and_capture(4).unwrap_err().to_string();
+        assert!(
+            e.contains("viewpoint 4 came back as viewpoint 9") && e.contains("not used"),
+            "{e}"
+        );
     }
 }
