@@ -281,6 +281,46 @@ fn config_reference_writes_into_its_block_and_config_schema_is_json_schema() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A session folder is held by the process that runs it (issue 35): a
+/// second learner on a folder whose lock is held is refused, naming the
+/// folder, and writes none of a session's files into it.
+#[test]
+fn a_second_learner_on_a_held_session_folder_is_refused_and_writes_nothing() {
+    let dir = tempdir("held-folder");
+    let session = dir.join("s");
+    std::fs::create_dir_all(&session).unwrap();
+    // The kernel lock a running session holds, taken here as another learner would.
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(session.join("session.lock"))
+        .unwrap();
+    lock.try_lock().expect("the folder is free before the test");
+    let learner = tests::small_learner_config(&dir, 2);
+    let control = tests::small_control_config(&dir, 0.0);
+    let (status, out) = Proc::spawn(tests::demo_command(&session, &learner, &control))
+        .finish(Duration::from_secs(120));
+    assert!(!status.success(), "{out}");
+    assert!(
+        out.contains("is in use by another learner-node") && out.contains("--session-dir"),
+        "{out}"
+    );
+    for f in [
+        "config.json",
+        "preferences.sqlite",
+        "session.mcap",
+        "captures",
+    ] {
+        assert!(
+            !session.join(f).exists(),
+            "{f} was written into the held folder"
+        );
+    }
+    drop(lock);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Real-time motion, so the session is mid-flight when we interfere.
 fn slow_control_config(dir: &std::path::Path) -> std::path::PathBuf {
     small_control_config(dir, 1.0)
