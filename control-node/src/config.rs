@@ -193,10 +193,10 @@ pub struct CameraSection {
 impl Default for CameraSection {
     fn default() -> Self {
         Self {
-            width: 640,
-            height: 480,
-            fx_at_640: 615.0,
-            fy_at_640: 615.0,
+            width: geometry::CameraIntrinsics::D435I_640X480.width,
+            height: geometry::CameraIntrinsics::D435I_640X480.height,
+            fx_at_640: geometry::CameraIntrinsics::D435I_640X480.fx,
+            fy_at_640: geometry::CameraIntrinsics::D435I_640X480.fy,
             roi_mask: true,
             render: Default::default(),
         }

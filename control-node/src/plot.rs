@@ -100,13 +100,7 @@ pub fn plot_viewpoints(path: &Path, scene: &Scene, set: &ViewpointSet) -> anyhow
                 )?
                 .label(format!("evaluation ({})", evals.len()))
                 .legend(|(x, y)| Cross::new((x, y), 5, MAGENTA.stroke_width(2)));
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperLeft)
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()?;
+            pictures::legend(&mut chart)?;
         }
         Ok(())
     })

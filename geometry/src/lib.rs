@@ -177,6 +177,18 @@ pub struct CameraIntrinsics {
 }
 
 impl CameraIntrinsics {
+    /// The D435i's colour stream at 640×480 as PrefView's simulated camera
+    /// has it (focal length 615 px, principal point at the centre): the
+    /// default of `[camera]` and the size the links are measured at.
+    pub const D435I_640X480: CameraIntrinsics = CameraIntrinsics {
+        width: 640,
+        height: 480,
+        fx: 615.0,
+        fy: 615.0,
+        cx: 320.0,
+        cy: 240.0,
+    };
+
     /// The direction, in the camera's optical frame, through image point
     /// (u, v), scaled to z = 1 (not unit length).
     #[inline]
@@ -281,14 +293,7 @@ mod tests {
 
     #[test]
     fn a_projected_point_lies_on_its_pixels_ray() {
-        let k = CameraIntrinsics {
-            width: 640,
-            height: 480,
-            fx: 615.0,
-            fy: 615.0,
-            cx: 320.0,
-            cy: 240.0,
-        };
+        let k = CameraIntrinsics::D435I_640X480;
         let cam = look_at(Point3::new(-0.2, 0.1, 0.3), Point3::new(0.3, 0.0, 0.0));
         let p = Point3::new(0.35, 0.05, 0.02);
         let (u, v, z) = k.project(&(cam.inverse() * p)).expect("in front");

@@ -341,12 +341,7 @@ fn trajectories(path: &Path, r: &Report, d: &Description) -> anyhow::Result<()> 
                 c.draw_series(pts.iter().map(|&p| Circle::new(p, 5, color.filled())))?;
             }
         }
-        c.configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
+        pictures::legend(&mut c)?;
         Ok(())
     })
 }

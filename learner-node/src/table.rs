@@ -817,20 +817,7 @@ fn query_curve(path: &Path, t: &Table) -> anyhow::Result<()> {
             [(0.0, 0.0), (x_max, 0.0)],
             BLACK.mix(0.4).stroke_width(1),
         ))?;
-        c.draw_series(LineSeries::new(
-            pts.iter().map(|p| (p.0, p.1.mean)),
-            BLUE.stroke_width(2),
-        ))?;
-        c.draw_series(pts.iter().map(|p| {
-            PathElement::new(
-                vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
-                BLUE.stroke_width(2),
-            )
-        }))?;
-        c.draw_series(
-            pts.iter()
-                .map(|p| Circle::new((p.0, p.1.mean), 4, BLUE.filled())),
-        )?;
+        estimates(&mut c, &pts, BLUE)?;
         let acc: Vec<(f64, Estimate)> = t
             .curve
             .iter()
@@ -843,22 +830,37 @@ fn query_curve(path: &Path, t: &Table) -> anyhow::Result<()> {
             .y_label_area_size(45)
             .build_cartesian_2d(0.0..x_max, 0.0..1.05)?;
         c.configure_mesh().x_desc("preference queries").draw()?;
-        c.draw_series(LineSeries::new(
-            acc.iter().map(|p| (p.0, p.1.mean)),
-            RED.stroke_width(2),
-        ))?;
-        c.draw_series(acc.iter().map(|p| {
-            PathElement::new(
-                vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
-                RED.stroke_width(2),
-            )
-        }))?;
-        c.draw_series(
-            acc.iter()
-                .map(|p| Circle::new((p.0, p.1.mean), 4, RED.filled())),
-        )?;
+        estimates(&mut c, &acc, RED)?;
         Ok(())
     })
+}
+
+/// Estimates against the number of queries: the means joined by a line,
+/// each with its 95 % interval as a bar and a dot.
+fn estimates<'a>(
+    c: &mut ChartContext<
+        'a,
+        BitMapBackend<'a>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    pts: &[(f64, Estimate)],
+    colour: RGBColor,
+) -> anyhow::Result<()> {
+    c.draw_series(LineSeries::new(
+        pts.iter().map(|p| (p.0, p.1.mean)),
+        colour.stroke_width(2),
+    ))?;
+    c.draw_series(pts.iter().map(|p| {
+        PathElement::new(
+            vec![(p.0, p.1.ci95[0]), (p.0, p.1.ci95[1])],
+            colour.stroke_width(2),
+        )
+    }))?;
+    c.draw_series(
+        pts.iter()
+            .map(|p| Circle::new((p.0, p.1.mean), 4, colour.filled())),
+    )?;
+    Ok(())
 }
 
 #[cfg(test)]

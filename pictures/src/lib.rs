@@ -53,6 +53,22 @@ pub fn plot(
     write_raw_png(path, width, height, 3, &rgb)
 }
 
+/// Draws a chart's legend in the one style of PrefView's plots: upper
+/// left, on translucent white with a black border, 14 px labels.
+pub fn legend<'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut plotters::chart::ChartContext<'a, BitMapBackend<'a>, CT>,
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("cannot draw the legend: {e}"))
+}
+
 #[cfg(test)]
 mod tests {
     use plotters::prelude::*;

@@ -88,14 +88,7 @@ impl ControlService for PatternService {
                 max_rad: 1.0,
                 max_velocity_rad_s: 1.0,
             }],
-            intrinsics: CameraIntrinsics {
-                width: 640,
-                height: 480,
-                fx: 615.0,
-                fy: 615.0,
-                cx: 320.0,
-                cy: 240.0,
-            },
+            intrinsics: CameraIntrinsics::D435I_640X480,
             candidates,
             evaluation: vec![Viewpoint {
                 id: LARGE_VIEWPOINT,

@@ -401,10 +401,7 @@ fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
         }
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()?;
+        pictures::legend(&mut c)?;
         let fd_max = samples
             .iter()
             .map(|s| s.control.1.max(s.learner.1))
@@ -433,10 +430,7 @@ fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
         }
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()?;
+        pictures::legend(&mut c)?;
         Ok(())
     })
 }
