@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 
+use anyhow::Context;
 use nalgebra::Isometry3;
 use protocol::ClientTransport;
 use rand::seq::SliceRandom;
@@ -15,11 +16,12 @@ use rand_chacha::ChaCha8Rng;
 use super::{progress, Session};
 use crate::coverage::Coverage;
 use crate::env::EnvData;
+use crate::files::write_json;
 use crate::metrics::{score, Scores};
 use crate::operator::SyntheticOperator;
 use crate::ppo::Policy;
 use crate::recon::{JobControl, SceneModel, View};
-use crate::results::{MeanStd, PerStart, PolicyResult, VsRandom};
+use crate::results::{Fidelity, MeanStd, PerStart, PolicyResult, Report, VsRandom};
 use crate::roi::cells::RoiCells;
 
 /// The mean of per-view scores (each ROI figure over the views that show ROI).
@@ -287,5 +289,61 @@ impl<T: ClientTransport> Session<'_, T> {
             }
         }
         Ok(out)
+    }
+}
+
+impl<T: ClientTransport> Session<'_, T> {
+    /// The session's end: `report.json` (also into the recording, which is
+    /// then finished), `report.md` and the figures; returns the report.
+    pub(super) fn write_report(
+        mut self,
+        policies: BTreeMap<String, PolicyResult>,
+        started: std::time::Instant,
+    ) -> anyhow::Result<Report> {
+        let cfg = &self.cfg;
+        let dir = &self.dir;
+        let last = self.rounds.iter().max_by_key(|r| r.round);
+        let report = Report {
+            scene: self.description.scene.clone(),
+            backend: self.backend.name().to_string(),
+            preference_queries: self.store.preferences()?.len(),
+            reward_model_accuracy: last
+                .and_then(|r| r.reward_holdout_accuracy.or(Some(r.reward_train_accuracy))),
+            motion_cost_lambda: cfg.ppo.motion_cost,
+            steps_per_trajectory: cfg.session.steps,
+            fidelity: Some(Fidelity {
+                full: [self.k.width, self.k.height],
+                quick: {
+                    let q = self.k.scaled(cfg.evaluation.quick_downsample);
+                    [q.width, q.height]
+                },
+                quick_iterations: cfg.evaluation.oracle_iterations,
+                quick_backend: cfg.recon.quick_kind().into(),
+            }),
+            roi: std::fs::read_to_string(dir.join(super::mark::SUMMARY_FILE))
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok())
+                .filter(|_| cfg.roi.source == crate::roi::RoiSource::Operator),
+            policies,
+            rounds: self.rounds.clone(),
+            wall_s: started.elapsed().as_secs_f64(),
+        };
+        write_json(&dir.join("report.json"), &report)?;
+        if let Some(mut r) = self.recorder.take() {
+            r.json(crate::record::REPORT_TOPIC, &report)?;
+            r.finish()?;
+        }
+        std::fs::write(dir.join("report.md"), crate::report::markdown(&report))
+            .context("cannot write report.md")?;
+        crate::report::plots(
+            dir,
+            &report,
+            &self.description,
+            &self.k,
+            &self.cache,
+            self.backend.as_ref(),
+            &self.eval,
+        )?;
+        Ok(report)
     }
 }

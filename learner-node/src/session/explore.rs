@@ -8,7 +8,10 @@ use anyhow::{bail, Context};
 use protocol::{ClientTransport, ControlError};
 use std::time::{Duration, Instant};
 
-use super::{progress, Session};
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use super::{progress, Mode, Session};
 use crate::env::EnvData;
 use crate::recon::ReconJob;
 use crate::record;
@@ -98,6 +101,37 @@ impl<T: ClientTransport> Session<'_, T> {
                     scores,
                 },
             )?;
+        }
+        Ok(())
+    }
+
+    /// Step 1: `session.trajectories` random segments of `session.steps`
+    /// viewpoints (drawn from `rng` whether or not they still need running,
+    /// so a resumed session draws the same ones and runs those a killed run
+    /// left), then every candidate captured once, so PPO can replay any action.
+    pub(super) fn explore(&mut self, mode: Mode, rng: &mut ChaCha8Rng) -> anyhow::Result<()> {
+        let steps = self.cfg.session.steps as usize;
+        let done = self
+            .store
+            .segments()?
+            .iter()
+            .filter(|x| x.round == 0)
+            .count();
+        let mut explore = Vec::new();
+        for t in 0..self.cfg.session.trajectories as usize {
+            let mut ids: Vec<u32> = self.description.candidates.iter().map(|v| v.id).collect();
+            ids.shuffle(rng);
+            ids.truncate(steps);
+            if t >= done && mode == Mode::Live {
+                explore.push(ids);
+            }
+        }
+        self.run_segments(0, explore)?;
+        let all: Vec<u32> = self.description.candidates.iter().map(|v| v.id).collect();
+        for id in all {
+            if !self.cache.contains(id) {
+                self.capture(id)?;
+            }
         }
         Ok(())
     }

@@ -4,9 +4,13 @@
 
 use protocol::ClientTransport;
 
-use super::Session;
+use rand_chacha::ChaCha8Rng;
+
+use super::{Mode, Session};
+use crate::config::QuerySelection;
 use crate::env::{EnvData, ReplayEnv};
 use crate::files::write_json;
+use crate::operator::Operator;
 use crate::ppo::Policy;
 use crate::record;
 use crate::results::{MeanStd, RoundRecord};
@@ -19,6 +23,46 @@ impl<T: ClientTransport> Session<'_, T> {
             &self.store.segments()?,
             &self.store.preferences()?,
         )
+    }
+
+    /// Steps 2–4 the first time: the first `rlhf.initial_queries` questions
+    /// (those a killed run did not ask yet), the policy (a killed run's
+    /// checkpoint continued; a corrupt one refused, never replaced), and the
+    /// first reward model with PPO on top.
+    pub(super) fn first_policy(
+        &mut self,
+        mode: Mode,
+        data: &EnvData,
+        operator: &mut dyn Operator,
+        rng: &mut ChaCha8Rng,
+    ) -> anyhow::Result<(Policy, RewardModel)> {
+        let have = self.asked_pairs()?.len();
+        let first = self.cfg.rlhf.initial_queries as usize;
+        if have < first && mode == Mode::Live {
+            self.ask(
+                first - have,
+                QuerySelection::Random,
+                None,
+                data,
+                operator,
+                rng,
+            )?;
+        }
+        let a = data.actions();
+        let obs_dim = data.features[0].len() + a + 1;
+        let checkpoint = self.dir.join("policy.safetensors");
+        let (hidden, seed) = (self.cfg.ppo.hidden, self.cfg.session.seed);
+        let mut policy = if checkpoint.exists() {
+            Policy::load(&checkpoint, obs_dim, a, hidden)?
+        } else {
+            Policy::new(obs_dim, a, hidden, seed)?
+        };
+        if operator.asynchronous() && mode == Mode::Live {
+            let n = self.cfg.operator.min_answers_before_training.max(2) as usize;
+            self.wait_for_answers(n, "first reward model")?;
+        }
+        let reward = self.learn(0, data, &mut policy)?;
+        Ok((policy, reward))
     }
 
     /// Trains the reward model on every stored answer and PPO on top; saves both.

@@ -7,7 +7,9 @@
 //! trajectories on the arm, new reconstructions, new questions) → evaluation
 //! and report.
 //!
-//! One module per step: [`explore`] (step 1: capture and reconstruct
+//! One module per step: [`open`] (the folder locked, the description
+//! checked, the store, cache, recording, page and networks; the ground
+//! truth), [`explore`] (step 1: capture and reconstruct
 //! segments), [`mark`] (the inspector's regions of interest, with
 //! `roi.source = "operator"`), [`ask`] (step 2: the operator's preferences), [`learn`]
 //! (steps 3–4: reward model and PPO), [`online`] (step 5: online rounds) and
@@ -25,28 +27,25 @@ pub use explore::CELLS_FILE;
 mod learn;
 mod mark;
 mod online;
+mod open;
 
-use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use protocol::{CameraIntrinsics, ClientTransport, ControlClient, Description};
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::cache::CaptureCache;
-use crate::config::{Config, QuerySelection};
-use crate::features::{FeatureExtractor, PooledFeatures};
-use crate::files::write_json;
+use crate::config::Config;
+use crate::features::FeatureExtractor;
 use crate::operator::{FileOperator, Operator, OperatorKind, SyntheticOperator, WebOperator};
-use crate::ppo::Policy;
 use crate::recon::{Reconstructor, View};
-use crate::record::{self, Recorder};
-use crate::results::{EvalView, Fidelity, Report, RoundRecord};
+use crate::record::Recorder;
+use crate::results::{EvalView, Report, RoundRecord};
 use crate::store::Store;
 
 /// A new session directory name under `root`: `<root>/<UTC time>-<pid>`.
@@ -226,16 +225,6 @@ fn progress(len: u64, what: &str) -> Progress {
     }
 }
 
-struct StopOnDrop(Option<crate::web::UiServer>);
-
-impl Drop for StopOnDrop {
-    fn drop(&mut self) {
-        if let Some(ui) = self.0.take() {
-            ui.stop();
-        }
-    }
-}
-
 /// Runs (or resumes) a whole session in `dir`; returns the report.
 pub fn run_session<T: ClientTransport>(
     client: &mut ControlClient<T>,
@@ -270,241 +259,41 @@ fn session_in<T: ClientTransport>(
     mode: Mode,
 ) -> anyhow::Result<Report> {
     let started = Instant::now();
-    // The live view first, so a client that connects sees the session from its start.
-    let live = match (cfg.live.foxglove, mode) {
-        (true, Mode::Live) => Some(crate::live::Live::start(&cfg.live)?),
-        _ => None,
-    };
-    fs::create_dir_all(dir.join("recon"))
-        .with_context(|| format!("cannot create session directory {}", dir.display()))?;
-    // One process runs a folder; the lock goes with this process however it ends.
-    let _lock = crate::files::lock_session_dir(dir)?;
-    write_json(&dir.join("config.json"), cfg)?;
-    let description = client.describe().context("describe failed")?;
-    let a = description.candidates.len();
-    let steps = cfg.session.steps as usize;
-    if a < steps {
-        bail!("the control node offers {a} candidate viewpoints but session.steps is {steps}; lower session.steps or widen the viewpoint set");
-    }
-    if description.evaluation.is_empty() {
-        bail!("the control node offers no evaluation viewpoints; the session cannot score reconstructions (control config viewpoints.evaluation_count)");
-    }
-    write_json(&dir.join("description.json"), &description)?;
-    let store = Store::open(&dir.join("preferences.sqlite"))?;
-    // The operator's page, for the whole session (stopped when it ends, however it ends).
-    let _ui = match (cfg.operator.kind, mode) {
-        (OperatorKind::Web, Mode::Live) => {
-            let parts = crate::web::PageParts {
-                backend: cfg.recon.backend(),
-                segmenter: cfg.roi.segmenter(cfg.models.sam().as_ref())?,
-            };
-            let ui = crate::web::UiServer::start(&cfg.ui, dir, parts)?;
-            ui.announce();
-            Some(StopOnDrop(Some(ui)))
-        }
-        _ => None,
-    };
-    let mut cache = CaptureCache::open(&dir.join("captures"))?;
-    if cfg.roi.source == crate::roi::RoiSource::Operator {
-        // The camera's masks are the reference only: every step waits for the inspector's.
-        cache.use_operator_masks(&dir.join(crate::roi::MASKS_DIR));
-    }
-    let rounds: Vec<RoundRecord> = fs::read_to_string(dir.join("rounds.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or_default();
-    let k = description.intrinsics;
-    let recorder = match mode {
-        Mode::Live => {
-            let path = dir.join(record::FILE_NAME);
-            let resumed = path.exists();
-            let mut r = Recorder::open(&path)?;
-            if let Some(l) = &live {
-                r.set_live(l.clone());
-            }
-            r.json(
-                record::SESSION_TOPIC,
-                &record::SessionRecord {
-                    config: serde_json::to_value(cfg)?,
-                    description: description.clone(),
-                    resumed,
-                    version: env!("CARGO_PKG_VERSION").into(),
-                },
-            )?;
-            Some(r)
-        }
-        Mode::Replay => None,
-    };
-    let mut s = Session {
-        recorder,
-        round: 0,
-        visited: vec![],
-        client,
-        cfg: cfg.clone(),
-        dir: dir.to_path_buf(),
-        stop,
-        k,
-        cache,
-        store,
-        backend: cfg.recon.backend(),
-        eval: vec![],
-        rounds,
-        lpips: match &cfg.models.lpips_onnx {
-            Some(p) => Some(
-                crate::onnx::Lpips::load(p, k.width as usize, k.height as usize)
-                    .context("models.lpips_onnx")?,
-            ),
-            None => None,
-        },
-        features: match &cfg.models.features_onnx {
-            Some(p) => {
-                let [w, h] = cfg.models.features_input;
-                Box::new(
-                    crate::onnx::OnnxFeatures::load(p, w as usize, h as usize, 6, 8)
-                        .context("models.features_onnx")?,
-                )
-            }
-            None => Box::new(PooledFeatures),
-        },
-        description,
-    };
+    // The folder's lock, the live view and the page last as long as this call.
+    let (_held, mut s) = Session::open(client, cfg, dir, stop, mode)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.session.seed);
     s.publish_viewpoints()?;
+    s.capture_ground_truth()?;
 
-    // Ground truth at the held-out evaluation viewpoints.
-    let eval_ids: Vec<u32> = s.description.evaluation.iter().map(|v| v.id).collect();
-    for &id in &eval_ids {
-        if !s.cache.contains(id) {
-            s.capture(id)?;
-        }
-    }
-    s.eval = s
-        .description
-        .evaluation
-        .iter()
-        .map(|v| {
-            let c = s.cache.get(v.id).unwrap();
-            EvalView {
-                pose: c.meta.world_from_camera.to_isometry().expect("pose"),
-                rgb: c.rgb.clone(),
-                mask: c.mask.clone(),
-                roi_kind: v.roi_kind.clone(),
-            }
-        })
-        .collect();
-
-    // Step 1: random exploration segments (resumed where a killed run stopped).
-    let done = s.store.segments()?.iter().filter(|x| x.round == 0).count();
-    let mut explore = Vec::new();
-    for t in 0..cfg.session.trajectories as usize {
-        let mut ids: Vec<u32> = s.description.candidates.iter().map(|v| v.id).collect();
-        ids.shuffle(&mut rng);
-        ids.truncate(steps);
-        if t >= done && mode == Mode::Live {
-            explore.push(ids);
-        }
-    }
-    s.run_segments(0, explore)?;
-    // Every candidate captured once, so PPO can replay any action.
-    for id in s
-        .description
-        .candidates
-        .iter()
-        .map(|v| v.id)
-        .collect::<Vec<_>>()
-    {
-        if !s.cache.contains(id) {
-            s.capture(id)?;
-        }
-    }
+    // Step 1: random exploration segments (resumed where a killed run
+    // stopped), then every candidate captured once, so PPO can replay any action.
+    s.explore(mode, &mut rng)?;
     // Step 1½: the inspector's regions of interest, where they come from marks.
     if cfg.roi.source == crate::roi::RoiSource::Operator {
         s.mark_rois(mode)?;
     }
     let data = s.env_data()?;
-    let mut operator: Box<dyn Operator> = match cfg.operator.kind {
-        OperatorKind::File => Box::new(FileOperator::new(
-            &dir.join("queries"),
-            Duration::from_secs_f64(cfg.operator.answer_timeout_s),
-        )),
-        OperatorKind::Web => Box::new(WebOperator),
-        OperatorKind::Synthetic => Box::new(SyntheticOperator::new(&cfg.operator)),
-    };
-    let asynchronous = operator.asynchronous() && mode == Mode::Live;
+    let mut operator = operator_for(cfg, dir);
 
     // Steps 2–4: the first questions, reward model and policy.
-    let have = s.asked_pairs()?.len();
-    let first = cfg.rlhf.initial_queries as usize;
-    if have < first && mode == Mode::Live {
-        s.ask(
-            first - have,
-            QuerySelection::Random,
-            None,
-            &data,
-            operator.as_mut(),
-            &mut rng,
-        )?;
-    }
-    let obs_dim = data.features[0].len() + a + 1;
-    let checkpoint = dir.join("policy.safetensors");
-    // A checkpoint from a killed run is continued; a corrupt one is refused, never replaced.
-    let mut policy = if checkpoint.exists() {
-        Policy::load(&checkpoint, obs_dim, a, cfg.ppo.hidden)?
-    } else {
-        Policy::new(obs_dim, a, cfg.ppo.hidden, cfg.session.seed)?
-    };
-    if asynchronous {
-        let n = cfg.operator.min_answers_before_training.max(2) as usize;
-        s.wait_for_answers(n, "first reward model")?;
-    }
-    let reward = s.learn(0, &data, &mut policy)?;
+    let (policy, reward) = s.first_policy(mode, &data, operator.as_mut(), &mut rng)?;
 
     // Step 5: online rounds.
     let policy = s.online_rounds(mode, &data, operator.as_mut(), policy, reward, &mut rng)?;
 
     // Evaluation and report.
     let policies = s.evaluate(&policy, &data)?;
-    let last = s.rounds.iter().max_by_key(|r| r.round);
-    let report = Report {
-        scene: s.description.scene.clone(),
-        backend: s.backend.name().to_string(),
-        preference_queries: s.store.preferences()?.len(),
-        reward_model_accuracy: last
-            .and_then(|r| r.reward_holdout_accuracy.or(Some(r.reward_train_accuracy))),
-        motion_cost_lambda: cfg.ppo.motion_cost,
-        steps_per_trajectory: cfg.session.steps,
-        fidelity: Some(Fidelity {
-            full: [s.k.width, s.k.height],
-            quick: {
-                let q = s.k.scaled(cfg.evaluation.quick_downsample);
-                [q.width, q.height]
-            },
-            quick_iterations: cfg.evaluation.oracle_iterations,
-            quick_backend: cfg.recon.quick_kind().into(),
-        }),
-        roi: std::fs::read_to_string(dir.join(mark::SUMMARY_FILE))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .filter(|_| cfg.roi.source == crate::roi::RoiSource::Operator),
-        policies,
-        rounds: s.rounds.clone(),
-        wall_s: started.elapsed().as_secs_f64(),
-    };
-    write_json(&dir.join("report.json"), &report)?;
-    if let Some(mut r) = s.recorder.take() {
-        r.json(record::REPORT_TOPIC, &report)?;
-        r.finish()?;
+    s.write_report(policies, started)
+}
+
+/// The operator `operator.kind` names.
+fn operator_for(cfg: &Config, dir: &Path) -> Box<dyn Operator> {
+    match cfg.operator.kind {
+        OperatorKind::File => Box::new(FileOperator::new(
+            &dir.join("queries"),
+            Duration::from_secs_f64(cfg.operator.answer_timeout_s),
+        )),
+        OperatorKind::Web => Box::new(WebOperator),
+        OperatorKind::Synthetic => Box::new(SyntheticOperator::new(&cfg.operator)),
     }
-    fs::write(dir.join("report.md"), crate::report::markdown(&report))
-        .context("cannot write report.md")?;
-    crate::report::plots(
-        dir,
-        &report,
-        &s.description,
-        &s.k,
-        &s.cache,
-        s.backend.as_ref(),
-        &s.eval,
-    )?;
-    Ok(report)
 }
