@@ -21,150 +21,41 @@
 //! server. Every response carries `nosniff`, `no-referrer`, `no-store` and a
 //! CSP without inline scripts that forbids framing. The HTTP limits (body and
 //! header caps, timeouts, connection limits) are in [`server`].
+//!
+//! This file holds the page's state and routes; beside it: `config` (the
+//! `[ui]` table), `access` (the token and the security headers), `views`
+//! (a segment's model with its ROI cells and path, rendered on the orbit),
+//! `marks` (the marking step), [`bodies`] (the request inputs, checked) and
+//! [`server`].
 
+mod access;
 pub mod bodies;
+mod config;
 mod marks;
 pub mod server;
+mod views;
 
-use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
-use nalgebra::{Isometry3, Point3};
+use anyhow::Context;
+use nalgebra::Point3;
 use protocol::{CameraIntrinsics, Description};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::recon::{Reconstructor, SceneModel};
+use crate::recon::Reconstructor;
 use crate::store::{AnswerOutcome, Store, StoreError};
+pub use access::CONTENT_SECURITY_POLICY;
+use access::{configured_token, constant_time_eq, random_token, security_headers};
+use bodies::query;
+pub use config::UiConfig;
 pub use server::{Limits, Request, Response};
+pub use views::{orbit_pose, Loaded, ViewRequest};
 
 const PAGE: &str = include_str!("../assets/ui/index.html");
 const SCRIPT: &str = include_str!("../assets/ui/app.js");
 const STYLE: &str = include_str!("../assets/ui/app.css");
-
-/// The page's scripts and styles are its own files: no inline script or style
-/// runs, and no other site may frame it (clickjacking the answer buttons).
-pub const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
-
-/// Headers on every response, refusals included.
-fn security_headers() -> Vec<(String, String)> {
-    [
-        ("Content-Security-Policy", CONTENT_SECURITY_POLICY),
-        ("X-Content-Type-Options", "nosniff"),
-        ("X-Frame-Options", "DENY"),
-        ("Referrer-Policy", "no-referrer"),
-        ("Cross-Origin-Resource-Policy", "same-origin"),
-        // Renders, state and answers are per session and token-gated: no cache keeps them.
-        ("Cache-Control", "no-store"),
-    ]
-    .iter()
-    .map(|(n, v)| (n.to_string(), v.to_string()))
-    .collect()
-}
-
-/// `[ui]`: where the page is served and how it renders.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct UiConfig {
-    /// Address to bind; 127.0.0.1 keeps the page on this host. For the lab LAN
-    /// bind 0.0.0.0 and list the names the operator's browser uses in `allowed_hosts`.
-    pub bind: String,
-    /// TCP port; 0 picks a free one (printed at start).
-    pub port: u16,
-    /// The access token; a random one is made at start when empty. Never
-    /// written out: not to config.json, the recording or `config show`.
-    #[serde(skip_serializing)]
-    pub token: String,
-    /// A file whose first line is the token, for a learner with no terminal to
-    /// show a random one on (systemd, docker): e.g. made by
-    /// `openssl rand -hex 16 > /etc/prefview/ui-token`, mode 600.
-    pub token_file: Option<PathBuf>,
-    /// Extra `host[:port]` values accepted in the Host header (e.g. `inspect-pc.lab:8765`).
-    pub allowed_hosts: Vec<String>,
-    /// Width of the rendered views, pixels.
-    pub render_width: u32,
-    /// Height of the rendered views, pixels.
-    pub render_height: u32,
-    /// Request threads (renders run on rayon inside each).
-    pub workers: usize,
-}
-
-impl Default for UiConfig {
-    fn default() -> Self {
-        Self {
-            bind: "127.0.0.1".into(),
-            port: 8765,
-            token: String::new(),
-            token_file: None,
-            allowed_hosts: vec![],
-            render_width: 320,
-            render_height: 240,
-            workers: 4,
-        }
-    }
-}
-
-impl UiConfig {
-    /// Checks the values, naming the key.
-    pub fn check(&self) -> anyhow::Result<()> {
-        if self.bind.parse::<std::net::IpAddr>().is_err() {
-            bail!(
-                "ui.bind must be an IP address such as \"127.0.0.1\" or \"0.0.0.0\" (got {:?})",
-                self.bind
-            );
-        }
-        if !(16..=2048).contains(&self.render_width) || !(16..=2048).contains(&self.render_height) {
-            bail!("ui.render_width and ui.render_height must be within 16..=2048 pixels");
-        }
-        if self.workers == 0 {
-            bail!("ui.workers must be at least 1");
-        }
-        if !self.token.is_empty() && self.token.len() < 16 {
-            bail!("ui.token must be at least 16 characters (or empty for a random one)");
-        }
-        if !self.token.is_empty() && self.token_file.is_some() {
-            bail!("ui.token and ui.token_file are both set: keep one of them");
-        }
-        Ok(())
-    }
-}
-
-/// A camera on an orbit around `target` in the cell's one convention
-/// ([`geometry::orbit_eye`]): azimuth/elevation in degrees, distance in metres.
-pub fn orbit_pose(target: Point3<f64>, az_deg: f64, el_deg: f64, dist: f64) -> Isometry3<f64> {
-    geometry::look_at(geometry::orbit_eye(target, dist, az_deg, el_deg), target)
-}
-
-const ROI_CELL_M: f64 = 0.006;
-
-fn cell(p: &Point3<f64>) -> (i32, i32, i32) {
-    (
-        (p.x / ROI_CELL_M).floor() as i32,
-        (p.y / ROI_CELL_M).floor() as i32,
-        (p.z / ROI_CELL_M).floor() as i32,
-    )
-}
-
-/// One side's model with what the page draws over it.
-pub struct Loaded {
-    model: Box<dyn SceneModel>,
-    /// Surface cells inside the ROI: masked pixels of the segment's captures
-    /// lifted to 3D with the model's own depth.
-    roi: HashSet<(i32, i32, i32)>,
-    /// Camera centres of the segment's viewpoints, in order.
-    path: Vec<Point3<f64>>,
-}
-
-/// What a render request asks for.
-#[derive(Debug, Clone, Copy)]
-pub struct ViewRequest {
-    pub az_deg: f64,
-    pub el_deg: f64,
-    pub dist_m: f64,
-    pub roi: bool,
-}
 
 /// Shared state of the page's request threads.
 pub struct App {
@@ -261,88 +152,6 @@ impl StorePool {
     }
 }
 
-fn query(url: &str) -> Vec<(String, String)> {
-    url.split_once('?')
-        .map(|(_, q)| {
-            q.split('&')
-                .map(|kv| {
-                    let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
-                    (k.to_string(), percent_decode(v))
-                })
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-fn percent_decode(s: &str) -> String {
-    let b = s.as_bytes();
-    let mut out = Vec::with_capacity(b.len());
-    let mut i = 0;
-    while i < b.len() {
-        match b[i] {
-            b'%' if i + 2 < b.len() => match u8::from_str_radix(&s[i + 1..i + 3], 16) {
-                Ok(v) => {
-                    out.push(v);
-                    i += 3;
-                    continue;
-                }
-                Err(_) => out.push(b'%'),
-            },
-            b'+' => out.push(b' '),
-            c => out.push(c),
-        }
-        i += 1;
-    }
-    String::from_utf8_lossy(&out).into_owned()
-}
-
-fn constant_time_eq(a: &str, b: &str) -> bool {
-    a.len() == b.len()
-        && a.bytes()
-            .zip(b.bytes())
-            .fold(0u8, |acc, (x, y)| acc | (x ^ y))
-            == 0
-}
-
-/// The token of `ui.token` or `ui.token_file`, if either is set.
-fn configured_token(cfg: &UiConfig) -> anyhow::Result<Option<String>> {
-    if !cfg.token.is_empty() {
-        return Ok(Some(cfg.token.clone()));
-    }
-    let Some(file) = &cfg.token_file else {
-        return Ok(None);
-    };
-    let f = file.display();
-    let text = protocol::auth::read_private(file).map_err(|e| match e {
-        protocol::auth::Private::Read(e) => anyhow::anyhow!(
-            "ui.token_file {f} cannot be read ({e}); create it with e.g. `(umask 077; openssl rand -hex 16 > {f})`"
-        ),
-        protocol::auth::Private::Shared { who, mode } => anyhow::anyhow!(
-            "ui.token_file {f} can be read by {who} (mode {mode:o}): run `chmod 600 {f}` (whoever reads it may answer for the operator)"
-        ),
-        protocol::auth::Private::Owner { owner, me } => anyhow::anyhow!(
-            "ui.token_file {f} belongs to user {owner}, not to this user ({me}) or root: whoever owns it can change the token; `chown` it to the learner's user"
-        ),
-    })?;
-    let token = text.lines().next().unwrap_or("").trim();
-    if token.len() < 16 {
-        bail!(
-            "ui.token_file {} holds a token of {} characters; it must be at least 16 (e.g. `openssl rand -hex 16`)",
-            file.display(),
-            token.len()
-        );
-    }
-    Ok(Some(token.to_string()))
-}
-
-fn random_token() -> String {
-    use rand::Rng;
-    let mut rng = rand::rng();
-    (0..32)
-        .map(|_| format!("{:x}", rng.random_range(0..16u8)))
-        .collect()
-}
-
 impl App {
     /// Opens the session directory the page serves (its description and
     /// store); the models are loaded with `parts.backend` and marks segmented
@@ -419,152 +228,6 @@ impl App {
             .into_iter()
             .find(|s| s.id == id)
             .with_context(|| format!("no segment {id}"))
-    }
-
-    /// The model of a segment, loaded once (the last few are kept).
-    pub fn loaded(&self, segment: i64) -> anyhow::Result<Arc<Loaded>> {
-        // The cache is a Vec of finished entries: a poisoned lock still guards a whole one.
-        if let Some((_, l)) = self
-            .models
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .iter()
-            .find(|(s, _)| *s == segment)
-        {
-            return Ok(l.clone());
-        }
-        let seg = self.segment(segment)?;
-        let path = seg
-            .model_path
-            .clone()
-            .with_context(|| format!("segment {segment} has no reconstruction yet"))?;
-        let model = self
-            .backend
-            .load(Path::new(&path))
-            .with_context(|| format!("loading the reconstruction of segment {segment}"))?;
-        let mut roi = HashSet::new();
-        let mut path_points = vec![];
-        for vp in &seg.viewpoints {
-            let Some((v, _)) = self.description.viewpoint(*vp) else {
-                continue;
-            };
-            let pose = v
-                .world_from_camera
-                .to_isometry()
-                .map_err(anyhow::Error::msg)?;
-            path_points.push(Point3::from(pose.translation.vector));
-            let Ok((mw, mh, 1, mask)) =
-                crate::imageio::read_png(&crate::roi::mask_file(&self.dir, *vp))
-            else {
-                continue;
-            };
-            let kk = self.description.intrinsics;
-            if (mw, mh) != (kk.width, kk.height) {
-                continue;
-            }
-            let r = model.render(&pose, &kk);
-            for y in 0..mh as usize {
-                for x in 0..mw as usize {
-                    let j = y * mw as usize + x;
-                    if mask[j] > 127 && r.opacity[j] > 0.5 {
-                        let (o, d) = kk.ray(&pose, x as f64 + 0.5, y as f64 + 0.5);
-                        roi.insert(cell(&(o + d * (r.depth[j] / r.opacity[j]) as f64)));
-                    }
-                }
-            }
-        }
-        let l = Arc::new(Loaded {
-            model,
-            roi,
-            path: path_points,
-        });
-        let mut models = self.models.lock().unwrap_or_else(PoisonError::into_inner);
-        models.retain(|(s, _)| *s != segment);
-        models.push((segment, l.clone()));
-        if models.len() > 8 {
-            models.remove(0);
-        }
-        Ok(l)
-    }
-
-    /// Renders one side: the reconstruction, the ROI tint, the viewpoint path. Returns rgb8.
-    pub fn render(&self, l: &Loaded, v: &ViewRequest) -> Vec<u8> {
-        let pose = orbit_pose(self.target, v.az_deg, v.el_deg, v.dist_m);
-        let k = &self.k;
-        let r = l.model.render(&pose, k);
-        let (w, h) = (k.width as usize, k.height as usize);
-        let mut rgb = r.rgb;
-        if v.roi && !l.roi.is_empty() {
-            for y in 0..h {
-                for x in 0..w {
-                    let j = y * w + x;
-                    if r.opacity[j] < 0.5 {
-                        continue;
-                    }
-                    let (o, d) = k.ray(&pose, x as f64 + 0.5, y as f64 + 0.5);
-                    // Σ weight·t over the opacity: the surface, not a point pulled towards the camera.
-                    let (cx, cy, cz) = cell(&(o + d * (r.depth[j] / r.opacity[j]) as f64));
-                    // One cell of slack: two models' surfaces differ by millimetres.
-                    let near = (-1..=1).any(|i| {
-                        (-1..=1)
-                            .any(|k| (-1..=1).any(|m| l.roi.contains(&(cx + i, cy + k, cz + m))))
-                    });
-                    if near {
-                        let p = &mut rgb[j * 3..j * 3 + 3];
-                        p[0] = ((p[0] as u16 + 255) / 2) as u8;
-                        p[1] = (p[1] as u16 / 3) as u8;
-                        p[2] = ((p[2] as u16 + 255) / 2) as u8;
-                    }
-                }
-            }
-        }
-        // The viewpoints in their order: a yellow line, green start, red end.
-        let camera_from_world = pose.inverse();
-        let px: Vec<Option<(f64, f64)>> = l
-            .path
-            .iter()
-            .map(|p| {
-                let c = camera_from_world * p;
-                k.project(&c)
-                    .filter(|&(_, _, z)| z > 1e-3)
-                    .map(|(u, v, _)| (u, v))
-            })
-            .collect();
-        let mut put = |x: i64, y: i64, c: [u8; 3]| {
-            if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
-                let j = (y as usize * w + x as usize) * 3;
-                rgb[j..j + 3].copy_from_slice(&c);
-            }
-        };
-        for pair in px.windows(2) {
-            if let (Some(a), Some(b)) = (pair[0], pair[1]) {
-                let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 4096);
-                for s in 0..=n {
-                    let t = s as f64 / n as f64;
-                    let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
-                    put(x as i64, y as i64, [255, 220, 0]);
-                    put(x as i64 + 1, y as i64, [255, 220, 0]);
-                }
-            }
-        }
-        let last = px.len().saturating_sub(1);
-        for (i, p) in px.iter().enumerate() {
-            if let Some((x, y)) = p {
-                let c = match i {
-                    0 => [0, 230, 0],
-                    i if i == last => [255, 40, 40],
-                    _ => [255, 220, 0],
-                };
-                for dy in -3i64..=3 {
-                    for dx in -3i64..=3 {
-                        if dx * dx + dy * dy <= 9 {
-                            put(*x as i64 + dx, *y as i64 + dy, c);
-                        }
-                    }
-                }
-            }
-        }
-        rgb
     }
 
     fn state(&self) -> anyhow::Result<State> {
@@ -893,33 +556,11 @@ impl UiServer {
 
 #[cfg(test)]
 mod tests {
+    use super::views::cell;
     use super::*;
-    use nalgebra::Vector3;
-
-    #[test]
-    fn a_token_file_others_may_read_is_refused_naming_the_fix() {
-        use std::os::unix::fs::PermissionsExt;
-        let dir = std::env::temp_dir().join(format!("prefview-token-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let file = dir.join("ui-token");
-        std::fs::write(&file, "0123456789abcdef0123\n").unwrap();
-        let cfg = UiConfig {
-            token_file: Some(file.clone()),
-            ..UiConfig::default()
-        };
-        for (mode, who) in [(0o644, "everyone"), (0o640, "its group")] {
-            std::fs::set_permissions(&file, std::fs::Permissions::from_mode(mode)).unwrap();
-            let e = configured_token(&cfg).unwrap_err().to_string();
-            assert!(e.contains(who) && e.contains("chmod 600"), "{e}");
-        }
-        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
-        assert_eq!(
-            configured_token(&cfg).unwrap().as_deref(),
-            Some("0123456789abcdef0123")
-        );
-        let _ = std::fs::remove_dir_all(&dir);
-    }
+    use crate::recon::SceneModel;
+    use nalgebra::{Isometry3, Vector3};
+    use std::collections::HashSet;
 
     #[test]
     fn orbit_round_trips_and_looks_at_the_target() {
@@ -1090,50 +731,5 @@ mod tests {
         assert!(count(&plain, [255, 40, 40]) > 5);
         assert!(count(&plain, [255, 220, 0]) > 5);
         let _ = std::fs::remove_dir_all(&d);
-    }
-
-    #[test]
-    fn a_token_file_gives_the_token_and_a_short_or_missing_one_is_named() {
-        let d = std::env::temp_dir().join(format!("prefview-web-token-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        let file = d.join("ui-token");
-        let cfg = UiConfig {
-            token_file: Some(file.clone()),
-            ..UiConfig::default()
-        };
-        let err = configured_token(&cfg).unwrap_err().to_string();
-        assert!(
-            err.contains("ui.token_file") && err.contains("openssl rand"),
-            "{err}"
-        );
-        std::fs::write(&file, "short\n").unwrap();
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
-        let err = configured_token(&cfg).unwrap_err().to_string();
-        assert!(
-            err.contains("5 characters") && err.contains("at least 16"),
-            "{err}"
-        );
-        std::fs::write(&file, "0123456789abcdef0123\nignored\n").unwrap();
-        assert_eq!(
-            configured_token(&cfg).unwrap().as_deref(),
-            Some("0123456789abcdef0123")
-        );
-        let both = UiConfig {
-            token: "x".repeat(16),
-            ..cfg
-        };
-        assert!(both.check().unwrap_err().to_string().contains("keep one"));
-        let _ = std::fs::remove_dir_all(&d);
-    }
-
-    #[test]
-    fn queries_decode_and_tokens_compare_in_full() {
-        let q = query("/api/render?pair=seg1-seg2&az=-12.5&x=a%20b+c");
-        assert_eq!(q[0], ("pair".into(), "seg1-seg2".into()));
-        assert_eq!(q[2].1, "a b c");
-        assert!(constant_time_eq("abc", "abc"));
-        assert!(!constant_time_eq("abc", "abd") && !constant_time_eq("abc", "ab"));
-        assert_eq!(random_token().len(), 32);
     }
 }

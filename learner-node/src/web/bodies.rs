@@ -1,5 +1,6 @@
-//! The page's request bodies, read and checked before anything touches the
-//! store: UTF-8, the JSON shape, the choice, the idempotency key, the clicks.
+//! The page's request inputs, read and checked before anything touches the
+//! store: the query string; the bodies' UTF-8, JSON shape, choice,
+//! idempotency key and clicks.
 //! Each error is the 400 the client gets, naming what was wrong. Pure
 //! functions of the bytes, so the fuzz target `web_bodies` drives exactly
 //! what a hostile client reaches.
@@ -9,6 +10,42 @@ use serde::Deserialize;
 use super::error;
 use super::server::Response;
 use crate::roi::Click;
+
+/// The query string's `key=value` pairs, percent-decoded (`+` is a space).
+pub(super) fn query(url: &str) -> Vec<(String, String)> {
+    url.split_once('?')
+        .map(|(_, q)| {
+            q.split('&')
+                .map(|kv| {
+                    let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+                    (k.to_string(), percent_decode(v))
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn percent_decode(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        match b[i] {
+            b'%' if i + 2 < b.len() => match u8::from_str_radix(&s[i + 1..i + 3], 16) {
+                Ok(v) => {
+                    out.push(v);
+                    i += 3;
+                    continue;
+                }
+                Err(_) => out.push(b'%'),
+            },
+            b'+' => out.push(b' '),
+            c => out.push(c),
+        }
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
 
 /// Clicks one image may carry: more is a client's mistake, not marking.
 pub const MAX_CLICKS: usize = 64;
