@@ -5,7 +5,8 @@
 //! (`ReconSection::quick_backend`: 1/`quick_downsample` of the size,
 //! `oracle_iterations` steps, the demo's defaults), scores both as the
 //! synthetic operator does at the evaluation views, and prints one JSON line:
-//! Spearman's rank correlation, the mean seconds of each fit.
+//! Spearman's rank correlation, the mean seconds of each fit and of the
+//! quick fit's scoring (its renders at the evaluation views).
 //!
 //! `PREFVIEW_BENCH_BACKEND` (default gaussians), `PREFVIEW_BENCH_SIZE`
 //! (default 320x240), `PREFVIEW_QUICK_STEPS` (default the config's
@@ -67,7 +68,7 @@ fn main() {
     };
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let (mut full_scores, mut quick_scores) = (Vec::new(), Vec::new());
-    let (mut full_s, mut quick_s) = (0.0, 0.0);
+    let (mut full_s, mut quick_s, mut judge_s) = (0.0, 0.0, 0.0);
     for i in 0..sets {
         let mut ids: Vec<usize> = (0..captures.len()).collect();
         ids.shuffle(&mut rng);
@@ -82,7 +83,9 @@ fn main() {
             .fit(&small, &JobControl::default())
             .expect("quick fit");
         quick_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
         quick_scores.push(judge(q.as_ref(), f));
+        judge_s += t.elapsed().as_secs_f64();
         eprintln!(
             "set {}/{sets}: full {:.2} dB, quick {:.2} dB",
             i + 1,
@@ -100,7 +103,7 @@ fn main() {
         "{}",
         serde_json::json!({"backend": full.name(), "quick_backend": quick.name(), "width": w, "height": h,
             "quick_downsample": f, "quick_steps": steps, "sets": sets,
-            "spearman": rho.map(r3), "full_fit_s": r3(full_s / sets as f64), "quick_fit_s": r3(quick_s / sets as f64),
+            "spearman": rho.map(r3), "full_fit_s": r3(full_s / sets as f64), "quick_fit_s": r3(quick_s / sets as f64), "quick_judge_s": r3(judge_s / sets as f64),
             "full_score_std": r3(spread(&full_scores)), "quick_score_std": r3(spread(&quick_scores))})
     );
 }

@@ -396,7 +396,7 @@ impl ExternalReconstructor {
         if views.len() < 2 {
             return Err(ReconError::TooFewCaptures { got: views.len() });
         }
-        let stamp = format!("{}-{}", std::process::id(), unix_seconds().to_bits());
+        let stamp = format!("{}-{}", std::process::id(), crate::unix_seconds().to_bits());
         let root = self.config.work_dir.join(format!("segment-{stamp}"));
         let (data, work) = (root.join("data"), root.join("work"));
         export_dataset(views, &data)?;
@@ -503,7 +503,7 @@ impl ExternalModel {
         let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let req = self.work.join(format!(
             "request-{}-{}-{n}",
-            unix_seconds().to_bits(),
+            crate::unix_seconds().to_bits(),
             std::process::id()
         ));
         let _cleanup = RemoveOnDrop(req.clone());
@@ -677,12 +677,6 @@ impl SceneModel for ExternalModel {
 }
 
 /// Seconds since the Unix epoch, for unique work-folder names (0 before 1970).
-fn unix_seconds() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
 
 #[cfg(test)]
 mod tests {

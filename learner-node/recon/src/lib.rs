@@ -124,6 +124,15 @@ pub fn look_at_target(d: &protocol::Description) -> Point3<f64> {
     .unwrap_or_else(Point3::origin)
 }
 
+/// Seconds since the Unix epoch (0 on a clock set before it): the time
+/// stamps of work folders here and of the preference store's rows.
+pub fn unix_seconds() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
 /// The logistic function (colour and opacity activations of the backends).
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())

@@ -663,13 +663,8 @@ impl StoreError {
     }
 }
 
-/// Unix time in seconds.
-pub fn now() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
+/// Unix time in seconds: the rows' time stamps (the one clock, recon's).
+pub use recon::unix_seconds as now;
 
 #[cfg(test)]
 mod tests {
