@@ -5,8 +5,9 @@
 //! its fields and the instance id of the control node it is meant for (the
 //! random id in that node's heartbeat, new at each start). The control node
 //! refuses, with a logged reason, a request whose tag does not verify under
-//! one of its keys, and one whose id it has seen already or that is older
-//! than its replay window ([`ReplayWindow`]). A request recorded on the LAN
+//! one of its keys, and one whose id is not above the highest that learner
+//! sent ([`ReplayWindow`]: a resend of a served id gets silence, a late or
+//! far-ahead one an error reply). A request recorded on the LAN
 //! therefore cannot be sent again: not to the same control node (its id was
 //! seen), not after a restart (another instance id).
 //!
@@ -271,34 +272,63 @@ fn tag(key: &[u8; KEY_BYTES], instance: u64, r: &RequestFields<'_>) -> [u8; TAG_
 /// What the replay window says of a request id.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Seen {
-    /// Not seen before: serve it.
+    /// Above the highest id this learner sent (or its first): serve it.
     Fresh,
-    /// Seen already (a learner's resend, or a replay): answer nothing.
+    /// An id already served (a learner's resend of its last request, or a
+    /// replay of one recorded on the wire): answer nothing.
     Again,
-    /// Older than the window: refuse.
-    TooOld,
+    /// Below the highest id and not known to be served: a request held
+    /// back and delivered late, or older than the window. Refuse, with an
+    /// error reply.
+    Late { highest: u64 },
+    /// More than [`ReplayWindow::MAX_AHEAD_US`] ahead of this host's
+    /// clock (`now_us`, microseconds since the epoch): refuse; nothing is
+    /// recorded.
+    TooFar { now_us: u64 },
 }
 
-/// Request ids each learner (client id) has sent, as the last
-/// [`ReplayWindow::WIDTH`] below its highest: an id seen again, or older
-/// than that, is not served. Learners send one request at a time with
-/// increasing ids, so a legitimate request is never older than the window.
+/// Request ids each learner (client id) has sent: only ids above its
+/// highest are served, so a signed request held back from the wire and
+/// delivered after a later one is refused. Learners send one request at a
+/// time with increasing ids (a resend keeps its id), so a legitimate request
+/// is never below the highest. The last [`ReplayWindow::WIDTH`] ids below the
+/// highest that were served are remembered, so a resend is told from a late
+/// request: the first gets silence, the second an error reply.
 #[derive(Debug, Default)]
 pub struct ReplayWindow {
-    /// client id → (highest id, bit i set: highest − i seen).
+    /// client id → (highest id, bit i set: highest − i served).
     clients: HashMap<u64, (u64, u64)>,
     /// Client ids, least recently heard first (to forget the oldest).
     order: VecDeque<u64>,
 }
 
 impl ReplayWindow {
-    /// Ids below a client's highest that are still told apart.
+    /// Served ids below a client's highest that are still told apart.
     pub const WIDTH: u64 = 64;
+    /// How far ahead of this host's clock an id may be, microseconds: a
+    /// learner numbers its requests from its microsecond clock at start, one
+    /// after another, so an id an hour ahead is a forgery or a learner whose
+    /// clock is off, and serving it would make every later id of the real
+    /// learner look late.
+    pub const MAX_AHEAD_US: u64 = 3_600_000_000;
     /// Learners remembered; the least recently heard is forgotten beyond it.
     pub const CLIENTS: usize = 1024;
 
-    /// Records `id` from `client` and says whether it is new.
+    /// Records `id` from `client` and says whether to serve it, against this
+    /// host's clock.
     pub fn check(&mut self, client: u64, id: u64) -> Seen {
+        let now_us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros() as u64)
+            .unwrap_or(0);
+        self.check_at(client, id, now_us)
+    }
+
+    /// [`Self::check`] with the clock given: `now_us` microseconds since the epoch.
+    pub fn check_at(&mut self, client: u64, id: u64, now_us: u64) -> Seen {
+        if id > now_us.saturating_add(Self::MAX_AHEAD_US) {
+            return Seen::TooFar { now_us };
+        }
         let seen = match self.clients.get_mut(&client) {
             None => {
                 self.clients.insert(client, (id, 1));
@@ -314,16 +344,10 @@ impl ReplayWindow {
                     } | 1;
                     *highest = id;
                     Seen::Fresh
-                } else if *highest - id >= Self::WIDTH {
-                    Seen::TooOld
+                } else if *highest - id < Self::WIDTH && *bits & (1u64 << (*highest - id)) != 0 {
+                    Seen::Again
                 } else {
-                    let bit = 1u64 << (*highest - id);
-                    if *bits & bit != 0 {
-                        Seen::Again
-                    } else {
-                        *bits |= bit;
-                        Seen::Fresh
-                    }
+                    Seen::Late { highest: *highest }
                 }
             }
         };
@@ -491,18 +515,36 @@ mod tests {
         assert_eq!(w.check(1, 10), Seen::Fresh);
         assert_eq!(w.check(1, 10), Seen::Again);
         assert_eq!(w.check(1, 12), Seen::Fresh);
-        // Out of order inside the window: once.
-        assert_eq!(w.check(1, 11), Seen::Fresh);
-        assert_eq!(w.check(1, 11), Seen::Again);
+        // Below the highest and never served (held back, delivered late): refused.
+        assert_eq!(w.check(1, 11), Seen::Late { highest: 12 });
+        assert_eq!(w.check(1, 11), Seen::Late { highest: 12 });
+        // Served ones below the highest are still resends, not late.
+        assert_eq!(w.check(1, 10), Seen::Again);
         assert_eq!(w.check(1, 12 + ReplayWindow::WIDTH), Seen::Fresh);
-        assert_eq!(w.check(1, 12), Seen::TooOld);
-        assert_eq!(w.check(1, 13), Seen::Fresh);
+        // Beyond the window nothing is known: late.
+        assert_eq!(w.check(1, 12), Seen::Late { highest: 76 });
+        assert_eq!(w.check(1, 13), Seen::Late { highest: 76 });
         // Other learners have their own ids.
         assert_eq!(w.check(2, 10), Seen::Fresh);
-        // A jump far ahead forgets what was below.
+        // A jump up to MAX_AHEAD is served and forgets what was below.
         assert_eq!(w.check(2, 10_000), Seen::Fresh);
-        assert_eq!(w.check(2, 9_999), Seen::Fresh);
-        assert_eq!(w.check(2, 10), Seen::TooOld);
+        assert_eq!(w.check(2, 9_999), Seen::Late { highest: 10_000 });
+        assert_eq!(w.check(2, 10), Seen::Late { highest: 10_000 });
+        // Ids from a learner's clock at start are served; more than an hour
+        // ahead of this host's clock is refused, recording nothing, and the
+        // learner's next id is still served.
+        let now = 1_766_300_000_000_000; // 2025-12-21 in microseconds
+        assert_eq!(w.check_at(3, now - 5_000_000, now), Seen::Fresh);
+        let far = now + ReplayWindow::MAX_AHEAD_US + 1;
+        assert_eq!(w.check_at(3, far, now), Seen::TooFar { now_us: now });
+        assert_eq!(w.check_at(3, u64::MAX, now), Seen::TooFar { now_us: now });
+        assert_eq!(w.check_at(3, now - 4_999_999, now), Seen::Fresh);
+        assert_eq!(
+            w.check_at(3, now + ReplayWindow::MAX_AHEAD_US, now),
+            Seen::Fresh
+        );
+        assert_eq!(w.check_at(4, far, now), Seen::TooFar { now_us: now });
+        assert_eq!(w.clients.len(), 3, "a refused id records no learner");
     }
 
     #[test]

@@ -676,8 +676,6 @@ impl SceneModel for ExternalModel {
     }
 }
 
-/// Seconds since the Unix epoch, for unique work-folder names (0 before 1970).
-
 #[cfg(test)]
 mod tests {
     use super::*;

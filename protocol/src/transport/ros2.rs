@@ -1271,7 +1271,19 @@ impl Ros2Server {
     /// first ten, then every hundredth, with the count) and answered with
     /// [`ControlError::Unauthorized`], so a learner with a wrong key learns why
     /// at once. Nothing is done with it.
+    /// Refuses a request that is not signed as it must be: [`Self::refuse_as`]
+    /// with the sentence naming the key.
     fn refuse(&mut self, header: ServiceHeader, message: &ControlRequest, why: String) {
+        self.refuse_as(
+            header,
+            message,
+            format!("{why}; the control node serves only requests signed with its cell key (ros2.key_file)"),
+        );
+    }
+
+    /// Logs (the first ten, then every hundredth) and answers a refused
+    /// request with `Unauthorized { reason: why }` under its own ids.
+    fn refuse_as(&mut self, header: ServiceHeader, message: &ControlRequest, why: String) {
         self.refused += 1;
         if self.refused <= 10 || self.refused.is_multiple_of(100) {
             tracing::warn!(
@@ -1282,9 +1294,7 @@ impl Ros2Server {
                 message.request.chars().take(40).collect::<String>()
             );
         }
-        let error = ControlError::Unauthorized {
-            reason: format!("{why}; the control node serves only requests signed with its cell key (ros2.key_file)"),
-        };
+        let error = ControlError::Unauthorized { reason: why };
         let response = ControlResponse {
             client_id: message.client_id,
             request_id: message.request_id,
@@ -1559,9 +1569,14 @@ impl ServerTransport for Ros2Server {
                     tracing::debug!(?key, "duplicate request dropped");
                     continue;
                 }
-                Seen::TooOld => {
-                    self.refused += 1;
-                    tracing::warn!(client = format!("{:016x}", key.0), request = key.1, refused = self.refused, "request '{}' refused: its id is older than the last {} this learner sent (a replay); the arm does not move", message.request, ReplayWindow::WIDTH);
+                Seen::Late { highest } => {
+                    let why = format!("its id {} is below {highest}, the highest this learner sent, and was never served (a request held back and delivered late, or a replay)", key.1);
+                    self.refuse_as(header, &message, why);
+                    continue;
+                }
+                Seen::TooFar { now_us } => {
+                    let why = format!("its id {} is more than an hour ahead of this host's clock ({now_us} µs since the epoch; a learner numbers its requests from its clock): a forgery, or the learner host's clock is off (synchronise the hosts' clocks)", key.1);
+                    self.refuse_as(header, &message, why);
                     continue;
                 }
             }

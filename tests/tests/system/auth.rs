@@ -232,20 +232,34 @@ fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
     changed.request_id = 2;
     let e = unauthorized(&peer.send(&changed, Duration::from_secs(10)).unwrap());
     assert!(e.contains("does not verify"), "{e}");
-    // Ids far ahead, then one from below the window: refused.
+    // Ids further on, then one from below them: refused, with an error reply.
     let width = protocol::auth::ReplayWindow::WIDTH;
     for id in 100..=100 + width {
         let r = sign(request(77, id, "ping", 0), beat.instance_id);
         assert!(peer.send(&r, Duration::from_secs(10)).unwrap().ok);
     }
     let old = sign(request(77, 5, "move_and_capture", 4), beat.instance_id);
-    assert!(peer.send(&old, Duration::from_secs(2)).is_none());
-    control.wait_for_line("older than the last 64", Duration::from_secs(5));
+    let e = unauthorized(&peer.send(&old, Duration::from_secs(10)).unwrap());
+    assert!(e.contains("below 164") && e.contains("never served"), "{e}");
+    control.wait_for_line("never served", Duration::from_secs(5));
+    // A signed move held back from the wire while a later request went
+    // through, then delivered: refused.
+    let held = sign(request(77, 200, "move_and_capture", 4), beat.instance_id);
+    let later = sign(request(77, 201, "ping", 0), beat.instance_id);
+    assert!(peer.send(&later, Duration::from_secs(10)).unwrap().ok);
+    let e = unauthorized(&peer.send(&held, Duration::from_secs(10)).unwrap());
+    assert!(e.contains("held back"), "{e}");
+    // An id far in the future (ids are a learner's microsecond clock at
+    // start): refused, and the learner's ids go on being served.
+    let far = sign(request(77, u64::MAX / 2, "ping", 0), beat.instance_id);
+    let e = unauthorized(&peer.send(&far, Duration::from_secs(10)).unwrap());
+    assert!(e.contains("ahead of this host's clock"), "{e}");
     let r = sign(request(77, 1000, "release", 0), beat.instance_id);
     assert!(peer.send(&r, Duration::from_secs(10)).unwrap().ok);
 
-    // Served: the recorded move once, the pings, the release; nothing else.
-    let expected = served + 1 + (width + 1) + 1;
+    // Served: the recorded move once, the pings, the later ping, the
+    // release; nothing else.
+    let expected = served + 1 + (width + 1) + 1 + 1;
     let after = peer.beat(|b| b.requests_received >= expected);
     assert_eq!(after.requests_received, expected);
     assert_eq!(
