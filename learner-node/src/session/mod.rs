@@ -164,13 +164,16 @@ fn pair_key(a: i64, b: i64) -> String {
 }
 
 /// A step's progress: a bar on a terminal; elsewhere (a container's log, a
-/// journal, a file) a log line at each quarter and at the end.
+/// journal, a file) a log line at each quarter, after any item done a
+/// minute or more after the last line (oracle-greedy's trajectories take
+/// over a minute each), and at the end.
 struct Progress {
     bar: indicatif::ProgressBar,
     what: String,
     len: u64,
     done: u64,
     started: std::time::Instant,
+    last_line: std::time::Instant,
     lines: bool,
 }
 
@@ -179,7 +182,10 @@ impl Progress {
         self.bar.inc(n);
         let before = self.done * 4 / self.len.max(1);
         self.done += n;
-        if self.lines && self.done < self.len && self.done * 4 / self.len.max(1) > before {
+        let quarter = self.done * 4 / self.len.max(1) > before;
+        let quiet = self.last_line.elapsed() >= Duration::from_secs(60);
+        if self.lines && self.done < self.len && (quarter || quiet) {
+            self.last_line = std::time::Instant::now();
             tracing::info!(
                 "{}: {} of {} done after {:.0} s",
                 self.what,
@@ -221,6 +227,7 @@ fn progress(len: u64, what: &str) -> Progress {
         len,
         done: 0,
         started: std::time::Instant::now(),
+        last_line: std::time::Instant::now(),
         lines: !std::io::stderr().is_terminal(),
     }
 }
