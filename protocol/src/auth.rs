@@ -269,6 +269,15 @@ fn tag(key: &[u8; KEY_BYTES], instance: u64, r: &RequestFields<'_>) -> [u8; TAG_
     mac(key, instance, r).finalize().into_bytes().into()
 }
 
+/// Microseconds since the Unix epoch (0 on a clock set before it): how
+/// learners number their requests and what the replay window holds them to.
+pub(crate) fn unix_micros() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0)
+}
+
 /// What the replay window says of a request id.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Seen {
@@ -317,11 +326,7 @@ impl ReplayWindow {
     /// Records `id` from `client` and says whether to serve it, against this
     /// host's clock.
     pub fn check(&mut self, client: u64, id: u64) -> Seen {
-        let now_us = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_micros() as u64)
-            .unwrap_or(0);
-        self.check_at(client, id, now_us)
+        self.check_at(client, id, unix_micros())
     }
 
     /// [`Self::check`] with the clock given: `now_us` microseconds since the epoch.
@@ -526,7 +531,7 @@ mod tests {
         assert_eq!(w.check(1, 13), Seen::Late { highest: 76 });
         // Other learners have their own ids.
         assert_eq!(w.check(2, 10), Seen::Fresh);
-        // A jump up to MAX_AHEAD is served and forgets what was below.
+        // A jump ahead is served and forgets what was below.
         assert_eq!(w.check(2, 10_000), Seen::Fresh);
         assert_eq!(w.check(2, 9_999), Seen::Late { highest: 10_000 });
         assert_eq!(w.check(2, 10), Seen::Late { highest: 10_000 });

@@ -67,11 +67,7 @@ pub trait ServerTransport {
 /// learner restarted under the same identity ([`ClientTransport`]'s
 /// `with_identity`) numbers its requests after every one it sent before.
 pub(crate) fn first_request_id() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_micros() as u64)
-        .unwrap_or(1)
-        .max(1)
+    crate::auth::unix_micros().max(1)
 }
 
 /// A random id (per process start): client ids, instance ids.

@@ -1267,12 +1267,9 @@ impl Ros2Server {
 }
 
 impl Ros2Server {
-    /// Refuses a request that is not signed with the cell's key: logged (the
-    /// first ten, then every hundredth, with the count) and answered with
-    /// [`ControlError::Unauthorized`], so a learner with a wrong key learns why
-    /// at once. Nothing is done with it.
-    /// Refuses a request that is not signed as it must be: [`Self::refuse_as`]
-    /// with the sentence naming the key.
+    /// Refuses a request that is not signed with the cell's key:
+    /// [`Self::refuse_as`] with the sentence naming the key, so a learner with
+    /// a wrong key learns why at once.
     fn refuse(&mut self, header: ServiceHeader, message: &ControlRequest, why: String) {
         self.refuse_as(
             header,
@@ -1281,8 +1278,9 @@ impl Ros2Server {
         );
     }
 
-    /// Logs (the first ten, then every hundredth) and answers a refused
-    /// request with `Unauthorized { reason: why }` under its own ids.
+    /// Refuses a request: logged (the first ten, then every hundredth, with
+    /// the count) and answered with [`ControlError::Unauthorized`] `why` under
+    /// its own ids. Nothing is done with it.
     fn refuse_as(&mut self, header: ServiceHeader, message: &ControlRequest, why: String) {
         self.refused += 1;
         if self.refused <= 10 || self.refused.is_multiple_of(100) {
