@@ -1,5 +1,7 @@
 //! The live view: a Foxglove WebSocket server in the learner (the Foxglove
-//! SDK's, protocol `foxglove.sdk.v1`) that carries every message the session
+//! SDK's, protocol `foxglove.sdk.v1`, and the same protocol under the
+//! published spec's name `foxglove.websocket.v1` for Lichtblick and other
+//! ws-protocol clients, [`handshake`]) that carries every message the session
 //! records, on the same topics with the same encodings and schemas as
 //! `session.mcap`, so one Foxglove layout serves a running session and its
 //! replay (`deploy/foxglove/prefview.json`).
@@ -25,6 +27,9 @@ use foxglove::{ChannelBuilder, Context, RawChannel, Schema, WebSocketServer};
 use serde::{Deserialize, Serialize};
 
 use crate::record::channels as record;
+
+mod handshake;
+pub use handshake::SPEC as SPEC_SUBPROTOCOL;
 
 /// `[live]`: the live Foxglove view.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -78,6 +83,8 @@ pub struct Live {
     /// Keeps the channels (dropping a context closes them).
     _context: Arc<Context>,
     server: Mutex<Option<foxglove::WebSocketServerHandle>>,
+    /// The configured address, in front of the SDK's server.
+    front: Mutex<handshake::Front>,
     channels: HashMap<&'static str, Arc<RawChannel>>,
     /// Image channels and when each last sent one.
     last_image: Mutex<HashMap<&'static str, Option<Instant>>>,
@@ -158,20 +165,35 @@ impl Live {
             last: Mutex::new(HashMap::new()),
             sent: AtomicU64::new(0),
         });
+        let refused = |e: &dyn std::fmt::Display| {
+            anyhow::anyhow!(
+                "cannot serve the live view on {}:{}: {e}; set live.port to a free port (0 picks one)",
+                cfg.bind,
+                cfg.port
+            )
+        };
+        // The configured address is the handshake layer's, bound first; the
+        // SDK's server listens on this host only, at a port of its own.
+        let bind: IpAddr = cfg.bind.parse().expect("checked");
+        let listener = handshake::Front::bind(bind, cfg.port).map_err(|e| refused(&e))?;
+        let sdk_bind = handshake::Front::sdk_bind();
         let server = WebSocketServer::new()
             .context(&context)
             .listener(latched.clone())
             .name(concat!("PrefView learner-node ", env!("CARGO_PKG_VERSION")))
-            .bind(cfg.bind.clone(), cfg.port)
+            .bind(sdk_bind.to_string(), 0)
             .start_blocking()
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "cannot serve the live view on {}:{}: {e}; set live.port to a free port (0 picks one)",
-                    cfg.bind,
-                    cfg.port
-                )
-            })?;
-        let port = server.port();
+            .map_err(|e| refused(&e))?;
+        let sdk = std::net::SocketAddr::new(sdk_bind, server.port());
+        let front = match handshake::Front::start(listener, sdk) {
+            Ok(f) => f,
+            Err(e) => {
+                // A dropped handle would leave the SDK's server running.
+                server.stop().wait_blocking();
+                return Err(refused(&e));
+            }
+        };
+        let port = front.port();
         let last_image = IMAGE_TOPICS.iter().map(|t| (*t, None)).collect();
         tracing::info!(
             "live view at ws://{}:{port} (in Foxglove: Open connection, Foxglove WebSocket; the layout is deploy/foxglove/prefview.json)",
@@ -180,6 +202,7 @@ impl Live {
         Ok(Arc::new(Self {
             _context: context,
             server: Mutex::new(Some(server)),
+            front: Mutex::new(front),
             channels,
             last_image: Mutex::new(last_image),
             image_period: Duration::from_secs_f64(1.0 / cfg.image_hz),
@@ -233,7 +256,10 @@ impl Live {
     /// Closes the clients' connections and stops serving.
     pub fn stop(&self) {
         if let Some(s) = self.server.lock().expect("live").take() {
+            // The SDK closes its clients first; the layer in front forwards
+            // their close frames, then stops.
             s.stop().wait_blocking();
+            self.front.lock().expect("live").stop();
             tracing::info!(
                 "live view stopped after sending {} messages; handing them over took the session {:.1} ms",
                 self.sent(),
@@ -274,6 +300,58 @@ mod tests {
             .to_string();
             assert!(e.contains("live.image_hz"), "{e}");
         }
+    }
+
+    /// The reply head to a WebSocket upgrade request offering `protocols`.
+    fn upgrade(port: u16, protocols: Option<&str>) -> String {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let offer = protocols
+            .map(|p| format!("Sec-WebSocket-Protocol: {p}\r\n"))
+            .unwrap_or_default();
+        write!(s, "GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{offer}\r\n").unwrap();
+        let mut head = vec![];
+        let mut b = [0u8; 1];
+        while !head.ends_with(b"\r\n\r\n") && s.read(&mut b).unwrap() == 1 {
+            head.push(b[0]);
+        }
+        String::from_utf8(head).unwrap().to_ascii_lowercase()
+    }
+
+    #[test]
+    fn the_spec_name_and_the_sdk_names_are_negotiated_and_nothing_else() {
+        let live = Live::start(&LiveConfig {
+            port: 0,
+            ..Default::default()
+        })
+        .unwrap();
+        let port = live.port();
+        // The RFC 6455 example key's accept value: the handshake stays valid.
+        let accept = "sec-websocket-accept: s3pplmbitxaq9kygzzhzrbk+xoo=";
+        for (offer, chosen) in [
+            (SPEC_SUBPROTOCOL, SPEC_SUBPROTOCOL),
+            ("foxglove.sdk.v1", "foxglove.sdk.v1"),
+            ("foxglove.sdk.v1.1", "foxglove.sdk.v1.1"),
+            ("foxglove.websocket.v1, foxglove.sdk.v1", "foxglove.sdk.v1"),
+        ] {
+            let reply = upgrade(port, Some(offer));
+            assert!(reply.starts_with("http/1.1 101"), "{offer}: {reply}");
+            assert!(
+                reply.contains(&format!("sec-websocket-protocol: {chosen}\r\n")),
+                "{offer}: {reply}"
+            );
+            assert!(reply.contains(accept), "{offer}: {reply}");
+        }
+        for offer in [Some("foxglove.websocket.v2"), Some("x"), None] {
+            let reply = upgrade(port, offer);
+            assert!(reply.starts_with("http/1.1 400"), "{offer:?}: {reply}");
+        }
+        live.stop();
+        assert!(
+            std::net::TcpStream::connect(("127.0.0.1", port)).is_err(),
+            "still listening after stop"
+        );
     }
 
     #[test]

@@ -2,10 +2,12 @@
 protocol spec (foxglove/ws-protocol docs/spec.md), not from the server's code.
 
 Usage: foxglove_client.py URL [--seconds S] [--subscribe all|none]
+                           [--subprotocol NAME]
 
-Connects with the `foxglove.sdk.v1` subprotocol (the Foxglove SDK's name for
-the v1 protocol; `foxglove.websocket.v1` is the spec's older name, which the
-SDK's server no longer accepts), retrying until the server is up. It reads
+Connects offering one subprotocol, `foxglove.sdk.v1` by default (the Foxglove
+SDK's name for the v1 protocol) or `foxglove.websocket.v1` (the spec's own
+name, the one Lichtblick and ws-protocol clients offer), retrying until the
+server is up, and reports an error if the server chose another. It reads
 `serverInfo` and every `advertise`, subscribes to each advertised channel,
 and decodes every binary MessageData frame (opcode 0x01, subscription id u32
 LE, log time u64 LE, payload):
@@ -30,13 +32,13 @@ from mcap_ros2._dynamic import generate_dynamic
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-SUBPROTOCOL = "foxglove.sdk.v1"
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 
-def connect_retrying(url, deadline):
+def connect_retrying(url, subprotocol, deadline):
     while True:
         try:
-            return connect(url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=5)
+            return connect(url, subprotocols=[subprotocol], max_size=None, open_timeout=5)
         except (OSError, TimeoutError):
             if time.monotonic() > deadline:
                 raise
@@ -48,16 +50,17 @@ def main():
     ap.add_argument("url")
     ap.add_argument("--seconds", type=float, default=600)
     ap.add_argument("--subscribe", choices=["all", "none"], default="all")
+    ap.add_argument("--subprotocol", choices=SUBPROTOCOLS, default=SUBPROTOCOLS[0])
     a = ap.parse_args()
     deadline = time.monotonic() + a.seconds
-    ws = connect_retrying(a.url, time.monotonic() + 30)
+    ws = connect_retrying(a.url, a.subprotocol, time.monotonic() + 30)
     t0 = time.monotonic()
     errors = []
     server_info = None
     channels = {}  # id -> summary
     subs = {}  # subscription id -> channel id
     decoders = {}  # channel id -> callable(bytes)
-    if ws.subprotocol != SUBPROTOCOL:
+    if ws.subprotocol != a.subprotocol:
         errors.append(f"server chose subprotocol {ws.subprotocol!r}")
     try:
         while time.monotonic() < deadline:
@@ -146,6 +149,7 @@ def main():
         json.dumps(
             {
                 "server": server_info and server_info.get("name"),
+                "subprotocol": ws.subprotocol,
                 "seconds": round(time.monotonic() - t0, 3),
                 "channels": {c["topic"]: c for c in channels.values()},
                 "errors": errors[:20],

@@ -29,12 +29,12 @@ fn live_demo(dir: &std::path::Path) -> (Proc, String) {
     (demo, url)
 }
 
-/// The independent client (`python/foxglove_client.py`) on `url` until the
-/// server closes; what it printed.
-fn foxglove_client(url: &str) -> std::process::Output {
+/// The independent client (`python/foxglove_client.py`) on `url`, offering
+/// only `subprotocol`, until the server closes; what it printed.
+fn foxglove_client(url: &str, subprotocol: &str) -> std::process::Output {
     std::process::Command::new(python())
         .arg(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python/foxglove_client.py"))
-        .args([url, "--seconds", "280"])
+        .args([url, "--seconds", "280", "--subprotocol", subprotocol])
         .output()
         .unwrap()
 }
@@ -44,7 +44,7 @@ fn an_independent_foxglove_client_sees_the_session_live() {
     let dir = tempdir("live");
     let started = Instant::now();
     let (demo, url) = live_demo(&dir);
-    let client = foxglove_client(&url);
+    let client = foxglove_client(&url, "foxglove.sdk.v1");
     let since_start = started.elapsed();
     let (status, out) = demo.finish(Duration::from_secs(60));
     assert!(status.success(), "demo failed:\n{out}");
@@ -57,6 +57,7 @@ fn an_independent_foxglove_client_sees_the_session_live() {
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     println!("{v}");
     assert_eq!(v["server"], "PrefView learner-node 0.1.0");
+    assert_eq!(v["subprotocol"], "foxglove.sdk.v1");
     let ch = &v["channels"];
     // Every channel of the recording is advertised, with its encoding and
     // schema, within 5 s of the session starting.
@@ -128,20 +129,41 @@ fn an_independent_foxglove_client_sees_the_session_live() {
 }
 
 #[test]
-fn a_client_that_joins_mid_session_still_gets_the_session_record() {
+fn a_spec_client_that_joins_mid_session_still_gets_the_session_record() {
     // The session record goes out once, before the first move: a client
-    // that connects after the first capture gets the server's copy.
+    // that connects after the first capture gets the server's copy. This
+    // client offers only the published spec's subprotocol name,
+    // `foxglove.websocket.v1` (Lichtblick's and every ws-protocol client's),
+    // which the SDK's server alone answers with HTTP 400.
     let dir = tempdir("live-late");
     let session = dir.join("session");
     let (demo, url) = live_demo(&dir);
     tests::wait_for_captures(&session, 1, Duration::from_secs(60));
-    let client = foxglove_client(&url);
+    let client = foxglove_client(&url, "foxglove.websocket.v1");
     let (status, out) = demo.finish(Duration::from_secs(60));
     assert!(status.success(), "demo failed:\n{out}");
     let stdout = String::from_utf8_lossy(&client.stdout);
+    assert!(
+        client.status.success(),
+        "client: {stdout}\n{}",
+        String::from_utf8_lossy(&client.stderr)
+    );
     let v: serde_json::Value =
         serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("client: {e}: {stdout}"));
+    println!("{v}");
+    assert_eq!(v["subprotocol"], "foxglove.websocket.v1", "{v}");
+    assert_eq!(v["server"], "PrefView learner-node 0.1.0", "{v}");
     let ch = &v["channels"];
+    // Every channel, within 5 s of connecting, with its schema.
+    for spec in learner_node::record::channels() {
+        let c = &ch[spec.topic];
+        assert_eq!(c["schema_name"], spec.schema_name, "{}: {c}", spec.topic);
+        assert!(
+            c["advertised_s"].as_f64().unwrap() < 5.0,
+            "{}: {c}",
+            spec.topic
+        );
+    }
     // It joined late: it missed the first capture's pose.
     let recorded = learner_node::record::read(&session.join("session.mcap")).unwrap();
     let actions = recorded
