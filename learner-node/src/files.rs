@@ -53,6 +53,65 @@ pub fn learner_identity(session_dir: &Path) -> anyhow::Result<u64> {
     }
 }
 
+/// The file saying which step a running session is in (for the page).
+pub const PHASE_FILE: &str = "phase.json";
+
+/// The step a session is in, as its page tells the operator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    /// Capturing segments (random ones in round 0, the policy's later).
+    Exploring,
+    /// Waiting for the inspector to mark the regions of interest.
+    Marking,
+    /// Asking the operator to compare segments, or waiting for the answers.
+    Asking,
+    /// Training the reward model and the policy on the answers.
+    Learning,
+    /// Evaluating the final policy against the others.
+    Evaluating,
+    /// The report and its figures are written.
+    Finished,
+}
+
+/// What [`PHASE_FILE`] holds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct PhaseRecord {
+    pub phase: Phase,
+    /// The RLHF round (0: the first questions and model).
+    pub round: u32,
+    /// When the session entered it, seconds since the epoch.
+    pub since_unix_s: f64,
+}
+
+/// Writes `dir`'s phase (atomically, like every session file).
+pub fn write_phase(dir: &Path, phase: Phase, round: u32) -> anyhow::Result<()> {
+    write_json(
+        &dir.join(PHASE_FILE),
+        &PhaseRecord {
+            phase,
+            round,
+            since_unix_s: recon::unix_seconds(),
+        },
+    )
+}
+
+/// `dir`'s phase, if a session wrote one.
+pub fn read_phase(dir: &Path) -> Option<PhaseRecord> {
+    let text = fs::read_to_string(dir.join(PHASE_FILE)).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// Whether a learner holds `dir` (a session running in it): its lock is
+/// taken. Probed with a shared lock let go at once, which a learner
+/// starting in that instant waits out ([`lock_session_dir`] retries).
+pub fn session_running(dir: &Path) -> bool {
+    match File::open(dir.join(LOCK_FILE)) {
+        Ok(f) => matches!(f.try_lock_shared(), Err(fs::TryLockError::WouldBlock)),
+        Err(_) => false,
+    }
+}
+
 /// The lock file of a session directory.
 pub const LOCK_FILE: &str = "session.lock";
 
@@ -76,7 +135,18 @@ pub fn lock_session_dir(dir: &Path) -> anyhow::Result<SessionLock> {
         .write(true)
         .open(&path)
         .with_context(|| format!("cannot open the session's lock file {}", path.display()))?;
-    match file.try_lock() {
+    // A page probing the lock ([`session_running`]) holds it for an instant.
+    let mut tries = 0;
+    let locked = loop {
+        match file.try_lock() {
+            Err(fs::TryLockError::WouldBlock) if tries < 10 => {
+                tries += 1;
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => break other,
+        }
+    };
+    match locked {
         Ok(()) => {}
         Err(fs::TryLockError::WouldBlock) => anyhow::bail!(
             "session directory {} is in use by another learner-node (it holds {}): wait for that session to end, or give this one another --session-dir",
@@ -107,8 +177,17 @@ mod tests {
             e.contains("in use by another learner-node") && e.contains("--session-dir"),
             "{e}"
         );
+        assert!(session_running(&dir), "held: a session runs in it");
         drop(held);
-        lock_session_dir(&dir).expect("free again once the holder lets go");
+        assert!(!session_running(&dir), "let go: none runs");
+        // A probe takes no lock a learner would have to wait out.
+        assert!(!session_running(&dir));
+        let held = lock_session_dir(&dir).expect("free again once the holder lets go");
+        assert!(session_running(&dir));
+        drop(held);
+        assert!(!session_running(
+            &std::env::temp_dir().join("prefview-no-such-session")
+        ));
         let _ = fs::remove_dir_all(&dir);
     }
 }

@@ -26,6 +26,40 @@ pub(crate) fn cell(m: Option<&MeanStd>, digits: usize) -> String {
         .unwrap_or_else(|| "N/A".into())
 }
 
+/// Table II's columns.
+pub const TABLE_II_HEADER: [&str; 7] = [
+    "Policy",
+    "Path length (m)",
+    "PSNR ↑",
+    "SSIM ↑",
+    "LPIPS ↓",
+    "ROI PSNR ↑",
+    "ROI SSIM ↑",
+];
+
+/// Table II's rows as written: each policy the report holds, in the
+/// paper's order, mean ± std.
+pub fn table_ii_rows(r: &Report) -> Vec<[String; 7]> {
+    ORDER
+        .iter()
+        .filter_map(|(key, name)| {
+            let p = r.policies.get(*key)?;
+            Some([
+                name.to_string(),
+                cell(Some(&p.path_length_m), 2),
+                cell(Some(&p.psnr), 2),
+                cell(Some(&p.ssim), 3),
+                cell(p.lpips.as_ref(), 3),
+                cell(p.roi_psnr.as_ref(), 2),
+                cell(p.roi_ssim.as_ref(), 3),
+            ])
+        })
+        .collect()
+}
+
+/// The report's figures (`<name>.png` in the session folder).
+pub const FIGURES: [&str; 3] = ["roi_crops", "convergence", "trajectories"];
+
 /// Table II as Markdown, with the session's facts around it.
 pub fn markdown(r: &Report) -> String {
     let mut s = format!(
@@ -61,19 +95,10 @@ pub fn markdown(r: &Report) -> String {
         }
         None => s += "Regions of interest: the camera's masks (the scene's ground truth).\n\n",
     }
-    s += "| Policy | Path length (m) | PSNR ↑ | SSIM ↑ | LPIPS ↓ | ROI PSNR ↑ | ROI SSIM ↑ |\n|---|---|---|---|---|---|---|\n";
-    for (key, name) in ORDER {
-        if let Some(p) = r.policies.get(key) {
-            s += &format!(
-                "| {name} | {} | {} | {} | {} | {} | {} |\n",
-                cell(Some(&p.path_length_m), 2),
-                cell(Some(&p.psnr), 2),
-                cell(Some(&p.ssim), 3),
-                cell(p.lpips.as_ref(), 3),
-                cell(p.roi_psnr.as_ref(), 2),
-                cell(p.roi_ssim.as_ref(), 3)
-            );
-        }
+    s += &format!("| {} |\n", TABLE_II_HEADER.join(" | "));
+    s += &format!("|{}\n", "---|".repeat(TABLE_II_HEADER.len()));
+    for row in table_ii_rows(r) {
+        s += &format!("| {} |\n", row.join(" | "));
     }
     s += "\nMean ± std over the evaluation trajectories; PSNR/SSIM of renders at the held-out evaluation viewpoints against their captures, whole image and inside the ROI mask. LPIPS is N/A: no LPIPS network was supplied, and it is never estimated.\n\n";
     s += &by_kind(r);

@@ -25,7 +25,8 @@
 //! This file holds the page's state and routes; beside it: `config` (the
 //! `[ui]` table), `access` (the token and the security headers), `views`
 //! (a segment's model with its ROI cells and path, rendered on the orbit),
-//! `marks` (the marking step), [`bodies`] (the request inputs, checked) and
+//! `marks` (the marking step), `status` (the session's step and a finished
+//! session's report), [`bodies`] (the request inputs, checked) and
 //! [`server`].
 
 mod access;
@@ -33,6 +34,7 @@ pub mod bodies;
 mod config;
 mod marks;
 pub mod server;
+mod status;
 mod views;
 
 use std::path::{Path, PathBuf};
@@ -96,6 +98,8 @@ struct State {
     pending: Vec<PairInfo>,
     initial_view: [f64; 3],
     render_size: [u32; 2],
+    /// The session's step, and a finished session's report.
+    session: status::SessionStatus,
 }
 
 /// The page's name of a stored μ.
@@ -263,6 +267,7 @@ impl App {
             pending,
             initial_view: [self.initial.0, self.initial.1, self.initial.2],
             render_size: [self.k.width, self.k.height],
+            session: status::session_status(&self.dir),
         })
     }
 
@@ -303,8 +308,8 @@ impl App {
             ("GET", "/app.css") => Response::new(200, "text/css; charset=utf-8", STYLE),
             (
                 _,
-                "/api/state" | "/api/render" | "/api/answer" | "/api/marks" | "/api/marks/preview"
-                | "/api/marks/done",
+                "/api/state" | "/api/render" | "/api/figure" | "/api/answer" | "/api/marks"
+                | "/api/marks/preview" | "/api/marks/done",
             ) if !authorised => error(
                 403,
                 "missing or wrong token: open the address with the token that the learner showed on its terminal (…/#token=…), or the ui.token of its config",
@@ -313,6 +318,16 @@ impl App {
                 Ok(s) => json_response(200, &s),
                 Err(e) => store_error(e, "the questions could not be read"),
             },
+            ("GET", "/api/figure") => {
+                let name = get("name").unwrap_or("");
+                match status::figure(&self.dir, name) {
+                    Some(png) => Response::new(200, "image/png", png),
+                    None => error(
+                        404,
+                        format!("no figure {name:?}: the figures are {}, once the session's report is written", crate::report::FIGURES.join(", ")),
+                    ),
+                }
+            }
             ("GET", "/api/render") => {
                 let num = |k: &str, d: f64| {
                     get(k)
@@ -362,7 +377,11 @@ impl App {
             (_, "/api/marks" | "/api/marks/preview" | "/api/marks/done") => {
                 error(405, "marks are POSTs (GET /api/marks reads them)").with_header("Allow", "GET, POST")
             }
-            (_, "/" | "/index.html" | "/app.js" | "/app.css" | "/api/state" | "/api/render") => {
+            (
+                _,
+                "/" | "/index.html" | "/app.js" | "/app.css" | "/api/state" | "/api/render"
+                | "/api/figure",
+            ) => {
                 error(405, "use GET").with_header("Allow", "GET")
             }
             (_, "/api/answer") => error(405, "answers are POSTs").with_header("Allow", "POST"),

@@ -208,13 +208,20 @@ async function refresh() {
   if (!r.ok) { setStatus(await errorOf(r), "error"); if (r.status >= 500) setTimeout(refresh, 2000); return; }
   state = await r.json();
   $("#scene").textContent = "scene " + state.scene;
-  $("#progress").textContent = `${state.answered} of ${state.total} answered`;
+  // A session whose operator answered elsewhere (synthetic, files) posted no questions here.
+  $("#progress").textContent = state.total ? `${state.answered} of ${state.total} answered` : "";
   const pending = state.pending.filter((p) => !done.has(p.pair));
   const next = pending[0] || null;
+  const s = state.session;
+  $("#session-line").hidden = s.state !== "stopped";
+  $("#session-line").textContent = s.state === "stopped" ? idleText(s) : "";
   if (!next) {
     current = null;
-    $("#pair").style.display = "none"; $("#empty").style.display = "block";
+    $("#pair").style.display = "none";
     setButtons(false);
+    if (s.state === "finished") { showFinished(s.report); return; }  // nothing more will come
+    $("#empty").textContent = idleText(s);
+    $("#empty").style.display = s.state === "stopped" ? "none" : "block";
     setTimeout(refresh, 2000);
     return;
   }
@@ -228,6 +235,58 @@ async function refresh() {
     if (pending[1]) preload(pending[1]);
   }
   setButtons(true);
+}
+
+// What the page says while no question waits, by the session's step.
+const phaseWords = {
+  exploring: "capturing views", marking: "waiting for the regions of interest to be marked",
+  asking: "waiting for answers", learning: "learning from the answers",
+  evaluating: "evaluating the learned policy", finished: "writing its report",
+};
+function idleText(s) {
+  const round = s.round ? ` (round ${s.round})` : "";
+  const again = " This page looks again every 2 s.";
+  switch (s.state) {
+    case "exploring": return `No question is waiting: the arm is capturing views${round}; questions come once its segments are reconstructed.${again}`;
+    case "marking": return `The session waits for the regions of interest to be marked.${again}`;
+    case "asking": return `Every question is answered; the session goes on to learn from the answers.${again}`;
+    case "learning": return `No question is waiting: the session is learning from the answers${round}, the reward model and then the policy.${again}`;
+    case "evaluating": return `No question is waiting: the session is evaluating the learned policy against the others; its report comes next.${again}`;
+    case "stopped": return `The session is not running: it stopped while ${phaseWords[s.phase] || "starting"}${round}. Answers given here are kept; run it again with the same --session-dir to go on.`;
+    default: return `No question is waiting: the session is starting.${again}`;
+  }
+}
+
+// A finished session: its report's Table II and figures (fetched with the token, shown as blob: URLs).
+async function showFinished(report) {
+  $("#empty").style.display = "none";
+  const f = $("#finished");
+  if (!f.hidden) return;
+  f.hidden = false;
+  document.title = "PrefView — session finished";
+  $("#finished-facts").textContent = report.rlhf_vs_random || "No paired intervals: the evaluation had fewer than 2 starts.";
+  const head = document.createElement("tr");
+  for (const h of report.header) { const th = document.createElement("th"); th.textContent = h; head.appendChild(th); }
+  $("#table2 thead").appendChild(head);
+  for (const row of report.rows) {
+    const tr = document.createElement("tr");
+    for (const c of row) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
+    $("#table2 tbody").appendChild(tr);
+  }
+  for (const name of report.figures) {
+    const fig = document.createElement("figure");
+    const img = document.createElement("img");
+    img.alt = name; img.id = "figure-" + name;
+    const cap = document.createElement("figcaption");
+    cap.textContent = name + ".png";
+    fig.append(img, cap);
+    $("#figures").appendChild(fig);
+    try {
+      const r = await fetch(`/api/figure?name=${encodeURIComponent(name)}`, { headers: auth });
+      if (!r.ok) throw new Error(await errorOf(r));
+      img.src = URL.createObjectURL(await r.blob());
+    } catch (e) { stats.errors.push(String(e)); setStatus(`${name}.png could not be shown: ${e.message}`, "error"); }
+  }
 }
 
 function setButtons(on) { for (const id of ["left", "equal", "right"]) $("#" + id).disabled = !on || busy; }

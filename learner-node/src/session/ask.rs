@@ -44,6 +44,7 @@ impl<T: ClientTransport> Session<'_, T> {
         operator: &mut dyn Operator,
         rng: &mut ChaCha8Rng,
     ) -> anyhow::Result<()> {
+        self.enter(crate::files::Phase::Asking, self.round);
         let segs: Vec<Segment> = self
             .store
             .segments()?
@@ -152,6 +153,7 @@ impl<T: ClientTransport> Session<'_, T> {
     /// Asynchronous operators: waits until `n` answers are stored (or every
     /// posted question is answered), at most `operator.answer_timeout_s`.
     pub(super) fn wait_for_answers(&mut self, n: usize, what: &str) -> anyhow::Result<()> {
+        self.enter(crate::files::Phase::Asking, self.round);
         let started = Instant::now();
         let mut told = false;
         loop {

@@ -126,6 +126,7 @@ impl<T: ClientTransport> Session<'_, T> {
         policy: &Policy,
         data: &EnvData,
     ) -> anyhow::Result<std::collections::BTreeMap<String, PolicyResult>> {
+        self.enter(crate::files::Phase::Evaluating, self.round);
         let n = self.cfg.evaluation.trajectories as usize;
         let k = self.cfg.session.steps as usize;
         let a = data.actions();
@@ -344,6 +345,7 @@ impl<T: ClientTransport> Session<'_, T> {
             self.backend.as_ref(),
             &self.eval,
         )?;
+        self.enter(crate::files::Phase::Finished, self.round);
         Ok(report)
     }
 }

@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{progress, Mode, Session};
 use crate::env::EnvData;
+use crate::files::Phase;
 use crate::recon::ReconJob;
 use crate::record;
 use crate::roi::cells::RoiCells;
@@ -110,6 +111,7 @@ impl<T: ClientTransport> Session<'_, T> {
     /// so a resumed session draws the same ones and runs those a killed run
     /// left), then every candidate captured once, so PPO can replay any action.
     pub(super) fn explore(&mut self, mode: Mode, rng: &mut ChaCha8Rng) -> anyhow::Result<()> {
+        self.enter(Phase::Exploring, 0);
         let steps = self.cfg.session.steps as usize;
         let done = self
             .store
@@ -149,6 +151,7 @@ impl<T: ClientTransport> Session<'_, T> {
             &format!("round {round}: segments"),
         );
         self.round = round;
+        self.enter(Phase::Exploring, round);
         for ids in trajectories {
             self.visited.clear();
             for &id in &ids {

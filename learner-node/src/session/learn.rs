@@ -72,6 +72,7 @@ impl<T: ClientTransport> Session<'_, T> {
         data: &EnvData,
         policy: &mut Policy,
     ) -> anyhow::Result<RewardModel> {
+        self.enter(crate::files::Phase::Learning, round);
         self.record_answers()?;
         let pairs = self.labelled(data)?;
         let seed = self.cfg.session.seed ^ round as u64;

@@ -63,6 +63,7 @@ impl<T: ClientTransport> Session<'_, T> {
     /// The masks from the inspector's marks: loaded when an earlier run made
     /// them, made now otherwise. Every later step reads them from the cache.
     pub(super) fn mark_rois(&mut self, mode: Mode) -> anyhow::Result<()> {
+        self.enter(crate::files::Phase::Marking, 0);
         // The cache already takes its masks from here (the session set it up).
         let masks_dir = self.dir.join(roi::MASKS_DIR);
         let all = self.cache.ids();

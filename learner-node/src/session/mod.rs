@@ -99,6 +99,14 @@ fn index_of(d: &Description, id: u32) -> usize {
 }
 
 impl<'a, T: ClientTransport> Session<'a, T> {
+    /// Says which step the session is in, in `phase.json` for the page. A
+    /// failed write is logged, not fatal: the file informs and holds no data.
+    fn enter(&self, phase: crate::files::Phase, round: u32) {
+        if let Err(e) = crate::files::write_phase(&self.dir, phase, round) {
+            tracing::warn!("the page cannot be told the session's step: {e:#}");
+        }
+    }
+
     fn stopped(&self) -> anyhow::Result<()> {
         if self.stop.load(Ordering::Relaxed) {
             bail!(Interrupted);

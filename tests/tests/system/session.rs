@@ -124,6 +124,11 @@ fn demo_runs_a_session_and_writes_its_directory() {
         );
         assert!(psnr > 8.0, "{policy}: {psnr:.2} dB");
     }
+    let phase: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(session.join("phase.json")).unwrap())
+            .unwrap();
+    assert_eq!(phase["phase"], "finished", "{phase}");
+    crate::web::the_page_of_a_finished_session_shows_its_report(&dir, &session);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

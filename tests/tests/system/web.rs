@@ -342,6 +342,11 @@ fn the_page_refuses_what_it_must_and_stores_each_answer_once() {
         403
     );
     assert_eq!(http(port, "GET", "/api/state?token=wrong", &[], "").0, 403);
+    // The learner waits for answers in its folder: the page says so.
+    let (code, body) = http(port, "GET", "/api/state", &[t], "");
+    assert_eq!(code, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["session"]["state"], "asking", "{v}");
     // DNS rebinding: a Host that is not this server.
     let (code, body) = http(
         port,
@@ -449,6 +454,137 @@ fn the_page_refuses_what_it_must_and_stores_each_answer_once() {
         (Some(1), Some(4)),
         "{state}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A finished session's folder on the page (`serve-ui`): it says the session
+/// is finished and shows its report's Table II and figures, in Chromium as an
+/// operator sees them. Called by `session::demo_runs_a_session_and_writes_its_directory`
+/// on the folder it finished (a session of its own would cost a demo's time).
+pub(crate) fn the_page_of_a_finished_session_shows_its_report(dir: &Path, session: &Path) {
+    let Some(exe) = chromium() else {
+        panic!("Chromium is missing: run scripts/setup (it installs Debian's chromium)");
+    };
+    let token = "finished-token-0123456789abcdef";
+    let page = dir.join("page");
+    std::fs::create_dir_all(&page).unwrap();
+    let (_ui, port) = serve_ui(session, &web_config(&page, Some(token)));
+    let t = ("X-PrefView-Token", token);
+    let (code, body) = http(port, "GET", "/api/state", &[t], "");
+    assert_eq!(code, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let s = &v["session"];
+    assert_eq!(
+        (s["state"].as_str(), s["phase"].as_str()),
+        (Some("finished"), Some("finished")),
+        "{s}"
+    );
+    // The rows are report.md's, cell for cell.
+    let md = std::fs::read_to_string(session.join("report.md")).unwrap();
+    let rows = s["report"]["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 5, "{s}");
+    for row in rows {
+        let cells: Vec<&str> = row
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c.as_str().unwrap())
+            .collect();
+        assert!(
+            md.contains(&format!("| {} |", cells.join(" | "))),
+            "{cells:?} not in\n{md}"
+        );
+    }
+    assert_eq!(
+        s["report"]["figures"],
+        serde_json::json!(["roi_crops", "convergence", "trajectories"])
+    );
+    let figure = |name: &str, headers: &[(&str, &str)]| {
+        send(
+            port,
+            request(
+                "GET",
+                &format!("/api/figure?name={name}"),
+                port,
+                headers,
+                "",
+            )
+            .as_bytes(),
+            Duration::from_secs(30),
+        )
+        .unwrap()
+    };
+    let r = figure("roi_crops", &[t]);
+    assert_eq!(
+        (r.code, r.header("Content-Type").as_deref()),
+        (200, Some("image/png")),
+        "{}",
+        r.head
+    );
+    assert_eq!(figure("roi_crops", &[]).code, 403, "figures need the token");
+    let r = figure("..%2Freport.json", &[t]);
+    assert_eq!(r.code, 404, "{}", r.body);
+    assert!(
+        r.body.contains("roi_crops, convergence, trajectories"),
+        "{}",
+        r.body
+    );
+
+    let mut b = Browser::launch(&exe, &page.join("chromium-profile"));
+    b.navigate(&format!("http://127.0.0.1:{port}/#token={token}"));
+    b.wait_for(
+        "document.querySelectorAll('#table2 tbody tr').length === 5 && [...document.querySelectorAll('#figures img')].every(i => i.complete && i.naturalWidth > 0) && document.querySelectorAll('#figures img').length === 3",
+        Duration::from_secs(30),
+        "the finished session's table and figures",
+    );
+    let png = std::fs::read(session.join("roi_crops.png")).unwrap();
+    let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
+    assert_eq!(
+        b.eval("document.querySelector('#figure-roi_crops').naturalWidth")
+            .as_u64(),
+        Some(width as u64),
+        "the page shows roi_crops.png as the folder holds it"
+    );
+    let first = b.eval("document.querySelector('#table2 tbody tr td').textContent");
+    assert_eq!(first, "Random");
+    assert_eq!(
+        b.eval("getComputedStyle(document.querySelector('#empty')).display"),
+        "none"
+    );
+    assert_eq!(
+        b.eval("getComputedStyle(document.querySelector('#pair')).display"),
+        "none"
+    );
+    let facts = b.eval("document.querySelector('#finished-facts').textContent");
+    assert!(
+        facts.as_str().unwrap().contains("fewer than 2 starts"),
+        "{facts}"
+    );
+    b.screenshot(&artifacts().join("10-finished.png"));
+}
+
+/// A session killed while it waited for answers: the page served on its
+/// folder says it is not running and in which step it stopped, and still
+/// shows its questions (answers are kept for when it resumes).
+#[test]
+fn the_page_says_a_killed_session_is_stopped_and_where() {
+    let (dir, session) = copy_fixture("web-stopped");
+    let (_ui, port) = serve_ui(&session, &dir.join("learner.toml"));
+    let (code, body) = http(port, "GET", "/api/state", &[token_header()], "");
+    assert_eq!(code, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let s = &v["session"];
+    assert_eq!(
+        (
+            s["state"].as_str(),
+            s["phase"].as_str(),
+            s["round"].as_u64()
+        ),
+        (Some("stopped"), Some("asking"), Some(0)),
+        "{s}"
+    );
+    assert!(s["report"].is_null(), "{s}");
+    assert_eq!(pending(port).len(), 4, "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
