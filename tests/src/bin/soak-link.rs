@@ -15,11 +15,12 @@
 //! and fails naming the count when a slow machine gave fewer.
 //!
 //! It writes `<out>/soak-<transport>.csv` and `.png` and prints one JSON line
-//! per transport. Each series' growth is its lowest value in the second
-//! half of the window after the warm-up over its lowest in the first half,
-//! doubled to span the window: the floor a leak raises, which the frames in
-//! flight (±3 MB at 640×480) do not move as a last-over-first comparison
-//! would. Exit 1 when a growth is over `--max-growth` (5 %).
+//! per transport. Each series' growth is its trend after the warm-up: the
+//! median slope between every two samples against the captures (Theil–Sen),
+//! over the window's captures, as a share of the series' lowest value. The
+//! frames in flight (±3 MB at 640×480) and RustDDS's 6-s cache saw-tooth do
+//! not move it, as they move a last-over-first comparison or the halves'
+//! lowest values. Exit 1 when a growth is over `--max-growth` (5 %).
 //!
 //! `soak-link --transport shm --seconds 3600 --out DIR` (scripts/soak-link
 //! runs both transports for an hour; a test runs them for 100 s).
@@ -305,11 +306,12 @@ fn report(run: &Run, a: &Args) -> Vec<(&'static str, f64)> {
     }
     let warm_t = run.warm.map_or(f64::INFINITY, |w| w.0);
     let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= warm_t).collect();
+    let captures: Vec<f64> = after.iter().map(|s| s.captures as f64).collect();
     let growth: Vec<(&'static str, f64)> = series
         .iter()
         .map(|(name, get)| {
             let values: Vec<f64> = after.iter().map(|s| get(s) as f64).collect();
-            (*name, halves_growth(&values))
+            (*name, trend_growth(&captures, &values))
         })
         .collect();
     let last = samples.last().unwrap();
@@ -330,22 +332,46 @@ fn report(run: &Run, a: &Args) -> Vec<(&'static str, f64)> {
     growth
 }
 
-/// Growth of a series over the window: its lowest value in the second half
-/// over its lowest in the first half, doubled (each half's lowest falls near
-/// its start, so the two lie half a window apart). The lowest values are the
-/// floor a leak raises; frames in flight, and a sample that caught one, do
-/// not move them. 0.05 is 5 %.
-fn halves_growth(values: &[f64]) -> f64 {
-    if values.len() < 2 {
+/// Growth of a series over the window: its trend per capture, the median of
+/// the slopes between every two samples (Theil–Sen), times the captures the
+/// window spans, over the series' lowest value. 0.05 is 5 %.
+///
+/// Each value is a floor already (the lowest read since the last sample),
+/// but over ROS 2 the floor is a saw-tooth: RustDDS's reply writer keeps
+/// every reply it sent until its cache cleaning, every 6 s (a constant in
+/// rustdds 0.15's writer), so the control node's RSS climbs by 6 s of
+/// frames and drops (28 → 37 MB at 2.1 captures a second, measured). The
+/// lowest value of each half, compared and doubled (this function before),
+/// turned one half whose troughs were caught high into twice that: 9.3 %
+/// on CI's 2 cores, 0.3 % here on the same code. The median slope is not
+/// moved by a peak or a trough caught anywhere, and is a leak's slope where
+/// there is one.
+fn trend_growth(captures: &[f64], values: &[f64]) -> f64 {
+    let n = values.len();
+    let low = values.iter().copied().fold(f64::INFINITY, f64::min);
+    if n < 2 || low <= 0.0 || !low.is_finite() {
         return 0.0;
     }
-    let (first, second) = values.split_at(values.len() / 2);
-    let low = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
-    let (a, b) = (low(first), low(second));
-    if a <= 0.0 {
+    let mut slopes = Vec::with_capacity(n * (n - 1) / 2);
+    for i in 0..n {
+        for j in i + 1..n {
+            let dc = captures[j] - captures[i];
+            if dc > 0.0 {
+                slopes.push((values[j] - values[i]) / dc);
+            }
+        }
+    }
+    if slopes.is_empty() {
         return 0.0;
     }
-    2.0 * (b - a) / a
+    slopes.sort_by(f64::total_cmp);
+    let m = slopes.len();
+    let median = if m % 2 == 1 {
+        slopes[m / 2]
+    } else {
+        (slopes[m / 2 - 1] + slopes[m / 2]) / 2.0
+    };
+    median * (captures[n - 1] - captures[0]) / low
 }
 
 fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
@@ -437,23 +463,44 @@ fn plot(path: &Path, samples: &[Sample], a: &Args) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::halves_growth;
+    use super::trend_growth;
 
     #[test]
-    fn frames_in_flight_are_flat_and_a_ramp_is_growth() {
+    fn frames_in_flight_and_the_cache_saw_tooth_are_flat_and_a_ramp_is_growth() {
+        let captures: Vec<f64> = (0..=20).map(|i| 3.0 * i as f64).collect();
         // A floor of 28 with frames on top at random samples, the last one
         // high: its last over its first would say 8 %.
-        let saw: Vec<f64> = (0..20)
-            .map(|i| if i % 3 == 2 || i == 19 { 30.3 } else { 28.0 })
+        let saw: Vec<f64> = (0..=20)
+            .map(|i| if i % 3 == 2 || i == 20 { 30.3 } else { 28.0 })
             .collect();
-        assert_eq!(halves_growth(&saw), 0.0);
-        // 40 → 44 over the window, sampled evenly: about 10 %.
-        let ramp: Vec<f64> = (0..=20).map(|i| 40.0 + 0.2 * i as f64).collect();
         assert!(
-            (halves_growth(&ramp) - 0.10).abs() < 0.01,
+            trend_growth(&captures, &saw).abs() < 0.005,
             "{}",
-            halves_growth(&ramp)
+            trend_growth(&captures, &saw)
         );
-        assert_eq!(halves_growth(&[0.0, 0.0]), 0.0);
+        // The writer's cache: a saw-tooth 28 → 37 every three samples, its
+        // first half's troughs caught low and its second's high (the halves
+        // said 2 × 1.4 / 28 = 10 %).
+        let cache: Vec<f64> = (0..=20)
+            .map(|i| {
+                let trough = if i <= 10 { 28.0 } else { 29.4 };
+                [trough, 31.0, 37.0][i % 3]
+            })
+            .collect();
+        let g = trend_growth(&captures, &cache);
+        assert!(g < 0.05, "{g}");
+        // 40 → 44 over the window, sampled evenly: 10 % (of the lowest, 40).
+        let ramp: Vec<f64> = (0..=20).map(|i| 40.0 + 0.2 * i as f64).collect();
+        let g = trend_growth(&captures, &ramp);
+        assert!((g - 0.10).abs() < 1e-9, "{g}");
+        // A frame (0.9 MB) kept per capture over a floor of 30 MB: far over.
+        let leak: Vec<f64> = captures.iter().map(|c| 30.0 + 0.9 * c).collect();
+        assert!(trend_growth(&captures, &leak) > 1.0);
+        assert_eq!(trend_growth(&[0.0, 1.0], &[0.0, 0.0]), 0.0);
+        assert_eq!(
+            trend_growth(&[5.0, 5.0], &[1.0, 2.0]),
+            0.0,
+            "no captures between"
+        );
     }
 }

@@ -53,9 +53,11 @@ fn soak(transport: &str, seconds: u32, warmup: u32, sample: u32) {
     );
     assert!(dir.join(format!("soak-{transport}.png")).is_file());
     for (k, g) in v["growth_after_warmup_pct"].as_object().unwrap() {
+        // The samples go with a failure: a growth alone does not say whether
+        // it was a line (a leak), a step or a saw-tooth.
         assert!(
             g.as_f64().unwrap() <= 5.0,
-            "{k} grew {g} % after the warm-up: {v}"
+            "{k} grew {g} % after the warm-up: {v}\n{csv}"
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
