@@ -311,8 +311,13 @@ pub struct LinkSection {
     pub connect_timeout_s: f64,
     /// Longest a single move-and-capture may take, seconds.
     pub move_timeout_s: f64,
-    /// How long a session waits, paused, for a control node that has gone, seconds.
+    /// How long a session waits, paused, for a control node that has gone,
+    /// or for the arm another learner holds, seconds.
     pub reconnect_timeout_s: f64,
+    /// While it waits on the operator, a session renews its hold of the arm
+    /// this often, seconds (a ping): keep it below the control node's
+    /// `link.lease_s` (120 s), or another learner may take the arm meanwhile.
+    pub lease_renewal_s: f64,
 }
 
 impl Default for LinkSection {
@@ -324,6 +329,7 @@ impl Default for LinkSection {
             connect_timeout_s: 90.0,
             move_timeout_s: 60.0,
             reconnect_timeout_s: 300.0,
+            lease_renewal_s: 30.0,
         }
     }
 }
@@ -506,6 +512,7 @@ impl Config {
         for (key, v) in [
             ("link.connect_timeout_s", self.link.connect_timeout_s),
             ("link.move_timeout_s", self.link.move_timeout_s),
+            ("link.lease_renewal_s", self.link.lease_renewal_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 bail!("{key} must be a positive number of seconds (got {v})");

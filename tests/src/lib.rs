@@ -300,6 +300,21 @@ pub fn small_learner_config(dir: &Path, trajectories: u32) -> PathBuf {
     write_config(&dir.join("learner.toml"), &small_learner(trajectories))
 }
 
+/// `learner-node session` on the control node at `prefix`, into `session`
+/// with the learner config `config`.
+pub fn session_command(
+    prefix: &str,
+    session: impl AsRef<Path>,
+    config: impl AsRef<Path>,
+) -> Command {
+    let mut cmd = Command::new(bin("learner-node"));
+    cmd.args(["session", "--prefix", prefix, "--session-dir"])
+        .arg(session.as_ref())
+        .arg("--config")
+        .arg(config.as_ref());
+    cmd
+}
+
 /// `learner-node demo` into `session` with the given learner and control configs.
 pub fn demo_command(
     session: &std::path::Path,

@@ -156,8 +156,14 @@ impl<T: ClientTransport> Session<'_, T> {
         self.enter(crate::files::Phase::Asking, self.round);
         let started = Instant::now();
         let mut told = false;
+        let renewal = Duration::from_secs_f64(self.cfg.link.lease_renewal_s);
+        let mut renewed = Instant::now();
         loop {
             self.stopped()?;
+            if renewed.elapsed() >= renewal {
+                self.renew_lease();
+                renewed = Instant::now();
+            }
             let qs = self.store.questions()?;
             let answered = qs.iter().filter(|q| q.1).count();
             if answered >= n.min(qs.len()) {

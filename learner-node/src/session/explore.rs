@@ -23,15 +23,20 @@ use crate::store::Segment;
 pub const CELLS_FILE: &str = "roi_cells.json";
 
 impl<T: ClientTransport> Session<'_, T> {
-    /// Moves and captures, pausing while the control node is gone and carrying on when it is back.
+    /// Moves and captures, pausing while the control node is gone or
+    /// another learner holds the arm, and carrying on when that is over.
     pub(super) fn capture(&mut self, id: u32) -> anyhow::Result<f64> {
         let mut paused_since: Option<Instant> = None;
+        let mut held_since: Option<Instant> = None;
         loop {
             self.stopped()?;
             match self.client.move_and_capture(id) {
                 Ok(c) => {
                     if paused_since.is_some() {
                         tracing::info!("control node is back; the session continues");
+                    }
+                    if held_since.is_some() {
+                        tracing::info!("the arm is this session's again; the session continues");
                     }
                     let path = c.meta.path_length_m;
                     // Recorded before it is cached: a capture the cache holds (and so
@@ -59,6 +64,19 @@ impl<T: ClientTransport> Session<'_, T> {
                         bail!("the control node has been gone for {:.0} s (link.reconnect_timeout_s); the session directory keeps everything so far — run again with the same --session-dir to resume", since.elapsed().as_secs_f64());
                     }
                     std::thread::sleep(Duration::from_millis(500));
+                }
+                // Another learner holds the arm (this one's lease lapsed while
+                // it was silent, or a second session on one cell): wait for it.
+                Err(ControlError::Busy { reason }) => {
+                    let since = *held_since.get_or_insert_with(|| {
+                        tracing::warn!("the arm is not this session's: {reason}; the session waits for it (Ctrl-C to stop)");
+                        Instant::now()
+                    });
+                    if since.elapsed() > Duration::from_secs_f64(self.cfg.link.reconnect_timeout_s)
+                    {
+                        bail!("another learner has held the arm for {:.0} s (link.reconnect_timeout_s): {reason}; stop that session, or run this one again with the same --session-dir once it has ended", since.elapsed().as_secs_f64());
+                    }
+                    std::thread::sleep(Duration::from_secs(1));
                 }
                 Err(e) => {
                     return Err(anyhow::Error::new(e)

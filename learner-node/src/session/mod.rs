@@ -107,6 +107,15 @@ impl<'a, T: ClientTransport> Session<'a, T> {
         }
     }
 
+    /// Renews this session's hold of the arm (every request does; a ping
+    /// moves nothing). A control node that does not answer is the next
+    /// move's business: logged here, not fatal.
+    fn renew_lease(&mut self) {
+        if let Err(e) = self.client.liveness() {
+            tracing::debug!("the lease could not be renewed: {e}");
+        }
+    }
+
     fn stopped(&self) -> anyhow::Result<()> {
         if self.stop.load(Ordering::Relaxed) {
             bail!(Interrupted);

@@ -188,12 +188,7 @@ fn the_ur_backend_runs_a_session_with_the_inspectors_roi_and_no_scene_masks() {
     let prefix = unique_prefix("roi-ur");
     let control = serve_control(&prefix, &cfg);
     let session = dir.join("s");
-    let mut learner = Command::new(bin("learner-node"));
-    learner
-        .args(["session", "--prefix", &prefix, "--session-dir"])
-        .arg(&session)
-        .arg("--config")
-        .arg(operator_config(&dir, Some(&marks)));
+    let learner = tests::session_command(&prefix, &session, operator_config(&dir, Some(&marks)));
     let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
     // No capture came with a mask, every one has the inspector's.

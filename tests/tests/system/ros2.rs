@@ -103,12 +103,11 @@ fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
     std::fs::create_dir_all(&shm_dir).unwrap();
     let prefix = unique_prefix("twohost");
     let control = serve_control(&prefix, &small_control_config(&shm_dir, 0.0));
-    let mut learner = Command::new(bin("learner-node"));
-    learner
-        .args(["session", "--prefix", &prefix, "--session-dir"])
-        .arg(shm_dir.join("session"))
-        .arg("--config")
-        .arg(small_learner_config(&shm_dir, 3));
+    let learner = tests::session_command(
+        &prefix,
+        shm_dir.join("session"),
+        small_learner_config(&shm_dir, 3),
+    );
     let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(400));
     assert!(status.success(), "{out}");
     drop(control);
@@ -277,12 +276,7 @@ fn ur_backend_runs_a_session_against_sim_arm_over_the_driver_interfaces() {
     control.wait_for_line("UR driver found", Duration::from_secs(30));
     control.wait_for_line("control-node serving", Duration::from_secs(30));
     let session = dir.join("s");
-    let mut learner = Command::new(bin("learner-node"));
-    learner
-        .args(["session", "--prefix", &prefix, "--session-dir"])
-        .arg(&session)
-        .arg("--config")
-        .arg(small_learner_config(&dir, 3));
+    let learner = tests::session_command(&prefix, &session, small_learner_config(&dir, 3));
     let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
     assert!(out.contains("| RLHF (ours) |"), "{out}");

@@ -137,12 +137,7 @@ fn learner_and_control_node_started_separately_meet_on_a_prefix() {
     let dir = tempdir("separate");
     let prefix = unique_prefix("separate");
     let control = serve_control(&prefix, &small_control_config(&dir, 0.0));
-    let mut learner = Command::new(bin("learner-node"));
-    learner
-        .args(["session", "--prefix", &prefix, "--session-dir"])
-        .arg(dir.join("s"))
-        .arg("--config")
-        .arg(small_learner_config(&dir, 3));
+    let learner = tests::session_command(&prefix, dir.join("s"), small_learner_config(&dir, 3));
     let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(300));
     assert!(status.success(), "{out}");
     assert!(out.contains("| RLHF (ours) |"), "{out}");
@@ -154,6 +149,75 @@ fn learner_and_control_node_started_separately_meet_on_a_prefix() {
         "control node did not stop cleanly on SIGINT:\n{out}"
     );
     assert!(out.contains("control-node stopped"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The arm's lease (issue 35): a session that finds the arm held by another
+/// learner waits, saying so, and takes the arm once that learner falls silent
+/// beyond the control node's `link.lease_s`; a session waiting on its
+/// operator renews its hold, so the other learner cannot take the arm from it
+/// meanwhile. (Before: the held arm ended the session at its first move, and
+/// a silent session lost the arm after the lease.)
+#[test]
+fn a_session_waits_for_a_held_arm_and_keeps_its_own_while_it_waits_on_the_operator() {
+    use protocol::shm::{ShmClient, ShmConfig};
+    use protocol::{ControlClient, ControlError, Timeouts};
+    let dir = tempdir("lease");
+    let prefix = unique_prefix("lease");
+    let mut control = tests::small_control(0.0);
+    control.link.lease_s = 1.5;
+    let _control = serve_control(
+        &prefix,
+        &tests::write_config(&dir.join("control.toml"), &control),
+    );
+    let mut other = ControlClient::new(
+        ShmClient::connect(&ShmConfig::new(&prefix), Duration::from_secs(10)).unwrap(),
+        Timeouts::default(),
+    );
+    let first = other.describe().unwrap().candidates[0].id;
+    other
+        .move_and_capture(first)
+        .expect("the other learner takes the arm");
+
+    let mut cfg = tests::small_learner(4);
+    tests::web_operator(&mut cfg);
+    cfg.link.lease_renewal_s = 0.3;
+    let session = dir.join("s");
+    let learner = tests::session_command(
+        &prefix,
+        &session,
+        tests::write_config(&dir.join("learner.toml"), &cfg),
+    );
+    let mut learner = Proc::spawn(learner);
+    learner.wait_for_line("the arm is not this session's", Duration::from_secs(60));
+    // The other learner keeps the arm by speaking (a ping renews): nothing is captured.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(3) {
+        other.liveness().unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    assert_eq!(
+        tests::colour_captures(&session),
+        0,
+        "the session moved a held arm"
+    );
+    // Silent beyond the lease, it loses the arm to the waiting session.
+    learner.wait_for_line("the arm is this session's again", Duration::from_secs(30));
+    learner.wait_for_line(
+        "waiting for the operator's answers",
+        Duration::from_secs(180),
+    );
+    // Waiting on its operator, twice the lease: the session renews its hold.
+    std::thread::sleep(Duration::from_secs(3));
+    let id = std::fs::read_to_string(session.join("learner.id")).unwrap();
+    match other.move_and_capture(first) {
+        Err(ControlError::Busy { reason }) => {
+            assert!(reason.contains(id.trim()), "{reason} (the session is {id})")
+        }
+        r => panic!("the other learner took the arm from a session waiting on its operator: {r:?}"),
+    }
+    learner.signal(libc::SIGINT);
+    let _ = learner.finish(Duration::from_secs(30));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -180,12 +244,7 @@ fn learner_without_control_node_gives_up_with_a_clear_message() {
     let cfg = dir.join("l.toml");
     std::fs::write(&cfg, "[link]\nconnect_timeout_s = 1.0\n").unwrap();
     let prefix = unique_prefix("alone");
-    let mut learner = Command::new(bin("learner-node"));
-    learner
-        .args(["session", "--prefix", &prefix, "--session-dir"])
-        .arg(dir.join("s"))
-        .arg("--config")
-        .arg(&cfg);
+    let learner = tests::session_command(&prefix, dir.join("s"), &cfg);
     let t = Instant::now();
     let (status, out) = Proc::spawn(learner).finish(Duration::from_secs(30));
     assert!(!status.success());
@@ -471,12 +530,7 @@ fn control_node_killed_mid_session_pauses_it_and_restarting_it_resumes() {
         p
     };
     let control = start_control();
-    let mut learner = Command::new(bin("learner-node"));
-    learner
-        .args(["session", "--prefix", &prefix, "--session-dir"])
-        .arg(dir.join("s"))
-        .arg("--config")
-        .arg(small_learner_config(&dir, 3));
+    let learner = tests::session_command(&prefix, dir.join("s"), small_learner_config(&dir, 3));
     let mut learner = Proc::spawn(learner);
     // Mid-session: once it has captured something.
     tests::wait_for_captures(&dir.join("s"), 2, Duration::from_secs(60));
