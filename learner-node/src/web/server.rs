@@ -65,6 +65,11 @@ pub struct Limits {
     pub max_requests_per_connection: usize,
     /// Threads running the handler (renders run on rayon inside each).
     pub workers: usize,
+    /// Refused connections being told why at once (each holds its socket
+    /// up to a second to read what it sent); beyond it a refused
+    /// connection is closed at once, untold, so a flood of connections
+    /// holds no more descriptors than this.
+    pub max_refusing: usize,
 }
 
 impl Default for Limits {
@@ -79,6 +84,7 @@ impl Default for Limits {
             max_connections_per_client: 96,
             max_requests_per_connection: 1000,
             workers: 4,
+            max_refusing: 32,
         }
     }
 }
@@ -158,6 +164,10 @@ struct Shared {
     always: Vec<(String, String)>,
     handler: Arc<dyn Handler>,
     open: Mutex<Open>,
+    /// Refusals being told why now ([`Limits::max_refusing`]).
+    refusing: AtomicUsize,
+    /// Connections refused so far (the log names the first ten, then every hundredth).
+    refused: AtomicUsize,
 }
 
 #[derive(Default)]
@@ -439,7 +449,22 @@ async fn accept(listener: tokio::net::TcpListener, shared: Arc<Shared>) {
         let admitted = match shared.admit(peer.ip()) {
             Ok(a) => a,
             Err(why) => {
-                tokio::spawn(refuse(shared.always.clone(), stream, why));
+                let n = shared.refused.fetch_add(1, Ordering::Relaxed) + 1;
+                let told =
+                    shared.refusing.fetch_add(1, Ordering::AcqRel) < shared.limits.max_refusing;
+                if n <= 10 || n.is_multiple_of(100) {
+                    tracing::warn!(reason = %why, refused = n, "a connection to the operator page was refused{}", if told { "" } else { " and closed at once (too many refusals at a time)" });
+                }
+                if told {
+                    let shared = shared.clone();
+                    tokio::spawn(async move {
+                        refuse(shared.always.clone(), stream, why).await;
+                        shared.refusing.fetch_sub(1, Ordering::AcqRel);
+                    });
+                } else {
+                    shared.refusing.fetch_sub(1, Ordering::AcqRel);
+                    drop(stream);
+                }
                 continue;
             }
         };
@@ -480,7 +505,6 @@ async fn accept(listener: tokio::net::TcpListener, shared: Arc<Shared>) {
 /// sent is read and dropped for up to a second first: closing a socket with
 /// unread data resets it, and the client would lose the explanation.
 async fn refuse(always: Vec<(String, String)>, stream: TcpStream, why: String) {
-    tracing::warn!(reason = %why, "a connection to the operator page was refused");
     let body = serde_json::json!({ "error": why }).to_string();
     let mut head = format!(
         "HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\nRetry-After: 5\r\n",
@@ -545,6 +569,8 @@ impl HttpServer {
             always,
             handler,
             open: Mutex::new(Open::default()),
+            refusing: AtomicUsize::new(0),
+            refused: AtomicUsize::new(0),
         });
         runtime.spawn(accept(listener, shared));
         Ok(Self {
@@ -685,6 +711,54 @@ mod tests {
             b"POST /a HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\nConnection: close\r\n\r\nhello",
         );
         assert!(r.ends_with("POST /a 5"), "{r}");
+        s.stop();
+    }
+
+    #[test]
+    fn refusals_beyond_their_cap_are_closed_at_once_and_the_page_still_answers() {
+        let s = server(Limits {
+            max_connections_per_client: 1,
+            max_refusing: 4,
+            ..Limits::default()
+        });
+        let port = s.local_addr().port();
+        let idle = Std::connect(("127.0.0.1", port)).unwrap();
+        // Once the server holds it, every other connection is refused.
+        let until = std::time::Instant::now() + Duration::from_secs(5);
+        while !exchange(port, b"GET /a HTTP/1.1\r\nHost: x\r\n\r\n").starts_with("HTTP/1.1 503") {
+            assert!(
+                std::time::Instant::now() < until,
+                "the idle connection was never counted"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        // Twenty at once that send nothing and stay open: each told one
+        // holds its socket up to a second, so only the cap's worth are told.
+        let flood: Vec<Std> = (0..20)
+            .map(|_| Std::connect(("127.0.0.1", port)).unwrap())
+            .collect();
+        let (mut told, mut closed) = (0, 0);
+        for mut c in flood {
+            c.set_read_timeout(Some(Duration::from_secs(3))).unwrap();
+            let mut got = vec![];
+            let _ = c.read_to_end(&mut got);
+            if got.starts_with(b"HTTP/1.1 503") {
+                told += 1;
+            } else if got.is_empty() {
+                closed += 1;
+            }
+        }
+        assert!(
+            (1..=8).contains(&told) && closed >= 12,
+            "told {told}, closed untold {closed}"
+        );
+        drop(idle);
+        std::thread::sleep(Duration::from_millis(300));
+        let r = exchange(
+            port,
+            b"GET /a HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(r.starts_with("HTTP/1.1 200"), "{r}");
         s.stop();
     }
 
