@@ -21,6 +21,10 @@
 x-node: &node
   image: prefview:latest
   read_only: true
+  # No capabilities and no privilege gained through exec (setuid and the
+  # like): the nodes need none, running as the image's prefview user.
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
   tmpfs:
     - /tmp
   environment:
@@ -73,6 +77,8 @@ services:
     profiles: ["tools"]
     network_mode: none
     read_only: true
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
     working_dir: /var/lib/prefview
     volumes:
       - sessions:/var/lib/prefview/sessions

@@ -24,6 +24,10 @@ x-node: &node
   image: prefview:latest
   ipc: "service:ipc"
   read_only: true
+  # No capabilities and no privilege gained through exec (setuid and the
+  # like): the nodes need none, running as the image's prefview user.
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
   tmpfs:
     - /tmp
   volumes:
@@ -40,6 +44,8 @@ services:
     shm_size: 256m
     network_mode: none
     read_only: true
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
 
   control-node:
     <<: *node

@@ -103,6 +103,22 @@ struct State {
 }
 
 /// The page's name of a stored μ.
+/// The Host header values `ui.allowed_hosts`' entry `h` admits: as written,
+/// and a name without a port also with this server's (a browser at
+/// `http://gpu-server.lab:8765/` sends `gpu-server.lab:8765`).
+fn allowed(h: &str, port: u16) -> Vec<String> {
+    let has_port = match h.rsplit_once(':') {
+        // `[::1]:8765` has one; a bare `[::1]` ends in `]`.
+        Some((host, p)) => p.parse::<u16>().is_ok() && (!host.contains(':') || host.ends_with(']')),
+        None => false,
+    };
+    if has_port {
+        vec![h.to_string()]
+    } else {
+        vec![h.to_string(), format!("{h}:{port}")]
+    }
+}
+
 fn choice_name(mu: f64) -> &'static str {
     if mu > 0.75 {
         "left"
@@ -207,7 +223,7 @@ impl App {
             .map(|h| format!("{h}:{port}"))
             .collect();
         hosts.push(format!("{}:{port}", cfg.bind));
-        hosts.extend(cfg.allowed_hosts.iter().cloned());
+        hosts.extend(cfg.allowed_hosts.iter().flat_map(|h| allowed(h, port)));
         Ok(Self {
             dir: dir.into(),
             stores: StorePool {
@@ -580,6 +596,24 @@ mod tests {
     use crate::recon::SceneModel;
     use nalgebra::{Isometry3, Vector3};
     use std::collections::HashSet;
+
+    #[test]
+    fn an_allowed_host_without_a_port_is_allowed_with_the_pages() {
+        assert_eq!(
+            allowed("gpu-server.lab", 8765),
+            ["gpu-server.lab", "gpu-server.lab:8765"]
+        );
+        assert_eq!(
+            allowed("192.168.56.20", 80),
+            ["192.168.56.20", "192.168.56.20:80"]
+        );
+        assert_eq!(
+            allowed("inspect-pc.lab:9000", 8765),
+            ["inspect-pc.lab:9000"]
+        );
+        assert_eq!(allowed("[fe80::1]", 8765), ["[fe80::1]", "[fe80::1]:8765"]);
+        assert_eq!(allowed("[fe80::1]:8765", 8765), ["[fe80::1]:8765"]);
+    }
 
     #[test]
     fn orbit_round_trips_and_looks_at_the_target() {

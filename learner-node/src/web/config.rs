@@ -22,7 +22,9 @@ pub struct UiConfig {
     /// show a random one on (systemd, docker): e.g. made by
     /// `openssl rand -hex 16 > /etc/prefview/ui-token`, mode 600.
     pub token_file: Option<PathBuf>,
-    /// Extra `host[:port]` values accepted in the Host header (e.g. `inspect-pc.lab:8765`).
+    /// Extra `host[:port]` values accepted in the Host header (e.g.
+    /// `gpu-server.lab`); a name without a port is accepted with the page's
+    /// port too, as a browser sends it.
     pub allowed_hosts: Vec<String>,
     /// Width of the rendered views, pixels.
     pub render_width: u32,

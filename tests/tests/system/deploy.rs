@@ -177,6 +177,15 @@ fn systemd_units_restart_on_failure_and_start_the_shipped_configs() {
     ] {
         let text = std::fs::read_to_string(dir.join(unit)).unwrap();
         assert!(text.contains("\nRestart=on-failure\n"), "{unit}");
+        // Hardened: no privilege to gain, the file system read-only.
+        for line in [
+            "NoNewPrivileges=yes",
+            "CapabilityBoundingSet=",
+            "ProtectSystem=strict",
+            "LimitNOFILE=65536",
+        ] {
+            assert!(text.lines().any(|l| l == line), "{unit} lacks {line}");
+        }
         assert!(text.contains("Environment=ROS_DOMAIN_ID="), "{unit}");
         let exec = text
             .lines()
@@ -187,6 +196,13 @@ fn systemd_units_restart_on_failure_and_start_the_shipped_configs() {
             "{unit}: {exec}"
         );
     }
+    // The learner writes its sessions: the one writable path.
+    let learner = std::fs::read_to_string(dir.join("prefview-learner.service")).unwrap();
+    assert!(
+        learner.contains("\nReadWritePaths=/var/lib/prefview\n")
+            && learner.contains("--session-dir /var/lib/prefview/sessions/"),
+        "{learner}"
+    );
     let sysctl = std::fs::read_to_string(dir.join("60-prefview-dds.conf")).unwrap();
     for key in [
         "net.core.rmem_max",
