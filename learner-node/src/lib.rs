@@ -2,8 +2,8 @@
 //! reconstruction, the operator's preferences, evaluation and reports. It
 //! touches the arm only through a [`protocol::ControlClient`].
 //!
-//! It may import `geometry`, `protocol`, `startup` and its own `recon`
-//! and `store` crates, never `control-node` (a dev-dependency for its tests and benches
+//! It may import `geometry`, `protocol`, `startup` and its own `recon`,
+//! `store` and `record` crates, never `control-node` (a dev-dependency for its tests and benches
 //! only, which make cells) or `test-support`.
 
 // Kernels index channels and corners by number, as the maths does.
@@ -14,6 +14,8 @@
 pub use recon::{self, imageio, metrics};
 // The preference store, under the path the learner's modules name it by.
 pub use store;
+// The session recording (and the scene's ROS markers, `record::markers`).
+pub use record;
 
 pub mod alive;
 pub mod cache;
@@ -28,13 +30,11 @@ pub mod nets;
 pub mod onnx;
 pub mod operator;
 pub mod ppo;
-pub mod record;
 pub mod replay;
 pub mod report;
 pub mod results;
 pub mod reward;
 pub mod roi;
-pub mod scene;
 pub mod session;
 pub mod stats;
 pub mod table;

@@ -109,8 +109,9 @@ impl<T: ClientTransport> Session<'_, T> {
             .set_reconstruction(seg, &path.display().to_string(), &scores)?;
         if let Some(r) = &mut self.recorder {
             let now = protocol::ros::now_ns();
-            let cloud = crate::scene::cloud(&model.points(), protocol::ros::Time::from_ns(now));
-            r.ros(crate::scene::CLOUD_TOPIC, now, &cloud)?;
+            let cloud =
+                crate::record::markers::cloud(&model.points(), protocol::ros::Time::from_ns(now));
+            r.ros(crate::record::markers::CLOUD_TOPIC, now, &cloud)?;
             r.json(
                 record::RECONSTRUCTION_TOPIC,
                 &record::ReconstructionRecord {

@@ -189,8 +189,12 @@ impl<T: ClientTransport> Session<'_, T> {
         crate::files::write_json(&self.dir.join(roi::SET_FILE), &set)?;
         if let Some(r) = &mut self.recorder {
             let now = protocol::ros::now_ns();
-            let cells = crate::scene::roi_cells(&set, protocol::ros::Time::from_ns(now));
-            r.ros(crate::scene::ROI_TOPIC, now, &cells)?;
+            let cells = crate::record::markers::roi_cells(
+                set.cell_m,
+                &set.cells,
+                protocol::ros::Time::from_ns(now),
+            );
+            r.ros(crate::record::markers::ROI_TOPIC, now, &cells)?;
         }
         let (mut cand, mut eval) = (vec![], vec![]);
         let marked_ids: Vec<u32> = marks.iter().map(|m| m.viewpoint).collect();

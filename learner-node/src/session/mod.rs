@@ -142,12 +142,12 @@ impl<'a, T: ClientTransport> Session<'a, T> {
     fn publish_viewpoints(&mut self) -> anyhow::Result<()> {
         if let Some(r) = &mut self.recorder {
             let now = protocol::ros::now_ns();
-            let markers = crate::scene::viewpoints(
+            let markers = crate::record::markers::viewpoints(
                 &self.description,
                 &self.visited,
                 protocol::ros::Time::from_ns(now),
             );
-            r.ros(crate::scene::VIEWPOINTS_TOPIC, now, &markers)?;
+            r.ros(crate::record::markers::VIEWPOINTS_TOPIC, now, &markers)?;
         }
         Ok(())
     }

@@ -20,7 +20,7 @@ type Module = Vec<String>;
 
 /// The shipped crates, bottom layer first, with the PrefView crates each
 /// may depend on (the README's crate graph).
-const SHIPPED: [(&str, &str, &[&str]); 8] = [
+const SHIPPED: [(&str, &str, &[&str]); 9] = [
     ("geometry", "geometry", &[]),
     ("startup", "startup", &[]),
     ("protocol", "protocol", &["geometry"]),
@@ -32,6 +32,11 @@ const SHIPPED: [(&str, &str, &[&str]); 8] = [
     ),
     ("store", "learner-node/store", &["recon"]),
     (
+        "record",
+        "learner-node/record",
+        &["protocol", "recon", "store"],
+    ),
+    (
         "control-node",
         "control-node",
         &["geometry", "protocol", "startup", "pictures"],
@@ -40,7 +45,7 @@ const SHIPPED: [(&str, &str, &[&str]); 8] = [
         "learner-node",
         "learner-node",
         &[
-            "geometry", "protocol", "startup", "pictures", "recon", "store",
+            "geometry", "protocol", "startup", "pictures", "recon", "store", "record",
         ],
     ),
 ];

@@ -1,4 +1,9 @@
-//! The session recording: `<session>/session.mcap`, profile `ros2`.
+//! The session recording: `<session>/session.mcap`, profile `ros2`, its
+//! channels (topics, encodings, schemas: the live view serves the same ones
+//! through [`Tee`]) and the scene's ROS markers ([`markers`]). It may import
+//! `protocol` (the messages and their ROS forms), `recon` (a reconstruction's
+//! scores) and `store` (answers, marks): nothing of the learner, which
+//! re-exports it as `learner_node::record`.
 //!
 //! Captures go on the topics a ROS 2 graph would carry them on, as CDR with
 //! full `ros2msg` schemas (Foxglove and `ros2 bag` read them): colour images
@@ -18,6 +23,7 @@
 
 mod bounds;
 pub mod channels;
+pub mod markers;
 
 pub use channels::*;
 
@@ -32,9 +38,9 @@ use protocol::ros::{self, RosMessage};
 use protocol::{CameraIntrinsics, Capture, CaptureMeta, Description};
 use serde::{Deserialize, Serialize};
 
-use crate::metrics::Scores;
-use crate::scene;
-use crate::store::Preference;
+use crate::markers as scene;
+use recon::metrics::Scores;
+use store::Preference;
 
 /// File name of the recording inside a session directory.
 pub const FILE_NAME: &str = "session.mcap";
@@ -43,7 +49,7 @@ pub const FILE_NAME: &str = "session.mcap";
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RoiClicksRecord {
     pub viewpoint: u32,
-    pub clicks: Vec<crate::roi::Click>,
+    pub clicks: Vec<store::Click>,
     /// Who marked (`synthetic`, `file`, `web`) and which segmenter made the mask.
     pub operator: String,
     pub segmenter: String,
@@ -317,7 +323,7 @@ impl Recorder {
         self.live = Some(live);
     }
 
-    /// Records a ROS message on one of the scene's channels ([`crate::scene`]).
+    /// Records a ROS message on one of the scene's channels ([`crate::markers`]).
     pub fn ros<M: RosMessage>(
         &mut self,
         topic: &'static str,

@@ -4,7 +4,7 @@
 
 use protocol::ros::{self, RosMessage};
 
-use crate::scene;
+use crate::markers as scene;
 
 /// The session's own JSON channels.
 pub const SESSION_TOPIC: &str = "/prefview/session";

@@ -21,8 +21,6 @@ use protocol::ros::{
 };
 use protocol::{CameraIntrinsics, Description, Viewpoint};
 
-use crate::roi::lift::RoiSet;
-
 pub const VIEWPOINTS_TOPIC: &str = "/prefview/viewpoints";
 pub const ROI_TOPIC: &str = "/prefview/roi/cells";
 pub const CLOUD_TOPIC: &str = "/prefview/reconstruction/points";
@@ -117,14 +115,13 @@ pub fn viewpoints(d: &Description, visited: &[u32], stamp: Time) -> MarkerArray 
     MarkerArray { markers }
 }
 
-/// The ROI set's voxels as one cube list.
-pub fn roi_cells(set: &RoiSet, stamp: Time) -> MarkerArray {
+/// The ROI set's voxels (cubes of `cell_m` at integer `cells`) as one cube list.
+pub fn roi_cells(cell_m: f64, cells: &[[i32; 3]], stamp: Time) -> MarkerArray {
     let mut m = Marker::new(header(stamp), "roi", 0, Marker::CUBE_LIST);
-    let c = set.cell_m;
+    let c = cell_m;
     m.scale = Vector3 { x: c, y: c, z: c };
     m.color = ROI;
-    m.points = set
-        .cells
+    m.points = cells
         .iter()
         .map(|[i, j, k]| Vector3 {
             x: (*i as f64 + 0.5) * c,
@@ -271,12 +268,7 @@ mod tests {
 
     #[test]
     fn roi_cubes_sit_at_voxel_centres() {
-        let set = RoiSet {
-            frame: "base_link".into(),
-            cell_m: 0.01,
-            cells: vec![[0, 1, -1]],
-        };
-        let m = &roi_cells(&set, Time::default()).markers[0];
+        let m = &roi_cells(0.01, &[[0, 1, -1]], Time::default()).markers[0];
         let p = m.points[0];
         assert!(
             (p.x - 0.005).abs() < 1e-12
