@@ -16,7 +16,7 @@ pub struct SessionStatus {
     /// `exploring`, `marking`, `asking`, `learning`, `evaluating` (a learner
     /// runs in the folder), `finished`, `stopped` (no learner runs, no
     /// report), or `starting` (a learner runs and has not said its step).
-    pub state: &'static str,
+    pub state: String,
     /// The step it is in, or was in when it stopped.
     pub phase: Option<Phase>,
     /// The RLHF round of that step.
@@ -38,15 +38,12 @@ pub struct ReportView {
     pub figures: Vec<&'static str>,
 }
 
-fn name(p: Phase) -> &'static str {
-    match p {
-        Phase::Exploring => "exploring",
-        Phase::Marking => "marking",
-        Phase::Asking => "asking",
-        Phase::Learning => "learning",
-        Phase::Evaluating => "evaluating",
-        Phase::Finished => "finished",
-    }
+/// A step's name as `phase.json` spells it (its serde name, one spelling).
+fn name(p: Phase) -> String {
+    serde_json::to_value(p)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .expect("a phase serialises as its name")
 }
 
 /// The report of a finished session in `dir`, if it has one that reads.
@@ -65,10 +62,10 @@ pub fn session_status(dir: &Path) -> SessionStatus {
         Some(_) => None,
     };
     let state = match (&report, phase) {
-        (Some(_), _) => "finished",
-        (None, _) if !session_running(dir) => "stopped",
+        (Some(_), _) => name(Phase::Finished),
+        (None, _) if !session_running(dir) => "stopped".into(),
         (None, Some(p)) => name(p),
-        (None, None) => "starting",
+        (None, None) => "starting".into(),
     };
     SessionStatus {
         state,
@@ -132,14 +129,17 @@ mod tests {
         crate::files::write_phase(&dir, Phase::Learning, 2).unwrap();
         let s = session_status(&dir);
         assert_eq!(
-            (s.state, s.phase, s.round),
+            (s.state.as_str(), s.phase, s.round),
             ("learning", Some(Phase::Learning), 2)
         );
         assert!(s.for_s.is_some_and(|t| (0.0..60.0).contains(&t)), "{s:?}");
         drop(lock);
         // The learner is gone mid-step: stopped, in the step it was in.
         let s = session_status(&dir);
-        assert_eq!((s.state, s.phase), ("stopped", Some(Phase::Learning)));
+        assert_eq!(
+            (s.state.as_str(), s.phase),
+            ("stopped", Some(Phase::Learning))
+        );
         assert!(s.report.is_none());
         // Finished without a readable report is not finished.
         crate::files::write_phase(&dir, Phase::Finished, 2).unwrap();
