@@ -184,6 +184,8 @@ pub fn ros2_request(data: &[u8]) {
 pub fn ros2_response(data: &[u8]) {
     use protocol::ros2::{response_from_ros, ControlResponse, ServiceSample};
     if let Some(s) = dds::<ServiceSample<ControlResponse>>(data) {
+        // What a learner with a key hashes before it looks at anything else.
+        let _ = s.body.digest();
         match response_from_ros(s.body, "/prefview/control") {
             Ok(r) => {
                 for i in [&r.image, &r.mask].into_iter().flatten() {
@@ -203,6 +205,7 @@ pub fn ros2_response(data: &[u8]) {
 pub fn ros2_heartbeat(data: &[u8]) {
     if let Some(b) = dds::<protocol::ros2::Heartbeat>(data) {
         let _ = b.stamp.as_ns();
+        let _ = b.digest();
     }
 }
 

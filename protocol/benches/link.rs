@@ -427,6 +427,45 @@ fn bench_auth() -> Vec<serde_json::Value> {
     }
     assert_eq!(ok, n as usize);
     rows.push(serde_json::json!({"hmac_sign_and_verify_us": (t.elapsed().as_secs_f64() * 1e6 / n as f64 * 100.0).round() / 100.0}));
+    // A capture's reply: the control node digests and signs it, the learner
+    // digests and verifies it (the pixels are hashed once per end).
+    let tag = keys.sign(1, &request.fields());
+    for (w, h) in [(640usize, 480usize), (1280, 720)] {
+        let image = protocol::ros::RosImage {
+            header: Default::default(),
+            height: h as u32,
+            width: w as u32,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: (w * 3) as u32,
+            data: (0..w * h * 3).map(|i| i as u8).collect(),
+        };
+        let mut reply = protocol::ros2::ControlResponse {
+            client_id: 1,
+            request_id: 2,
+            ok: true,
+            text: "captured".into(),
+            reply: vec![0; 120],
+            roi_mask: protocol::ros::RosImage {
+                encoding: "mono8".into(),
+                step: w as u32,
+                data: vec![0; w * h],
+                ..image.clone()
+            },
+            image,
+            auth: vec![],
+        };
+        let n = 50;
+        let t = Instant::now();
+        for _ in 0..n {
+            reply.auth = keys.sign_reply(0, 1, &tag, &reply.digest());
+            assert!(keys.verify_reply(1, &tag, &reply.digest(), &reply.auth));
+        }
+        rows.push(
+            serde_json::json!({"reply_sign_and_verify_ms": format!("{w}x{h} rgb8 + mono8 mask"),
+            "value": (t.elapsed().as_secs_f64() * 1e3 / n as f64 * 100.0).round() / 100.0}),
+        );
+    }
     let rate = |i: usize| rows[i]["requests_per_s_median"].as_f64().unwrap();
     let ratio = rate(1) / rate(0);
     rows.push(serde_json::json!({"ratio": "ping requests/s (medians), auth on / off", "value": (ratio * 100.0).round() / 100.0}));

@@ -19,8 +19,18 @@
 //! same set. A per-cell shared key is one file copied to two hosts, leaves
 //! the wire readable by any ROS 2 tool, and costs microseconds per request
 //! (`cargo bench -p protocol --bench link`). What it does not do: hide the
-//! traffic (captures go in clear, as on any unsecured ROS 2 graph) or
-//! authenticate the replies (the learner trusts the arm LAN for those).
+//! traffic (captures go in clear, as on any unsecured ROS 2 graph).
+//!
+//! The control node signs what it sends back the same way. A reply's tag
+//! ([`CellKeys::sign_reply`]) covers its instance id, the tag of the request
+//! it answers and a SHA-256 digest of every field of the reply, pixels
+//! included ([`FieldDigest`]), under the key that verified the request. So a
+//! reply is the answer to one signed request only: a forged one, a recorded
+//! one sent again, or the control node's refusal of a forged request under a
+//! learner's ids does not verify against the learner's own request, and the
+//! learner drops it. A heartbeat carries one tag per key of the control node
+//! ([`CellKeys::sign_beat`]), so a learner still holding the old key verifies
+//! it during a rotation.
 //!
 //! The key file holds one or more keys, one per line as 64 hex digits (`#`
 //! starts a comment). The first signs; any verifies. Rotation: put the new
@@ -41,6 +51,12 @@ pub const KEY_BYTES: usize = 32;
 pub const TAG_BYTES: usize = 32;
 /// What the tag covers, first: the protocol and its version.
 const DOMAIN: &[u8] = b"prefview/control/v1\0";
+/// A reply's tag starts with this, so no tag of one kind verifies as another.
+const REPLY_DOMAIN: &[u8] = b"prefview/control-reply/v1\0";
+/// A heartbeat's tags start with this.
+const BEAT_DOMAIN: &[u8] = b"prefview/heartbeat/v1\0";
+/// Bytes of a [`FieldDigest`].
+pub const DIGEST_BYTES: usize = 32;
 
 /// Why a key file cannot be used; each names the file and the fix.
 #[derive(Debug, thiserror::Error)]
@@ -236,9 +252,138 @@ impl CellKeys {
 
     /// Whether `tag` is a request's tag under one of the keys (constant time per key).
     pub fn verify(&self, instance: u64, fields: &RequestFields<'_>, tag: &[u8]) -> bool {
+        self.verifying_key(instance, fields, tag).is_some()
+    }
+
+    /// Which key `tag` verifies under (its index in the file), if any: the
+    /// key the reply to that request is signed with.
+    pub fn verifying_key(
+        &self,
+        instance: u64,
+        fields: &RequestFields<'_>,
+        tag: &[u8],
+    ) -> Option<usize> {
         self.keys
             .iter()
-            .any(|k| mac(k, instance, fields).verify_slice(tag).is_ok())
+            .position(|k| mac(k, instance, fields).verify_slice(tag).is_ok())
+    }
+
+    /// The tag of a reply from control-node instance `instance` to the
+    /// request whose tag is `request_tag`, `digest` being the reply's
+    /// [`FieldDigest`], under key `key` (the one that verified the request;
+    /// the first when none did).
+    pub fn sign_reply(
+        &self,
+        key: usize,
+        instance: u64,
+        request_tag: &[u8],
+        digest: &[u8; DIGEST_BYTES],
+    ) -> Vec<u8> {
+        let k = self.keys.get(key).unwrap_or(&self.keys[0]);
+        reply_mac(k, instance, request_tag, digest)
+            .finalize()
+            .into_bytes()
+            .to_vec()
+    }
+
+    /// Whether `tag` is the tag of a reply to the request tagged
+    /// `request_tag`, under one of the keys.
+    pub fn verify_reply(
+        &self,
+        instance: u64,
+        request_tag: &[u8],
+        digest: &[u8; DIGEST_BYTES],
+        tag: &[u8],
+    ) -> bool {
+        self.keys.iter().any(|k| {
+            reply_mac(k, instance, request_tag, digest)
+                .verify_slice(tag)
+                .is_ok()
+        })
+    }
+
+    /// The tags of a heartbeat of instance `instance` whose fields digest to
+    /// `digest`: one per key, concatenated, so a learner holding any of them
+    /// verifies it (the old key and the new during a rotation).
+    pub fn sign_beat(&self, instance: u64, digest: &[u8; DIGEST_BYTES]) -> Vec<u8> {
+        self.keys
+            .iter()
+            .flat_map(|k| beat_mac(k, instance, digest).finalize().into_bytes())
+            .collect()
+    }
+
+    /// Whether one of the tags in `auth` (a heartbeat's) verifies under one
+    /// of the keys. At most 8 tags are looked at.
+    pub fn verify_beat(&self, instance: u64, digest: &[u8; DIGEST_BYTES], auth: &[u8]) -> bool {
+        if auth.is_empty() || !auth.len().is_multiple_of(TAG_BYTES) {
+            return false;
+        }
+        auth.chunks(TAG_BYTES).take(8).any(|tag| {
+            self.keys
+                .iter()
+                .any(|k| beat_mac(k, instance, digest).verify_slice(tag).is_ok())
+        })
+    }
+}
+
+fn reply_mac(
+    key: &[u8; KEY_BYTES],
+    instance: u64,
+    request_tag: &[u8],
+    digest: &[u8; DIGEST_BYTES],
+) -> Hmac<Sha256> {
+    let mut m = <Hmac<Sha256> as Mac>::new_from_slice(key).expect("HMAC takes any key length");
+    m.update(REPLY_DOMAIN);
+    m.update(&instance.to_le_bytes());
+    m.update(&(request_tag.len() as u32).to_le_bytes());
+    m.update(request_tag);
+    m.update(digest);
+    m
+}
+
+fn beat_mac(key: &[u8; KEY_BYTES], instance: u64, digest: &[u8; DIGEST_BYTES]) -> Hmac<Sha256> {
+    let mut m = <Hmac<Sha256> as Mac>::new_from_slice(key).expect("HMAC takes any key length");
+    m.update(BEAT_DOMAIN);
+    m.update(&instance.to_le_bytes());
+    m.update(digest);
+    m
+}
+
+/// SHA-256 over a message's fields, each written with its length or width,
+/// so that no two different messages give the same bytes: what a reply's
+/// or a heartbeat's tag covers (the pixels are hashed once, then the tag
+/// is a MAC of 32 bytes under each key).
+#[derive(Clone, Default)]
+pub struct FieldDigest(Sha256);
+
+impl FieldDigest {
+    pub fn u64(mut self, v: u64) -> Self {
+        sha2::Digest::update(&mut self.0, v.to_le_bytes());
+        self
+    }
+    pub fn u32(mut self, v: u32) -> Self {
+        sha2::Digest::update(&mut self.0, v.to_le_bytes());
+        self
+    }
+    pub fn i32(mut self, v: i32) -> Self {
+        sha2::Digest::update(&mut self.0, v.to_le_bytes());
+        self
+    }
+    pub fn u8(mut self, v: u8) -> Self {
+        sha2::Digest::update(&mut self.0, [v]);
+        self
+    }
+    /// Bytes of any length: their length first.
+    pub fn bytes(mut self, v: &[u8]) -> Self {
+        sha2::Digest::update(&mut self.0, (v.len() as u64).to_le_bytes());
+        sha2::Digest::update(&mut self.0, v);
+        self
+    }
+    pub fn str(self, v: &str) -> Self {
+        self.bytes(v.as_bytes())
+    }
+    pub fn finish(self) -> [u8; DIGEST_BYTES] {
+        sha2::Digest::finalize(self.0).into()
     }
 }
 
@@ -416,6 +561,62 @@ mod tests {
         assert!(!keys(K2).verify(99, &f, &t));
         assert!(!k.verify(99, &f, &t[..16]));
         assert!(!k.verify(99, &f, &[]));
+    }
+
+    #[test]
+    fn a_reply_verifies_only_as_the_answer_to_its_request_and_a_beat_under_any_key_of_the_cell() {
+        let k = keys(K1);
+        let f = fields("move_and_capture");
+        let request_tag = k.sign(99, &f);
+        let digest = FieldDigest::default().u64(7).str("captured").finish();
+        let tag = k.sign_reply(0, 99, &request_tag, &digest);
+        assert_eq!(tag.len(), TAG_BYTES);
+        assert!(k.verify_reply(99, &request_tag, &digest, &tag));
+        // The answer to another request (a refusal drawn by a forger's
+        // request under the same ids), another instance, other contents,
+        // another cell: not this request's answer.
+        let forged_request = k.sign(99, &fields("home"));
+        assert!(!k.verify_reply(99, &forged_request, &digest, &tag));
+        assert!(!k.verify_reply(99, &[], &digest, &tag));
+        assert!(!k.verify_reply(100, &request_tag, &digest, &tag));
+        let other = FieldDigest::default().u64(7).str("capturee").finish();
+        assert!(!k.verify_reply(99, &request_tag, &other, &tag));
+        assert!(!keys(K2).verify_reply(99, &request_tag, &digest, &tag));
+        // A request's tag is not a reply's, nor a beat's (each kind has its domain).
+        assert!(!k.verify_beat(99, &digest, &tag));
+        assert!(!k.verify(99, &f, &tag));
+
+        // A heartbeat: one tag per key, so a learner holding either key of
+        // a rotation verifies it, and a third cell's does not.
+        let both = keys(&format!("{K2}\n{K1}\n"));
+        let beat = both.sign_beat(5, &digest);
+        assert_eq!(beat.len(), 2 * TAG_BYTES);
+        assert!(keys(K1).verify_beat(5, &digest, &beat));
+        assert!(keys(K2).verify_beat(5, &digest, &beat));
+        let k3 = keys(&"ab".repeat(32));
+        assert!(!k3.verify_beat(5, &digest, &beat));
+        assert!(!keys(K1).verify_beat(6, &digest, &beat));
+        assert!(!keys(K1).verify_beat(5, &other, &beat));
+        for cut in [&beat[..0], &beat[..31], &beat[..33]] {
+            assert!(!keys(K1).verify_beat(5, &digest, cut));
+        }
+        // The reply is signed under the key that verified the request.
+        let old = both.sign_reply(1, 99, &request_tag, &digest);
+        assert!(keys(K1).verify_reply(99, &request_tag, &digest, &old));
+        assert!(!keys(K2).verify_reply(99, &request_tag, &digest, &old));
+        assert_eq!(both.verifying_key(99, &f, &request_tag), Some(1));
+    }
+
+    #[test]
+    fn field_digests_tell_apart_fields_that_would_concatenate_alike() {
+        let a = FieldDigest::default().str("ab").str("c").finish();
+        let b = FieldDigest::default().str("a").str("bc").finish();
+        assert_ne!(a, b);
+        assert_ne!(
+            FieldDigest::default().u32(1).finish(),
+            FieldDigest::default().u64(1).finish()
+        );
+        assert_eq!(a, FieldDigest::default().str("ab").str("c").finish());
     }
 
     #[test]

@@ -20,6 +20,9 @@
 //!   participant lease. The heartbeat also says which request the control
 //!   node received last, so a request written before discovery matched the
 //!   two ends is sent again (the control node drops the duplicate).
+//! - with a cell key ([`crate::auth`]) requests, replies and heartbeats are
+//!   signed (`auth` fields); a learner drops, counts and logs a reply or a
+//!   heartbeat that does not verify, so a forged one ends nothing.
 //! - after each capture: `<ns>/camera_pose` (`geometry_msgs/msg/PoseStamped`)
 //!   and, when [`Ros2Config::publish_sensor_topics`] is on (the simulated arm,
 //!   where no driver publishes them), `/tf`, `/joint_states`,
@@ -47,7 +50,7 @@ use ros2_client::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::auth::{CellKeys, ReplayWindow, RequestFields, Seen};
+use crate::auth::{CellKeys, FieldDigest, ReplayWindow, RequestFields, Seen, DIGEST_BYTES};
 use crate::image::Encoding;
 use crate::ros::{
     CameraInfo, Header, JointState, PoseStamped, RosImage, RosPose, TfMessage, Time, CAMERA_FRAME,
@@ -90,8 +93,10 @@ pub struct Ros2Config {
     /// realsense2_camera publish them).
     pub publish_sensor_topics: bool,
     /// The cell's key file ([`crate::auth`]): the learner signs its requests
-    /// with it and the control node serves only requests signed with it.
-    /// `None`: requests are not authenticated (anyone on the domain may send them).
+    /// with it and the control node serves only requests signed with it;
+    /// the control node signs its replies and heartbeats with it, and the
+    /// learner takes only those that verify.
+    /// `None`: nothing is authenticated (anyone on the domain may send requests).
     pub key_file: Option<std::path::PathBuf>,
 }
 
@@ -246,8 +251,38 @@ pub struct ControlResponse {
     pub image: RosImage,
     /// The ROI mask of a capture (0×0 when none).
     pub roi_mask: RosImage,
+    /// HMAC-SHA256 of the control node's instance id, the tag of the request
+    /// answered and [`ControlResponse::digest`] under the key that verified
+    /// the request ([`CellKeys::sign_reply`]); empty without a key.
+    #[serde(with = "serde_bytes")]
+    pub auth: Vec<u8>,
 }
 impl ros2_client::Message for ControlResponse {}
+
+impl ControlResponse {
+    /// SHA-256 of every field but `auth`, pixels included: what the reply's tag covers.
+    pub fn digest(&self) -> [u8; DIGEST_BYTES] {
+        let d = FieldDigest::default()
+            .u64(self.client_id)
+            .u64(self.request_id)
+            .u8(self.ok as u8)
+            .str(&self.text)
+            .bytes(&self.reply);
+        image_digest(image_digest(d, &self.image), &self.roi_mask).finish()
+    }
+}
+
+fn image_digest(d: FieldDigest, m: &RosImage) -> FieldDigest {
+    d.i32(m.header.stamp.sec)
+        .u32(m.header.stamp.nanosec)
+        .str(&m.header.frame_id)
+        .u32(m.height)
+        .u32(m.width)
+        .str(&m.encoding)
+        .u8(m.is_bigendian)
+        .u32(m.step)
+        .bytes(&m.data)
+}
 
 /// `prefview_interfaces/msg/Heartbeat`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -264,8 +299,28 @@ pub struct Heartbeat {
     pub last_request_id: u64,
     /// Requests received since start.
     pub requests_received: u64,
+    /// One HMAC-SHA256 tag per key of the control node, of its instance id
+    /// and [`Heartbeat::digest`] ([`CellKeys::sign_beat`]); empty without a key.
+    #[serde(with = "serde_bytes")]
+    pub auth: Vec<u8>,
 }
 impl ros2_client::Message for Heartbeat {}
+
+impl Heartbeat {
+    /// SHA-256 of every field but `auth`: what the heartbeat's tags cover.
+    pub fn digest(&self) -> [u8; DIGEST_BYTES] {
+        FieldDigest::default()
+            .i32(self.stamp.sec)
+            .u32(self.stamp.nanosec)
+            .str(&self.node)
+            .u64(self.instance_id)
+            .u32(self.period_ms)
+            .u64(self.last_client_id)
+            .u64(self.last_request_id)
+            .u64(self.requests_received)
+            .finish()
+    }
+}
 
 /// The header rmw_cyclonedds puts before a service request or reply: the
 /// second half of the client's request-writer GUID and the request's sequence number.
@@ -714,17 +769,20 @@ struct Heard {
     beat: Heartbeat,
 }
 
-/// Samples on the heartbeat or reply topic that did not decode: dropped and
-/// counted, never fatal (any peer on the domain can publish on those
-/// topics), and named in the error when no control node is heard at all.
+/// Samples on the heartbeat or reply topic that did not decode, or (with a
+/// key) were not signed by the cell's key for this learner's request:
+/// dropped and counted, never fatal (any peer on the domain can publish on
+/// those topics), and named in the error when no control node is heard at all.
 #[derive(Debug, Default)]
-struct Undecodable {
+pub struct Dropped {
     count: u64,
     last: Option<String>,
 }
 
-impl Undecodable {
-    fn note(&mut self, what: String) {
+impl Dropped {
+    /// Counts a dropped sample; `what` says what it was and why (logged at
+    /// the 1st, 2nd, 4th, 8th, … drop).
+    pub fn note(&mut self, what: String) {
         self.count += 1;
         // Logged at 1, 2, 4, 8, …: a flood does not flood the log.
         if self.count.is_power_of_two() {
@@ -733,12 +791,12 @@ impl Undecodable {
         self.last = Some(what);
     }
 
-    /// For an error message: "" or "; N samples … did not decode (the last: …)".
-    fn summary(&self) -> String {
+    /// For an error message: "" or "; N samples … were dropped (the last: …)".
+    pub fn summary(&self) -> String {
         match &self.last {
             None => String::new(),
             Some(last) => format!(
-                "; {} sample(s) on its topics did not decode and were dropped (the last: {last})",
+                "; {} sample(s) on its topics were dropped (the last: {last})",
                 self.count
             ),
         }
@@ -762,7 +820,7 @@ pub struct Ros2Client {
     watch: InterfaceWatch,
     /// Signs each request when the cell has a key.
     keys: Option<Arc<CellKeys>>,
-    undecodable: Undecodable,
+    dropped: Dropped,
 }
 
 impl Ros2Client {
@@ -797,7 +855,7 @@ impl Ros2Client {
                         "a control node's heartbeat on {} in ROS 2 domain {}{why}: is the control node running with the same domain (ROS_DOMAIN_ID) and namespace?{}",
                         config.topic("heartbeat"),
                         config.domain_id,
-                        me.undecodable.summary()
+                        me.dropped.summary()
                     ),
                     after_ms: wait.as_millis() as u64,
                 });
@@ -881,7 +939,7 @@ impl Ros2Client {
             last: None,
             watch: InterfaceWatch::new(&config.only_networks),
             keys: None,
-            undecodable: Undecodable::default(),
+            dropped: Dropped::default(),
         })
     }
 
@@ -890,8 +948,33 @@ impl Ros2Client {
         for _ in 0..4096 {
             match self.heartbeat.take() {
                 Ok(Some((beat, _info))) => {
+                    if let Some(keys) = &self.keys {
+                        if !keys.verify_beat(beat.instance_id, &beat.digest(), &beat.auth) {
+                            let why = if beat.auth.is_empty() {
+                                "it is not signed: that control node runs without ros2.key_file; set the same key file on both hosts"
+                            } else {
+                                "its tags do not verify under this learner's key: a control node with another cell's key (copy the same key file to both hosts), or a forgery"
+                            };
+                            self.dropped.note(format!(
+                                "a heartbeat on {} (instance {:016x}) is not from this cell's control node: {why} (ros2.key_file {})",
+                                self.config.topic("heartbeat"),
+                                beat.instance_id,
+                                keys.path().display()
+                            ));
+                            continue;
+                        }
+                    }
+                    // A beat older than the last one heard is a replay (or
+                    // a reordering): it says nothing of the node now. Another
+                    // instance is a restart when it is newer, or when the
+                    // one heard has gone silent (a clock set back).
                     let newer = self.last.as_ref().is_none_or(|s| {
-                        beat.instance_id != s.beat.instance_id || beat.stamp >= s.beat.stamp
+                        if beat.instance_id == s.beat.instance_id {
+                            beat.stamp > s.beat.stamp
+                        } else {
+                            beat.stamp > s.beat.stamp
+                                || s.at.elapsed() >= self.config.peer_timeout
+                        }
                     });
                     if newer {
                         self.last = Some(Heard {
@@ -904,7 +987,7 @@ impl Ros2Client {
                 // RustDDS matches readers and writers by topic name only, so a
                 // peer of another type gets here, as does anyone's garbage:
                 // dropped, counted, and named if no control node is heard.
-                Err(e) => self.undecodable.note(format!(
+                Err(e) => self.dropped.note(format!(
                     "a message on {} does not decode as {INTERFACE_PACKAGE}/msg/Heartbeat (a peer with another interface version, or not a control node): {e:?}",
                     self.config.topic("heartbeat")
                 )),
@@ -945,7 +1028,7 @@ impl ClientTransport for Ros2Client {
                 self.config.topic("heartbeat"),
                 self.silent_for(),
                 request.name(),
-                self.undecodable.summary()
+                self.dropped.summary()
             )));
         }
         let instance = self.last.as_ref().map(|s| s.beat.instance_id);
@@ -984,25 +1067,25 @@ impl ClientTransport for Ros2Client {
         let started = Instant::now();
         let mut sent_at = started;
         let mut acknowledged = false;
-        // A refusal under our ids, held while the heartbeat may still show
-        // that the control node accepted our (signed) request: anyone can
-        // send an unsigned request with our client and next request id and
-        // so draw an `Unauthorized` reply under them, or publish one.
-        let mut held: Option<(ControlResponse, Instant)> = None;
-        let grace = self.config.heartbeat_period * 4;
         let mut poll = Duration::from_micros(100);
         loop {
             match self.replies.take() {
                 Ok(Some((ServiceSample { body: r, .. }, _)))
                     if r.client_id == self.client_id && r.request_id == id =>
                 {
-                    if self.keys.is_some() && is_unauthorized(&r) {
-                        if acknowledged {
-                            forged_refusal(request, id);
-                        } else if held.is_none() {
-                            held = Some((r, Instant::now()));
+                    // With a key, only the control node's answer to this
+                    // very request: anyone can publish under our ids (they
+                    // are in the heartbeat), or send an unsigned request
+                    // with them and so draw a refusal signed for that one.
+                    if let (Some(keys), Some(instance)) = (&self.keys, instance) {
+                        if !keys.verify_reply(instance, &message.auth, &r.digest(), &r.auth) {
+                            self.dropped.note(format!(
+                                "a reply on {topic} under this learner's ids (request {id}, '{}') is not the control node's signed answer to it: {}; ignored (someone on the LAN sends requests or replies in its name)",
+                                request.name(),
+                                if r.auth.is_empty() { "it is not signed" } else { "its tag does not verify" }
+                            ));
+                            continue;
                         }
-                        continue;
                     }
                     return response_from_ros(r, &topic);
                 }
@@ -1011,7 +1094,7 @@ impl ClientTransport for Ros2Client {
                 // Anyone may publish on the reply topic: one sample that does
                 // not decode is not this request's answer; the timeout stands.
                 Err(e) => {
-                    self.undecodable.note(format!(
+                    self.dropped.note(format!(
                         "a reply on {topic} does not decode as {INTERFACE_PACKAGE}/srv/Control (a control node with another interface version?): {e:?}"
                     ));
                     continue;
@@ -1020,21 +1103,18 @@ impl ClientTransport for Ros2Client {
             let elapsed = started.elapsed();
             if elapsed >= timeout {
                 return Err(ControlError::Timeout {
-                    what: format!(
-                        "'{}' on {topic}{}",
-                        request.name(),
-                        self.undecodable.summary()
-                    ),
+                    what: format!("'{}' on {topic}{}", request.name(), self.dropped.summary()),
                     after_ms: timeout.as_millis() as u64,
                 });
             }
             self.drain_heartbeats()?;
             if !self.alive() {
                 return Err(ControlError::peer_gone(format!(
-                    "no heartbeat from the control node on {} for {} during '{}' (crashed, or the link is down)",
+                    "no heartbeat from the control node on {} for {} during '{}' (crashed, or the link is down){}",
                     self.config.topic("heartbeat"),
                     self.silent_for(),
-                    request.name()
+                    request.name(),
+                    self.dropped.summary()
                 )));
             }
             if let Some(s) = &self.last {
@@ -1047,13 +1127,6 @@ impl ClientTransport for Ros2Client {
                 if s.beat.last_client_id == self.client_id && s.beat.last_request_id >= id {
                     acknowledged = true;
                 }
-            }
-            match held.take() {
-                // Accepted after all: the refusal was drawn by another's request.
-                Some(_) if acknowledged => forged_refusal(request, id),
-                // No receipt for ours within the grace: the refusal is ours.
-                Some((r, at)) if at.elapsed() >= grace => return response_from_ros(r, &topic),
-                other => held = other,
             }
             // Written before the two ends matched (discovery after a restart or a
             // cut link): say it again; the control node drops duplicates.
@@ -1074,24 +1147,6 @@ impl ClientTransport for Ros2Client {
 
 /// What the learner makes of a decoded `Control` response: the reply or the
 /// control node's error, and the images checked against their layouts.
-/// A refusal for want of the cell's key (see [`Ros2Client::call`]).
-fn is_unauthorized(r: &ControlResponse) -> bool {
-    !r.ok
-        && matches!(
-            decode::<ControlError>(&r.reply, "error"),
-            Ok(ControlError::Unauthorized { .. })
-        )
-}
-
-/// Says that a refusal under this learner's ids was not for its request.
-fn forged_refusal(request: &Request, id: u64) {
-    tracing::warn!(
-        request = request.name(),
-        id,
-        "a refusal under this learner's ids answered a request it did not send (the control node accepted its own): ignored; someone on the LAN sends requests in its name"
-    );
-}
-
 pub fn response_from_ros(r: ControlResponse, topic: &str) -> Result<Response, ControlError> {
     if !r.ok {
         let error: ControlError = decode(&r.reply, "error")
@@ -1170,7 +1225,9 @@ pub struct Ros2Server {
     node_name: String,
     endpoints: ServerEndpoints,
     receipts: Arc<Receipts>,
-    pending: std::collections::HashMap<u64, (ServiceHeader, ControlRequest)>,
+    /// Requests being served: their header, the request, and the index of
+    /// the key that verified it (the key its reply is signed with).
+    pending: std::collections::HashMap<u64, (ServiceHeader, ControlRequest, usize)>,
     /// Request ids served per learner: a resend or a replay is not served twice.
     window: ReplayWindow,
     /// Serves only requests signed with these (`ros2.key_file`).
@@ -1217,7 +1274,7 @@ impl Ros2Server {
         receipts
             .instance_id
             .store(crate::transport::random_id(), Ordering::Relaxed);
-        let endpoints = ServerEndpoints::open(config, node_name, &receipts, true)?;
+        let endpoints = ServerEndpoints::open(config, node_name, &receipts, keys.clone(), true)?;
         match &keys {
             Some(k) => tracing::info!(
                 service = %config.topic("control"),
@@ -1253,7 +1310,13 @@ impl Ros2Server {
         let Some(now) = self.watch.rejoin_due(&self.config.only_networks) else {
             return;
         };
-        match ServerEndpoints::open(&self.config, &self.node_name, &self.receipts, false) {
+        match ServerEndpoints::open(
+            &self.config,
+            &self.node_name,
+            &self.receipts,
+            self.keys.clone(),
+            false,
+        ) {
             Ok(e) => {
                 self.endpoints = e;
                 self.watch.attached = now;
@@ -1267,6 +1330,15 @@ impl Ros2Server {
 }
 
 impl Ros2Server {
+    /// Signs `response`, the answer to the request tagged `request_tag`,
+    /// under key `key` (nothing without a key).
+    fn sign(&self, response: &mut ControlResponse, request_tag: &[u8], key: usize) {
+        if let Some(keys) = &self.keys {
+            let instance = self.receipts.instance_id.load(Ordering::Relaxed);
+            response.auth = keys.sign_reply(key, instance, request_tag, &response.digest());
+        }
+    }
+
     /// Refuses a request that is not signed with the cell's key:
     /// [`Self::refuse_as`] with the sentence naming the key, so a learner with
     /// a wrong key learns why at once.
@@ -1293,7 +1365,7 @@ impl Ros2Server {
             );
         }
         let error = ControlError::Unauthorized { reason: why };
-        let response = ControlResponse {
+        let mut response = ControlResponse {
             client_id: message.client_id,
             request_id: message.request_id,
             ok: false,
@@ -1301,7 +1373,11 @@ impl Ros2Server {
             reply: encode(&error).unwrap_or_default(),
             image: empty_image(),
             roi_mask: empty_image(),
+            auth: vec![],
         };
+        // Signed for the request it answers: a learner whose ids a forger
+        // used does not take this as the answer to its own request.
+        self.sign(&mut response, &message.auth, 0);
         let _ = block_on_timeout(
             self.endpoints.replies.async_publish(ServiceSample {
                 header,
@@ -1319,6 +1395,7 @@ impl ServerEndpoints {
         config: &Ros2Config,
         node_name: &str,
         receipts: &Arc<Receipts>,
+        keys: Option<Arc<CellKeys>>,
         first: bool,
     ) -> Result<Self, ControlError> {
         let (context, mut node) = join(config, node_name)?;
@@ -1419,7 +1496,7 @@ impl ServerEndpoints {
                 .name("ros2-heartbeat".into())
                 .spawn(move || {
                     while !stop.load(Ordering::Relaxed) {
-                        let beat = Heartbeat {
+                        let mut beat = Heartbeat {
                             stamp: Time::now(),
                             node: node_name.clone(),
                             instance_id,
@@ -1427,7 +1504,11 @@ impl ServerEndpoints {
                             last_client_id: receipts.last_client_id.load(Ordering::Acquire),
                             last_request_id: receipts.last_request_id.load(Ordering::Acquire),
                             requests_received: receipts.received.load(Ordering::Relaxed),
+                            auth: vec![],
                         };
+                        if let Some(keys) = &keys {
+                            beat.auth = keys.sign_beat(instance_id, &beat.digest());
+                        }
                         if let Err(e) = heartbeat.publish(beat) {
                             tracing::warn!(error = ?e, "cannot publish the heartbeat");
                         }
@@ -1549,9 +1630,12 @@ impl ServerTransport for Ros2Server {
                 }
             };
             let key = (message.client_id, message.request_id);
+            let mut signer = 0;
             if let Some(keys) = &self.keys {
                 let instance = self.receipts.instance_id.load(Ordering::Relaxed);
-                if !keys.verify(instance, &message.fields(), &message.auth) {
+                if let Some(k) = keys.verifying_key(instance, &message.fields(), &message.auth) {
+                    signer = k;
+                } else {
                     let why = if message.auth.is_empty() {
                         "it is not signed (the learner has no ros2.key_file)".to_string()
                     } else {
@@ -1586,7 +1670,7 @@ impl ServerTransport for Ros2Server {
             let id = self.next_incoming;
             self.next_incoming += 1;
             let request = request_from_ros(&message);
-            self.pending.insert(id, (header, message.clone()));
+            self.pending.insert(id, (header, message.clone(), signer));
             return Ok(Some(Incoming {
                 id,
                 client: message.client_id,
@@ -1600,7 +1684,7 @@ impl ServerTransport for Ros2Server {
         incoming: &Incoming,
         reply: &mut ReplyFn<'_>,
     ) -> Result<(), ControlError> {
-        let Some((header, message)) = self.pending.remove(&incoming.id) else {
+        let Some((header, message, signer)) = self.pending.remove(&incoming.id) else {
             return Err(ControlError::transport(format!(
                 "no pending ROS 2 request {}",
                 incoming.id
@@ -1645,7 +1729,7 @@ impl ServerTransport for Ros2Server {
         if !wait.is_zero() {
             std::thread::sleep(wait);
         }
-        let response = ControlResponse {
+        let mut response = ControlResponse {
             client_id: message.client_id,
             request_id: message.request_id,
             ok,
@@ -1653,7 +1737,9 @@ impl ServerTransport for Ros2Server {
             reply: bytes,
             image: ros_image(image),
             roi_mask: ros_image(mask),
+            auth: vec![],
         };
+        self.sign(&mut response, &message.auth, signer);
         // The ecosystem topics get the capture after its reply has gone (a copy
         // of the pixels only where they are published: the simulated arm).
         let echo = match (&reply, &self.endpoints.sensors) {

@@ -184,22 +184,23 @@ fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
     // Sequence numbers count the control node's captures from 0.
     assert_eq!(capture(&mut learner, 0).unwrap(), 0);
 
-    // A learner without a key, and one with another cell's key: refused, named.
-    for (who, key_file, says) in [
-        ("no key", None, "it is not signed"),
-        (
-            "another cell's key",
-            Some(other.as_path()),
-            "does not verify",
-        ),
-    ] {
-        let mut c = Ros2Client::connect(&config(&ns, key_file), Duration::from_secs(20)).unwrap();
-        let e = capture(&mut c, 1).expect_err(who).to_string();
-        assert!(
-            e.contains("not authorised") && e.contains(says),
-            "{who}: {e}"
-        );
-    }
+    // A learner without a key: refused, named.
+    let mut c = Ros2Client::connect(&config(&ns, None), Duration::from_secs(20)).unwrap();
+    let e = capture(&mut c, 1).expect_err("no key").to_string();
+    assert!(
+        e.contains("not authorised") && e.contains("it is not signed"),
+        "{e}"
+    );
+    // One with another cell's key does not take this control node's
+    // heartbeats for its cell's: it never sends, and says why.
+    let e = Ros2Client::connect(&config(&ns, Some(&other)), Duration::from_secs(3))
+        .err()
+        .expect("another cell's key")
+        .to_string();
+    assert!(
+        e.contains("do not verify under this learner's key") && e.contains("another cell's key"),
+        "{e}"
+    );
     // Nothing moved: the next capture is the second.
     assert_eq!(capture(&mut learner, 2).unwrap(), 1);
 
@@ -341,6 +342,217 @@ fn a_refusal_drawn_under_a_learners_ids_by_another_peer_does_not_end_its_call() 
     control.poll_lines();
 }
 
+/// Issue 35, finding 3: replies and heartbeats were unsigned. Anyone on the
+/// LAN could publish a `Captured` reply under a learner's ids (in the
+/// heartbeat) and have its image and pose taken and cached, or a heartbeat
+/// with another instance id and have the learner sign for a control node
+/// that is not there. A peer with no key forges both at 50 Hz while a
+/// learner with the key captures: every capture is the control node's, no
+/// call fails, and once the control node has stopped the forged
+/// heartbeats do not keep it alive for the learner.
+#[test]
+fn forged_replies_and_heartbeats_are_dropped_and_end_nothing() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, Mutex};
+    let dir = tempdir("auth-forged-replies");
+    let cell = key(&dir, "cell.key");
+    let other = CellKeys::load(&key(&dir, "other.key")).unwrap();
+    let ns = unique_namespace("auth-forged-replies");
+    let mut control = serve(&dir, &ns, Some(&cell));
+    control.wait_for_line(
+        "only requests signed with the cell's key",
+        Duration::from_secs(30),
+    );
+    let mut learner =
+        Ros2Client::connect(&config(&ns, Some(&cell)), Duration::from_secs(20)).unwrap();
+    let first = learner
+        .call(
+            &Request::MoveAndCapture(MoveAndCapture {
+                viewpoint_id: 0,
+                timeout_ms: 20_000,
+            }),
+            Duration::from_secs(20),
+        )
+        .unwrap();
+    let genuine = first.image.expect("a capture has an image").layout();
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let forged_ids = Arc::new(Mutex::new(std::collections::BTreeSet::new()));
+    let forger = {
+        let (stop, forged_ids, ns) = (stop.clone(), forged_ids.clone(), ns.clone());
+        std::thread::spawn(move || {
+            let config = config(&ns, None);
+            let (context, mut node) = protocol::ros2::join(&config, "forger").unwrap();
+            let (_, rr) = protocol::ros2::service_topics(
+                &context,
+                &config,
+                protocol::ros2::ServiceEnd::Server,
+            )
+            .unwrap();
+            let replies: ros2_client::Publisher<ServiceSample<ControlResponse>> = node
+                .create_publisher(&rr, Some(protocol::ros2::reliable(8)))
+                .unwrap();
+            let beats: ros2_client::Publisher<Heartbeat> = protocol::ros2::publisher(
+                &mut node,
+                &format!("{ns}/heartbeat"),
+                ("prefview_interfaces", "Heartbeat"),
+                protocol::ros2::best_effort(),
+            )
+            .unwrap();
+            let heard = protocol::ros2::subscription::<Heartbeat>(
+                &mut node,
+                &format!("{ns}/heartbeat"),
+                ("prefview_interfaces", "Heartbeat"),
+                protocol::ros2::best_effort(),
+            )
+            .unwrap();
+            let meta = protocol::CaptureMeta {
+                sequence: 9999,
+                viewpoint_id: 1,
+                purpose: protocol::CapturePurpose::Train,
+                stamp_ns: 1,
+                world_from_camera: geometry::Pose {
+                    translation: [9.0, 9.0, 9.0],
+                    rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+                },
+                joint_positions: vec![0.0; 6],
+                path_length_m: 0.0,
+                move_duration_s: 0.0,
+            };
+            let image = protocol::ros::RosImage {
+                header: Default::default(),
+                height: 2,
+                width: 2,
+                encoding: "rgb8".into(),
+                is_bigendian: 0,
+                step: 6,
+                data: vec![255; 12],
+            };
+            let mut last: Option<Heartbeat> = None;
+            let mut n = 0u32;
+            while !stop.load(Ordering::Relaxed) {
+                while let Ok(Some((b, _))) = heard.take() {
+                    // Only the control node's own (signed) beats say where
+                    // the learner is; the forger's own are named "forged".
+                    if !b.auth.is_empty() && b.node != "forged" {
+                        last = Some(b);
+                    }
+                }
+                if let Some(b) = &last {
+                    for viewpoint_id in 1..=3 {
+                        let body = postcard::to_allocvec(&Reply::Captured(protocol::CaptureMeta {
+                            viewpoint_id,
+                            ..meta.clone()
+                        }))
+                        .unwrap();
+                        for auth in [vec![], vec![7u8; 32]] {
+                            n += 1;
+                            let forged = ControlResponse {
+                                client_id: b.last_client_id,
+                                request_id: b.last_request_id + 1,
+                                ok: true,
+                                text: "forged".into(),
+                                reply: body.clone(),
+                                image: image.clone(),
+                                roi_mask: protocol::ros::RosImage {
+                                    height: 0,
+                                    width: 0,
+                                    step: 0,
+                                    data: vec![],
+                                    ..image.clone()
+                                },
+                                auth,
+                            };
+                            let _ = replies.publish(ServiceSample {
+                                header: ServiceHeader {
+                                    guid_second_half: [3; 8],
+                                    sequence_number_high: 0,
+                                    sequence_number_low: n,
+                                },
+                                body: forged,
+                            });
+                        }
+                    }
+                    forged_ids.lock().unwrap().insert(b.last_request_id + 1);
+                    // Another instance, fresh: unsigned, and signed by another cell.
+                    let mut beat = Heartbeat {
+                        stamp: protocol::ros::Time::now(),
+                        instance_id: b.instance_id ^ 1,
+                        node: "forged".into(),
+                        auth: vec![],
+                        ..b.clone()
+                    };
+                    let _ = beats.publish(beat.clone());
+                    beat.auth = other.sign_beat(beat.instance_id, &beat.digest());
+                    let _ = beats.publish(beat);
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        })
+    };
+    // Waits until the forger has aimed at `n` request ids (it reads them
+    // off the control node's heartbeat: the learner's last id + 1).
+    let aimed_at = |n: usize| {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while forged_ids.lock().unwrap().len() < n {
+            assert!(
+                Instant::now() < deadline,
+                "the forger never aimed at {n} ids"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    aimed_at(1);
+    // The forger's writers are matched by the learner's readers.
+    std::thread::sleep(Duration::from_secs(2));
+    let mut used = vec![];
+    for viewpoint_id in 1..=3 {
+        // Forged answers to this very request are already on the wire.
+        aimed_at(viewpoint_id as usize);
+        std::thread::sleep(Duration::from_millis(100));
+        let r = learner
+            .call(
+                &Request::MoveAndCapture(MoveAndCapture {
+                    viewpoint_id,
+                    timeout_ms: 20_000,
+                }),
+                Duration::from_secs(20),
+            )
+            .unwrap_or_else(|e| panic!("capture {viewpoint_id} ended by a forgery: {e}"));
+        let Ok(Reply::Captured(m)) = r.reply else {
+            panic!("{:?}", r.reply)
+        };
+        assert_eq!(
+            (m.sequence, m.viewpoint_id),
+            (viewpoint_id as u64, viewpoint_id),
+            "a forged capture was taken"
+        );
+        assert_ne!(m.world_from_camera.translation, [9.0, 9.0, 9.0]);
+        assert_eq!(r.image.unwrap().layout(), genuine);
+        used.push(m.sequence);
+    }
+    // The forger aimed at the ids the learner then used (read off the heartbeat).
+    let aimed = forged_ids.lock().unwrap().len();
+    assert!(aimed >= 3, "the forger aimed at {aimed} request ids");
+
+    // The control node stops; the forged beats go on: the learner hears no
+    // control node, and says what it dropped.
+    control.signal(libc::SIGTERM);
+    let _ = control.finish(Duration::from_secs(20));
+    let e = learner
+        .call(&Request::Ping, Duration::from_secs(10))
+        .expect_err("no control node");
+    assert!(e.is_peer_gone(), "{e}");
+    let e = e.to_string();
+    assert!(
+        e.contains("no heartbeat") && e.contains("were dropped (the last: a "),
+        "{e}"
+    );
+    stop.store(true, Ordering::Relaxed);
+    forger.join().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_key_file_others_can_read_is_refused_at_start_naming_the_fix() {
     use std::os::unix::fs::PermissionsExt;
@@ -361,8 +573,19 @@ fn a_key_file_others_can_read_is_refused_at_start_naming_the_fix() {
         .output()
         .unwrap();
     assert!(!again.status.success());
-    // Without a key the control node warns that anyone may move the arm.
-    let mut open = serve(&dir, &unique_namespace("authnone"), None);
+    // Without a key the control node warns that anyone may move the arm,
+    // and a learner with a key does not take it for its cell's.
+    let ns = unique_namespace("authnone");
+    let mut open = serve(&dir, &ns, None);
     open.wait_for_line("WITHOUT authentication", Duration::from_secs(30));
+    let learner_key = key(&dir, "learner.key");
+    let e = Ros2Client::connect(&config(&ns, Some(&learner_key)), Duration::from_secs(5))
+        .err()
+        .expect("an unsigned control node")
+        .to_string();
+    assert!(
+        e.contains("it is not signed") && e.contains("runs without ros2.key_file"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -280,6 +280,7 @@ fn ros2_interface_package_matches_the_wire_structs_field_for_field() {
         reply: vec![],
         image: image.clone(),
         roi_mask: image,
+        auth: vec![],
     };
     assert_eq!(fields(resp), keys(&response));
     let beat = Heartbeat {
@@ -290,6 +291,7 @@ fn ros2_interface_package_matches_the_wire_structs_field_for_field() {
         last_client_id: 0,
         last_request_id: 0,
         requests_received: 0,
+        auth: vec![],
     };
     let msg = std::fs::read_to_string(pkg.join("msg/Heartbeat.msg")).unwrap();
     assert_eq!(fields(&msg), keys(&beat));

@@ -205,6 +205,7 @@ fn seeds() -> BTreeMap<&'static str, Vec<(String, Vec<u8>)>> {
                 reply: bytes,
                 image: ros_image(i),
                 roi_mask: ros_image(m),
+                auth: vec![],
             },
         };
         out.entry("ros2_response")
@@ -219,6 +220,7 @@ fn seeds() -> BTreeMap<&'static str, Vec<(String, Vec<u8>)>> {
         last_client_id: 42,
         last_request_id: 3,
         requests_received: 3,
+        auth: vec![],
     };
     out.entry("ros2_heartbeat")
         .or_default()

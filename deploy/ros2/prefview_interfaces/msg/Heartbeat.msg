@@ -12,3 +12,7 @@ uint32 period_ms
 uint64 last_client_id
 uint64 last_request_id
 uint64 requests_received
+# One HMAC-SHA256 tag (32 bytes) per key of the control node, of instance_id
+# and a SHA-256 of every field above; empty without a key. A learner with a
+# key hears only heartbeats one of whose tags verifies under its key.
+uint8[] auth
