@@ -394,7 +394,7 @@ impl Config {
             bail!("viewpoints.evaluation_distance_m must be [min, max] with 0.05 < min ≤ max (got {e:?})");
         }
         if self.arm.backend == Backend::Ur {
-            self.ros2.resolve()?;
+            self.ur.driver_graph(&self.ros2)?;
             self.ur.mapping()?;
             for (key, v) in [
                 ("ur.connect_timeout_s", self.ur.connect_timeout_s),

@@ -104,7 +104,15 @@ pub fn sim_service(cfg: &Config) -> anyhow::Result<ArmService> {
 pub fn ur_service(cfg: &Config, stop: Arc<AtomicBool>) -> anyhow::Result<ArmService> {
     let scene = scene(cfg)?;
     let robot = robot(cfg, &scene).context("cannot set up the arm")?;
-    let ros = cfg.ros2.resolve()?;
+    // The driver's and the camera's graph: their own domain where the
+    // config gives one, so that the control node is the only bridge between
+    // them and the learners.
+    let ros = cfg.ur.driver_graph(&cfg.ros2)?;
+    if cfg.link.transport == protocol::settings::TransportKind::Ros2 {
+        if let Some(why) = cfg.ur.shared_with(&ros, &cfg.ros2.resolve()?) {
+            tracing::warn!("{why}");
+        }
+    }
     let names = robot.limits.names.clone();
     let arm = crate::arm::ur::UrArm::connect(&ros, &cfg.ur, &names, cfg.arm.settle_s, stop)?;
     let k = intrinsics(cfg);

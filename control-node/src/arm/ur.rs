@@ -26,7 +26,7 @@ use nalgebra::Isometry3;
 use protocol::ros::now_ns;
 use protocol::ros::{Header, JointState, RosImage, Time, IMAGE_TOPIC, JOINT_STATES_TOPIC};
 use protocol::ros2::{
-    absolute_name, best_effort, block_on_timeout, join, reliable, subscription, Ros2Config,
+    absolute_name, best_effort, block_on_timeout, join, reliable, subscription, Dropped, Ros2Config,
 };
 use protocol::{CameraIntrinsics, ControlError, Encoding, FrameSink, ImageLayout};
 use ros2_client::action::{ActionClient, ActionClientQosPolicies};
@@ -46,6 +46,16 @@ use crate::scene::Scene;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct UrSection {
+    /// DDS domain of ur_robot_driver and realsense2_camera; unset: the
+    /// link's (`ros2.domain_id`), which offers the driver's trajectory action
+    /// to every peer on the learners' network, key or not (warned at start
+    /// when the link is ROS 2). Give the driver a domain of its own and
+    /// `ur.interfaces = ["127.0.0.1"]` where it runs on this PC
+    /// (docs/ros2-and-the-lab.md, "Two DDS worlds").
+    pub domain_id: Option<u16>,
+    /// Addresses of the interfaces discovery with the driver and the camera
+    /// may use (127.0.0.1 when they run on this PC); empty: `ros2.interfaces`.
+    pub interfaces: Vec<std::net::IpAddr>,
     /// The trajectory controller's action.
     pub controller_action: String,
     /// The driver's joint states.
@@ -72,6 +82,8 @@ pub struct UrSection {
 impl Default for UrSection {
     fn default() -> Self {
         Self {
+            domain_id: None,
+            interfaces: vec![],
             controller_action: "/scaled_joint_trajectory_controller/follow_joint_trajectory".into(),
             joint_states_topic: JOINT_STATES_TOPIC.into(),
             image_topic: IMAGE_TOPIC.into(),
@@ -87,6 +99,43 @@ impl Default for UrSection {
 }
 
 impl UrSection {
+    /// The driver's and the camera's ROS 2 graph: `[ros2]`'s settings with
+    /// this section's domain and interfaces, and no key (the driver signs
+    /// nothing; the cell key is the learners' link's).
+    pub fn driver_graph(
+        &self,
+        link: &protocol::settings::Ros2Section,
+    ) -> anyhow::Result<Ros2Config> {
+        let mut ros = link.resolve()?;
+        if let Some(d) = self.domain_id {
+            if d > protocol::ros2::MAX_DOMAIN_ID {
+                anyhow::bail!(
+                    "ur.domain_id = {d} is out of range: use 0..={}",
+                    protocol::ros2::MAX_DOMAIN_ID
+                );
+            }
+            ros.domain_id = d;
+        }
+        if !self.interfaces.is_empty() {
+            ros.only_networks = self.interfaces.clone();
+        }
+        ros.key_file = None;
+        ros.publish_sensor_topics = false;
+        Ok(ros)
+    }
+
+    /// Why the driver's graph is the learners' (`link`, the control
+    /// service's graph), if it is: then anyone who can join the link can
+    /// send the driver's action itself, past the cell key.
+    pub fn shared_with(&self, driver: &Ros2Config, link: &Ros2Config) -> Option<String> {
+        (driver.domain_id == link.domain_id).then(|| {
+            format!(
+                "ur_robot_driver and the camera are on ROS 2 domain {}, the learners' link's: every peer on that network can send the driver's trajectory action itself, key or not; give the driver a domain of its own (ur.domain_id, and ROS_DOMAIN_ID where the driver runs) and, where it runs on this PC, ur.interfaces = [\"127.0.0.1\"] (docs/ros2-and-the-lab.md, \"Two DDS worlds\")",
+                driver.domain_id
+            )
+        })
+    }
+
     /// The service mapping named by `service_mapping`.
     pub fn mapping(&self) -> anyhow::Result<ServiceMapping> {
         match self.service_mapping.as_str() {
@@ -124,6 +173,80 @@ pub fn ur_joints(names: &[String], m: &JointState) -> Option<(Vec<f64>, Vec<f64>
     Some((q, v))
 }
 
+/// The one writer whose samples a reader uses: the first heard at start
+/// (the driver's joint_state_broadcaster, realsense2_camera), so that a
+/// second writer on the same topic (a forger, a second driver) cannot put
+/// its state or image in their place. Its samples are dropped, counted and
+/// logged. The pinned writer is never replaced while the control node runs:
+/// a reader that is drained only when a move needs it cannot tell a silent
+/// writer from one flooded out of its queue, and taking the flooder's
+/// samples is the attack. A restarted driver or camera is a new writer, so
+/// the control node is restarted with it (the stale-state and no-image
+/// errors say so). The first barrier is the driver's own DDS domain
+/// (`ur.domain_id`, `ur.interfaces`); this one holds on it.
+struct Pin {
+    topic: String,
+    writer: Option<ros2_client::Gid>,
+    /// Samples from writers other than the pinned one.
+    others: u64,
+}
+
+fn gid_hex(g: &ros2_client::Gid) -> String {
+    g.as_bytes().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl Pin {
+    fn new(topic: &str) -> Self {
+        Self {
+            topic: topic.into(),
+            writer: None,
+            others: 0,
+        }
+    }
+
+    /// Whether a sample of `writer` is used.
+    fn admits(&mut self, writer: ros2_client::Gid) -> bool {
+        match &self.writer {
+            None => {
+                tracing::info!(topic = %self.topic, writer = %gid_hex(&writer), "using the samples of this writer only");
+                self.writer = Some(writer);
+                true
+            }
+            Some(pinned) if *pinned == writer => true,
+            Some(pinned) => {
+                self.others += 1;
+                // Logged at 1, 2, 4, 8, …: a flood does not flood the log.
+                if self.others.is_power_of_two() {
+                    tracing::warn!(
+                        topic = %self.topic,
+                        writer = %gid_hex(&writer),
+                        used = %gid_hex(pinned),
+                        dropped = self.others,
+                        "a second writer publishes here: its samples are dropped (a forger, or a second driver or camera on this domain; `ros2 topic info -v` names the writers)"
+                    );
+                }
+                false
+            }
+        }
+    }
+
+    /// For the errors of a silent topic: what to do when the writer restarted.
+    fn hint(&self) -> String {
+        match (&self.writer, self.others) {
+            (Some(w), n) => format!(
+                " Only the writer found at start ({}) is used{}: if the driver or camera restarted, restart the control node.",
+                gid_hex(w),
+                if n > 0 {
+                    format!("; {n} sample(s) of another writer were dropped")
+                } else {
+                    String::new()
+                }
+            ),
+            (None, _) => String::new(),
+        }
+    }
+}
+
 /// The latest joint state, in controller order.
 struct Joints {
     sub: Subscription<JointState>,
@@ -133,14 +256,22 @@ struct Joints {
     latest: Option<(u64, Vec<f64>, Vec<f64>)>,
     /// Messages on the topic without every UR joint (a gripper's, say): skipped.
     foreign: u64,
+    /// Only the driver's writer's states are used.
+    pin: Pin,
+    undecodable: Dropped,
 }
 
 impl Joints {
     fn drain(&mut self) -> Result<(), ControlError> {
-        loop {
+        // Bounded: a flood on the topic cannot keep the caller here.
+        for _ in 0..4096 {
             match self.sub.take() {
-                Ok(Some((m, _))) => match ur_joints(&self.names, &m) {
-                    Some((q, v)) => self.latest = Some((m.header.stamp.as_ns(), q, v)),
+                Ok(Some((m, info))) => match ur_joints(&self.names, &m) {
+                    Some((q, v)) => {
+                        if self.pin.admits(info.publisher_gid()) {
+                            self.latest = Some((m.header.stamp.as_ns(), q, v))
+                        }
+                    }
                     None => {
                         self.foreign += 1;
                         if self.foreign == 1 {
@@ -153,14 +284,13 @@ impl Joints {
                     }
                 },
                 Ok(None) => return Ok(()),
-                Err(e) => {
-                    return Err(ControlError::malformed(format!(
-                        "a message on {} does not decode as sensor_msgs/msg/JointState: {e:?}",
-                        self.topic
-                    )))
-                }
+                Err(e) => self.undecodable.note(format!(
+                    "a message on {} does not decode as sensor_msgs/msg/JointState: {e:?}",
+                    self.topic
+                )),
             }
         }
+        Ok(())
     }
 }
 
@@ -228,6 +358,8 @@ impl UrArm {
                 names: names.to_vec(),
                 latest: None,
                 foreign: 0,
+                pin: Pin::new(&cfg.joint_states_topic),
+                undecodable: Dropped::default(),
             },
             settle_s,
             deadline: None,
@@ -248,8 +380,11 @@ impl UrArm {
                     String::new()
                 };
                 anyhow::bail!(
-                    "no sensor_msgs/msg/JointState of the UR joints on {} within {:.0} s (ur.connect_timeout_s){foreign}: is ur_robot_driver running on ROS 2 domain {} (ROS_DOMAIN_ID), e.g. `ros2 launch ur_robot_driver ur_control.launch.py ur_type:=ur3e robot_ip:=...`?",
-                    cfg.joint_states_topic, cfg.connect_timeout_s, ros.domain_id
+                    "no sensor_msgs/msg/JointState of the UR joints on {} within {:.0} s (ur.connect_timeout_s){foreign}{}: is ur_robot_driver running on ROS 2 domain {} (ROS_DOMAIN_ID; ur.domain_id), e.g. `ros2 launch ur_robot_driver ur_control.launch.py ur_type:=ur3e robot_ip:=...`?",
+                    cfg.joint_states_topic,
+                    cfg.connect_timeout_s,
+                    arm.joints.undecodable.summary(),
+                    ros.domain_id
                 );
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -321,8 +456,11 @@ impl UrArm {
         if m.age_s > self.cfg.joint_states_max_age_s {
             return Err(ControlError::ArmFault {
                 reason: format!(
-                    "the latest joint state on {} is {:.1} s old (ur.joint_states_max_age_s = {:.1}): has the driver stopped?",
-                    self.joints.topic, m.age_s, self.cfg.joint_states_max_age_s
+                    "the latest joint state on {} is {:.1} s old (ur.joint_states_max_age_s = {:.1}): has the driver stopped?{}",
+                    self.joints.topic,
+                    m.age_s,
+                    self.cfg.joint_states_max_age_s,
+                    self.joints.pin.hint()
                 ),
             });
         }
@@ -586,6 +724,9 @@ impl Arm for UrArm {
 pub struct UrCamera {
     sub: Subscription<RosImage>,
     topic: String,
+    /// Only realsense2_camera's writer's images are used.
+    pin: Pin,
+    undecodable: Dropped,
     intrinsics: CameraIntrinsics,
     scene: Arc<Scene>,
     options: RenderOptions,
@@ -610,9 +751,11 @@ impl UrCamera {
             ("sensor_msgs", "Image"),
             best_effort(),
         )?;
-        let camera = Self {
+        let mut camera = Self {
             sub,
             topic: cfg.image_topic.clone(),
+            pin: Pin::new(&cfg.image_topic),
+            undecodable: Dropped::default(),
             intrinsics,
             scene,
             options,
@@ -624,20 +767,24 @@ impl UrCamera {
         let started = Instant::now();
         loop {
             match camera.sub.take() {
-                Ok(Some((m, _))) => {
+                Ok(Some((m, info))) => {
                     camera.check(&m)?;
+                    camera.pin.admits(info.publisher_gid());
                     break;
                 }
                 Ok(None) => {}
-                Err(e) => anyhow::bail!(
+                Err(e) => camera.undecodable.note(format!(
                     "a message on {} does not decode as sensor_msgs/msg/Image: {e:?}",
                     cfg.image_topic
-                ),
+                )),
             }
             if started.elapsed().as_secs_f64() > cfg.connect_timeout_s {
                 anyhow::bail!(
-                    "no image on {} within {:.0} s (ur.connect_timeout_s): is realsense2_camera running (`ros2 launch realsense2_camera rs_launch.py`)?",
-                    cfg.image_topic, cfg.connect_timeout_s
+                    "no image on {} within {:.0} s (ur.connect_timeout_s){}: is realsense2_camera running (`ros2 launch realsense2_camera rs_launch.py`) on ROS 2 domain {} (ur.domain_id)?",
+                    cfg.image_topic,
+                    cfg.connect_timeout_s,
+                    camera.undecodable.summary(),
+                    ros.domain_id
                 );
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -699,27 +846,39 @@ impl Camera for UrCamera {
         let after = Time::now();
         let started = Instant::now();
         let image = loop {
-            match self.sub.take() {
-                Ok(Some((m, _))) if m.header.stamp >= after => break m,
-                Ok(Some(_)) => continue, // exposed while moving
-                Ok(None) => {}
+            // Every sample but the one used falls through to the timeout:
+            // a flood of another writer's cannot keep the capture here.
+            let idle = match self.sub.take() {
+                Ok(Some((m, info))) => {
+                    // Another writer's, or exposed while moving: not used.
+                    if self.pin.admits(info.publisher_gid()) && m.header.stamp >= after {
+                        break m;
+                    }
+                    false
+                }
+                Ok(None) => true,
                 Err(e) => {
-                    return Err(ControlError::malformed(format!(
+                    self.undecodable.note(format!(
                         "a message on {} does not decode as sensor_msgs/msg/Image: {e:?}",
                         self.topic
-                    )))
+                    ));
+                    false
                 }
-            }
+            };
             if started.elapsed() > self.timeout {
                 return Err(ControlError::ArmFault {
                     reason: format!(
-                        "no fresh image on {} within {:.1} s of settling (ur.image_timeout_s): has the camera stopped?",
+                        "no fresh image on {} within {:.1} s of settling (ur.image_timeout_s){}: has the camera stopped?{}",
                         self.topic,
-                        self.timeout.as_secs_f64()
+                        self.timeout.as_secs_f64(),
+                        self.undecodable.summary(),
+                        self.pin.hint()
                     ),
                 });
             }
-            std::thread::sleep(Duration::from_millis(2));
+            if idle {
+                std::thread::sleep(Duration::from_millis(2));
+            }
         };
         self.check(&image)?;
         let (w, h) = (self.intrinsics.width, self.intrinsics.height);

@@ -121,7 +121,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let names = robot.limits.names.clone();
     let limits = robot.limits.clone();
     let k = rig::intrinsics(&cfg);
-    let ros = cfg.ros2.resolve()?;
+    // The driver's graph, as the control node's UR backend joins it.
+    let ros = cfg.ur.driver_graph(&cfg.ros2)?;
     let ur = cfg.ur.clone();
     let state = Arc::new(Mutex::new(State {
         q: robot.home.clone(),

@@ -344,6 +344,8 @@ struct UrCell {
     client: protocol::ControlClient<protocol::shm::ShmClient>,
     description: protocol::Description,
     dir: PathBuf,
+    /// The driver's ROS 2 domain (sim-arm's).
+    domain: u16,
 }
 
 impl UrCell {
@@ -374,6 +376,7 @@ impl UrCell {
             client,
             description,
             dir,
+            domain,
         }
     }
 
@@ -461,6 +464,7 @@ fn ctrl_c_of_the_control_node_mid_move_cancels_the_goal_before_it_exits() {
         mut client,
         description,
         dir,
+        ..
     } = UrCell::start("ur-sigint", 13, &["--stall-goal", "1"]);
     let id = description.candidates[0].id;
     let mover = std::thread::spawn(move || client.move_and_capture(id));
@@ -511,6 +515,126 @@ fn stale_joint_states_are_refused_by_their_stamp_and_nothing_moves() {
         1,
         "a goal was sent from a stale state: {sim}"
     );
+}
+
+/// Issue 35, finding 2: the UR backend kept the last `JointState` of any
+/// writer, so a forged state at P′ had a path checked from P′ while the
+/// controller moved the arm from P (and a forged image could be captured).
+/// A second participant on the driver's domain publishes the UR joints at
+/// 1 kHz, far from the arm, and white images at 60 Hz, stamped now: the
+/// backend uses only the writers it found at start (the driver's), the
+/// captures are the arm's, and the log names the second writer.
+#[test]
+fn a_second_writer_of_joint_states_and_images_is_not_used() {
+    use protocol::ros::{Header, JointState, RosImage, Time};
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::sync::Arc;
+    let mut cell = UrCell::start("ur-forged-states", 19, &[]);
+    let names: Vec<String> = cell
+        .description
+        .joints
+        .iter()
+        .map(|j| j.name.clone())
+        .collect();
+    let (w, h) = (
+        cell.description.intrinsics.width,
+        cell.description.intrinsics.height,
+    );
+    const FORGED_Q: f64 = 0.1;
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicU64::new(0));
+    let forger = {
+        let (stop, sent, domain) = (stop.clone(), sent.clone(), cell.domain);
+        std::thread::spawn(move || {
+            let config = protocol::ros2::Ros2Config::loopback(domain, "/forger");
+            let (_context, mut node) = protocol::ros2::join(&config, "forger").unwrap();
+            let joints: ros2_client::Publisher<JointState> = protocol::ros2::publisher(
+                &mut node,
+                protocol::ros::JOINT_STATES_TOPIC,
+                ("sensor_msgs", "JointState"),
+                protocol::ros2::reliable(10),
+            )
+            .unwrap();
+            let images: ros2_client::Publisher<RosImage> = protocol::ros2::publisher(
+                &mut node,
+                protocol::ros::IMAGE_TOPIC,
+                ("sensor_msgs", "Image"),
+                protocol::ros2::best_effort(),
+            )
+            .unwrap();
+            let mut i = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                let header = Header {
+                    stamp: Time::now(),
+                    frame_id: String::new(),
+                };
+                let _ = joints.publish(JointState {
+                    header: header.clone(),
+                    name: names.clone(),
+                    position: vec![FORGED_Q; names.len()],
+                    velocity: vec![0.0; names.len()],
+                    effort: vec![],
+                });
+                if i.is_multiple_of(16) {
+                    let _ = images.publish(RosImage {
+                        header,
+                        height: h,
+                        width: w,
+                        encoding: "rgb8".into(),
+                        is_bigendian: 0,
+                        step: w * 3,
+                        data: vec![255; (w * h * 3) as usize],
+                    });
+                }
+                i += 1;
+                sent.store(i, Ordering::Relaxed);
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+    };
+    // Discovery of the forger's writers by the backend's readers.
+    std::thread::sleep(Duration::from_secs(2));
+    for k in 1..=3 {
+        let c = cell
+            .client
+            .move_and_capture(cell.candidate(k))
+            .unwrap_or_else(|e| panic!("capture {k} under forged states: {e}"));
+        let off = c
+            .meta
+            .joint_positions
+            .iter()
+            .map(|q| (q - FORGED_Q).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            off > 0.05,
+            "capture {k} has the forged joints: {:?}",
+            c.meta.joint_positions
+        );
+        assert!(
+            c.image.data.iter().any(|&b| b != 255),
+            "capture {k} is the forged all-white image"
+        );
+    }
+    stop.store(true, Ordering::Relaxed);
+    forger.join().unwrap();
+    assert!(
+        sent.load(Ordering::Relaxed) > 1000,
+        "the forger sent too little"
+    );
+    let (control, sim) = cell.finish();
+    assert!(
+        control.contains("a second writer publishes here") && control.contains("/joint_states"),
+        "{control}"
+    );
+    assert!(
+        control.contains(protocol::ros::IMAGE_TOPIC),
+        "the forged images went unnoticed: {control}"
+    );
+    let goals = executed_goals(&sim);
+    assert_eq!(goals.len(), 3, "{sim}");
+    for g in &goals {
+        assert_eq!(g["ended"], "succeeded", "{g}");
+    }
 }
 
 #[test]
@@ -848,6 +972,7 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
                 last_client_id: 0x1234_5678_9abc_def0,
                 last_request_id: 42,
                 requests_received: 43,
+                auth: (0..64).collect(),
             }
         ),
         entry(
@@ -873,6 +998,7 @@ fn wire_messages_agree_byte_for_byte_with_an_independent_cdr_codec() {
                 reply: vec![1, 2, 3, 250],
                 image,
                 roi_mask: mask,
+                auth: (100..132).collect(),
             }
         ),
         entry("control_msgs/action/FollowJointTrajectory_Goal", goal_def, &goal),
