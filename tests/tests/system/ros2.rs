@@ -154,6 +154,123 @@ fn session_across_two_hosts_over_ros2_matches_iceoryx2() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Issue 35's forged-peer target. Host a is the arm PC: sim-arm (the
+/// driver) on a DDS domain of its own over a's loopback, and the control
+/// node (UR backend) bridging it to the lab LAN, signed with the cell key.
+/// Host b is the GPU server: the learner's session with the key, and a peer
+/// with no key (`lan-forger`) on the same LAN domain, publishing forged
+/// joint states at 1 kHz and camera images, forged `Captured` replies and
+/// heartbeats for the learner's next request, and sending the driver's
+/// trajectory action itself every second. The session completes; the
+/// forger's goals reach no driver; the control node never hears the
+/// forged states (they are on another DDS world); every move sim-arm
+/// executed succeeded; no forged capture is in the session.
+#[test]
+fn a_keyless_peer_on_the_lab_lan_moves_nothing_and_ends_no_session() {
+    let Some(pair) = pair_or_skip("f") else {
+        return;
+    };
+    let dir = tempdir("ros2-forged-peer");
+    let key = dir.join("cell.key");
+    protocol::auth::CellKeys::generate(&key).unwrap();
+    let lan = test_ros_domain();
+    let driver = 200 + ((std::process::id() + 23) % 30) as u16;
+    let ns = unique_namespace("forged");
+    let mut control = tests::small_control(0.1);
+    control.arm.backend = control_node::config::Backend::Ur;
+    with_ros2(&mut control.ros2, lan, &ns, &pair.addr_a);
+    control.ros2.key_file = Some(key.clone());
+    control.ur.domain_id = Some(driver);
+    control.ur.interfaces = vec!["127.0.0.1".parse().unwrap()];
+    control.ur.connect_timeout_s = 20.0;
+    let control_cfg = tests::write_config(&dir.join("control.toml"), &control);
+    let mut learner = tests::small_learner(3);
+    with_ros2(&mut learner.ros2, lan, &ns, &pair.addr_b);
+    learner.ros2.key_file = Some(key.clone());
+    let learner_cfg = tests::write_config(&dir.join("learner.toml"), &learner);
+
+    let mut sim = Command::new(bin("sim-arm"));
+    sim.arg("--config").arg(&control_cfg);
+    let mut sim = Proc::spawn(NetPair::exec(&pair.a, &sim));
+    sim.wait_for_line("sim-arm ready", Duration::from_secs(30));
+    let mut serve = Command::new(bin("control-node"));
+    serve
+        .args(["serve", "--transport", "ros2", "--config"])
+        .arg(&control_cfg);
+    let mut serve = Proc::spawn(NetPair::exec(&pair.a, &serve));
+    serve.wait_for_line("control-node serving over ROS 2", Duration::from_secs(30));
+    let stop_file = dir.join("forger.stop");
+    let mut forger = Command::new(bin("lan-forger"));
+    forger
+        .args([lan.to_string(), ns.clone(), pair.addr_b.clone()])
+        .arg(&stop_file);
+    let mut forger = Proc::spawn(NetPair::exec(&pair.b, &forger));
+    forger.wait_for_line("lan-forger running", Duration::from_secs(30));
+    // Its writers are matched before the learner starts.
+    std::thread::sleep(Duration::from_secs(2));
+
+    let session = dir.join("session");
+    let mut run = Command::new(bin("learner-node"));
+    run.args(["session", "--transport", "ros2", "--session-dir"])
+        .arg(&session)
+        .arg("--config")
+        .arg(&learner_cfg);
+    let (status, out) = Proc::spawn(NetPair::exec(&pair.b, &run)).finish(Duration::from_secs(400));
+    std::fs::write(&stop_file, b"").unwrap();
+    let (_, forged) = forger.finish(Duration::from_secs(30));
+    assert!(status.success(), "the session ended: {out}");
+    assert!(out.contains("| RLHF (ours) |"), "{out}");
+    // The forgeries reached the learner, which dropped them.
+    assert!(
+        out.contains("is not the control node's signed answer to it"),
+        "no forged reply reached the learner: {out}"
+    );
+    let sent: serde_json::Value = serde_json::from_str(
+        forged
+            .lines()
+            .find_map(|l| l.split_once("lan-forger sent ").map(|(_, j)| j))
+            .unwrap_or_else(|| panic!("{forged}")),
+    )
+    .unwrap();
+    assert!(sent["joint_states"].as_u64().unwrap() > 10_000, "{sent}");
+    assert!(sent["replies"].as_u64().unwrap() > 0, "{sent}");
+    assert!(sent["goals"].as_u64().unwrap() > 10, "{sent}");
+    assert_eq!(
+        sent["goals_answered"], 0,
+        "a driver answered the forger: {sent}"
+    );
+
+    // No forged capture: every colour capture has the camera's size.
+    let description: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(session.join("description.json")).unwrap())
+            .unwrap();
+    let width = description["intrinsics"]["width"].as_u64().unwrap();
+    let caps: Vec<_> = captures(&session)
+        .into_iter()
+        .filter(|(name, _)| !name.ends_with("-roi.png"))
+        .collect();
+    assert!(caps.len() >= 12, "{} captures", caps.len());
+    for (name, png) in &caps {
+        let w = u32::from_be_bytes(png[16..20].try_into().unwrap()) as u64;
+        assert_eq!(w, width, "{name} is not the camera's");
+    }
+
+    serve.signal(libc::SIGINT);
+    let (_, control_out) = serve.finish(Duration::from_secs(10));
+    assert!(
+        !control_out.contains("a second writer publishes here"),
+        "the forged states reached the driver's graph: {control_out}"
+    );
+    sim.signal(libc::SIGINT);
+    let (_, sim_out) = sim.finish(Duration::from_secs(10));
+    let goals = executed_goals(&sim_out);
+    assert!(goals.len() >= 12, "{} goals: {sim_out}", goals.len());
+    for g in &goals {
+        assert_eq!(g["ended"], "succeeded", "{g}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn cut_link_mid_session_pauses_it_and_it_resumes_when_the_link_is_back() {
     let Some(pair) = pair_or_skip("c") else {
