@@ -45,6 +45,16 @@ fn serve(dir: &Path, ns: &str, key_file: Option<&Path>) -> Proc {
     Proc::spawn(c)
 }
 
+/// A control node serving with the cell key `key`, once it says so.
+fn serve_keyed(dir: &Path, ns: &str, key: &Path) -> Proc {
+    let mut control = serve(dir, ns, Some(key));
+    control.wait_for_line(
+        "only requests signed with the cell's key",
+        Duration::from_secs(30),
+    );
+    control
+}
+
 fn config(ns: &str, key_file: Option<&Path>) -> Ros2Config {
     Ros2Config {
         key_file: key_file.map(Path::to_path_buf),
@@ -172,11 +182,7 @@ fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
     let cell = key(&dir, "cell.key");
     let other = key(&dir, "other.key");
     let ns = unique_namespace("auth");
-    let mut control = serve(&dir, &ns, Some(&cell));
-    control.wait_for_line(
-        "only requests signed with the cell's key",
-        Duration::from_secs(30),
-    );
+    let mut control = serve_keyed(&dir, &ns, &cell);
 
     // The learner with the key: served.
     let mut learner =
@@ -276,11 +282,7 @@ fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
         control.finish(Duration::from_secs(20))
     };
     assert!(out.contains("refused"), "{out}");
-    let mut control = serve(&dir, &ns, Some(&cell));
-    control.wait_for_line(
-        "only requests signed with the cell's key",
-        Duration::from_secs(30),
-    );
+    let control = serve_keyed(&dir, &ns, &cell);
     peer.beat(|b| b.instance_id != beat.instance_id);
     let e = unauthorized(
         &peer
@@ -312,11 +314,7 @@ fn a_refusal_drawn_under_a_learners_ids_by_another_peer_does_not_end_its_call() 
     let dir = tempdir("auth-forged-refusal");
     let cell = key(&dir, "cell.key");
     let ns = unique_namespace("auth-forged");
-    let mut control = serve(&dir, &ns, Some(&cell));
-    control.wait_for_line(
-        "only requests signed with the cell's key",
-        Duration::from_secs(30),
-    );
+    let mut control = serve_keyed(&dir, &ns, &cell);
     let mut learner =
         Ros2Client::connect(&config(&ns, Some(&cell)), Duration::from_secs(20)).unwrap();
     assert_eq!(capture(&mut learner, 0).unwrap(), 0);
@@ -358,11 +356,7 @@ fn forged_replies_and_heartbeats_are_dropped_and_end_nothing() {
     let cell = key(&dir, "cell.key");
     let other = CellKeys::load(&key(&dir, "other.key")).unwrap();
     let ns = unique_namespace("auth-forged-replies");
-    let mut control = serve(&dir, &ns, Some(&cell));
-    control.wait_for_line(
-        "only requests signed with the cell's key",
-        Duration::from_secs(30),
-    );
+    let control = serve_keyed(&dir, &ns, &cell);
     let mut learner =
         Ros2Client::connect(&config(&ns, Some(&cell)), Duration::from_secs(20)).unwrap();
     let first = learner
