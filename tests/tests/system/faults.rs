@@ -2,7 +2,8 @@
 //! (`learner-node session` + `control-node serve`), hit by hangs (SIGSTOP of
 //! either node, shorter and longer than `link.move_timeout_s`) and by SIGKILL
 //! of the learner, the control node or both at seeded random moments of a
-//! session, restarted each time. After every case:
+//! session, restarted each time; the kills also over ROS 2 (loopback, signed
+//! with a cell key). After every case:
 //!
 //! - the session completes, with exactly the configured questions answered;
 //! - every answer in the store is in the recording once, and no other;
@@ -65,6 +66,12 @@ impl Case {
     /// A case in a folder and iceoryx2 domain of its own; `move_timeout_s`
     /// overrides the learner's `link.move_timeout_s`.
     fn new(name: &str, time_scale: f64, move_timeout_s: Option<f64>) -> Case {
+        Self::over(name, time_scale, move_timeout_s, false)
+    }
+
+    /// [`Case::new`], over ROS 2 on loopback (a namespace of its own, the
+    /// requests, replies and heartbeats signed with a cell key) when `ros2`.
+    fn over(name: &str, time_scale: f64, move_timeout_s: Option<f64>, ros2: bool) -> Case {
         let dir = tempdir(&format!("faults-{name}"));
         let prefix = unique_prefix(&format!("faults-{name}"));
         let domain = format!(
@@ -76,9 +83,24 @@ impl Case {
         if let Some(t) = move_timeout_s {
             learner.link.move_timeout_s = t;
         }
-        let learner_cfg = write_config(&dir.join("learner.toml"), &learner);
         let mut control = small_control(time_scale);
         control.shm.domain = domain.clone();
+        if ros2 {
+            let key = dir.join("cell.key");
+            protocol::auth::CellKeys::generate(&key).unwrap();
+            let ns = tests::unique_namespace(&format!("faults-{name}"));
+            for (link, section) in [
+                (&mut learner.link.transport, &mut learner.ros2),
+                (&mut control.link.transport, &mut control.ros2),
+            ] {
+                *link = protocol::settings::TransportKind::Ros2;
+                section.domain_id = Some(tests::test_ros_domain());
+                section.namespace = ns.clone();
+                section.interfaces = vec!["127.0.0.1".parse().unwrap()];
+                section.key_file = Some(key.clone());
+            }
+        }
+        let learner_cfg = write_config(&dir.join("learner.toml"), &learner);
         let control_cfg = write_config(&dir.join("control.toml"), &control);
         Case {
             name: name.into(),
@@ -153,9 +175,9 @@ impl Case {
             "{}: the store and the recording disagree",
             self.name
         );
-        // No process of this case left.
+        // No process of this case left (their command lines name its folder).
         let left = Command::new("pgrep")
-            .args(["-f", &self.prefix])
+            .args(["-f", &self.dir.to_string_lossy()])
             .output()
             .unwrap();
         assert!(
@@ -249,6 +271,18 @@ fn a_learner_stopped_mid_move_carries_on_when_continued() {
 /// training, evaluating, writing), each restarted, until the session is done.
 #[test]
 fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
+    kill_matrix(false);
+}
+
+/// The same kills over ROS 2: a restarted control node is another instance
+/// (the learner signs for it anew) and the dead one stays matched in DDS
+/// until its lease ends; a restarted learner keeps its identity.
+#[test]
+fn kills_at_random_moments_over_ros2_never_lose_or_repeat_an_answer() {
+    kill_matrix(true);
+}
+
+fn kill_matrix(ros2: bool) {
     let seed: u64 = std::env::var("PREFVIEW_FAULT_SEED")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -257,10 +291,11 @@ fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(6);
-    println!("fault matrix: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it), {kills} kills");
+    let over = if ros2 { "ROS 2" } else { "iceoryx2" };
+    println!("fault matrix over {over}: seed {seed} (PREFVIEW_FAULT_SEED={seed} replays it), {kills} kills");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     // Moves at a third of real time: a session long enough for every kill.
-    let mut case = Case::new("kills", 0.3, None);
+    let mut case = Case::over(if ros2 { "kills-ros2" } else { "kills" }, 0.3, None, ros2);
     let mut control = case.control();
     let mut learner = case.learner();
     let mut done = 0;
@@ -311,6 +346,6 @@ fn kills_at_random_moments_never_lose_or_repeat_an_answer() {
         }
         done += 1;
     }
-    println!("fault matrix: seed {seed}: {}", plan.join(", "));
+    println!("fault matrix over {over}: seed {seed}: {}", plan.join(", "));
     case.complete(learner, control);
 }
