@@ -1068,8 +1068,12 @@ impl ClientTransport for Ros2Client {
         let mut sent_at = started;
         let mut acknowledged = false;
         let mut poll = Duration::from_micros(100);
+        // Samples taken since the timeout and the heartbeat were last
+        // looked at: a flood on the reply topic cannot hold the call past
+        // its timeout or a control node's death.
+        let mut burst = 0u32;
         loop {
-            match self.replies.take() {
+            let taken = match self.replies.take() {
                 Ok(Some((ServiceSample { body: r, .. }, _)))
                     if r.client_id == self.client_id && r.request_id == id =>
                 {
@@ -1084,22 +1088,30 @@ impl ClientTransport for Ros2Client {
                                 request.name(),
                                 if r.auth.is_empty() { "it is not signed" } else { "its tag does not verify" }
                             ));
-                            continue;
+                            true
+                        } else {
+                            return response_from_ros(r, &topic);
                         }
+                    } else {
+                        return response_from_ros(r, &topic);
                     }
-                    return response_from_ros(r, &topic);
                 }
-                Ok(Some(_)) => continue, // another learner's, or a late answer to a timed-out request
-                Ok(None) => {}
+                Ok(Some(_)) => true, // another learner's, or a late answer to a timed-out request
+                Ok(None) => false,
                 // Anyone may publish on the reply topic: one sample that does
                 // not decode is not this request's answer; the timeout stands.
                 Err(e) => {
                     self.dropped.note(format!(
                         "a reply on {topic} does not decode as {INTERFACE_PACKAGE}/srv/Control (a control node with another interface version?): {e:?}"
                     ));
-                    continue;
+                    true
                 }
+            };
+            if taken && burst < 64 {
+                burst += 1;
+                continue;
             }
+            burst = 0;
             let elapsed = started.elapsed();
             if elapsed >= timeout {
                 return Err(ControlError::Timeout {
