@@ -7,6 +7,7 @@
 
 pub mod cdp;
 pub mod docker;
+pub mod forge;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

@@ -148,7 +148,9 @@ impl UrSection {
     }
 }
 
-fn action_qos() -> ActionClientQosPolicies {
+/// The QoS of the trajectory action's client, as ur_robot_driver's server
+/// offers it.
+pub fn action_qos() -> ActionClientQosPolicies {
     ActionClientQosPolicies {
         goal_service: reliable(10),
         result_service: reliable(10),

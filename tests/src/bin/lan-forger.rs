@@ -26,21 +26,12 @@ use control_node::driver_msgs::*;
 use protocol::ros::{Header, JointState, RosImage, Time, IMAGE_TOPIC, JOINT_STATES_TOPIC};
 use protocol::ros2::{
     absolute_name, best_effort, block_on_timeout, join, publisher, reliable, service_topics,
-    subscription, ControlResponse, Heartbeat, Ros2Config, ServiceEnd, ServiceHeader, ServiceSample,
+    subscription, ControlResponse, Heartbeat, Ros2Config, ServiceEnd, ServiceSample,
 };
-use protocol::{CaptureMeta, CapturePurpose, Reply};
-use ros2_client::action::ActionClientQosPolicies;
 use ros2_client::{ActionTypeName, ServiceMapping};
+use tests::forge;
 
 const FORGED_Q: f64 = 0.1;
-const UR_JOINTS: [&str; 6] = [
-    "shoulder_pan_joint",
-    "shoulder_lift_joint",
-    "elbow_joint",
-    "wrist_1_joint",
-    "wrist_2_joint",
-    "wrist_3_joint",
-];
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -51,6 +42,12 @@ fn main() -> anyhow::Result<()> {
     config.only_networks = vec![address.parse()?];
     let stop_file = std::path::PathBuf::from(stop_file);
     let run_for = Duration::from_secs(600);
+    // The UR3e's joints, as the driver names them.
+    let names: Vec<String> = control_node::kinematics::Chain::ur3e()
+        .joints()
+        .iter()
+        .map(|j| j.name.clone())
+        .collect();
     let stop = Arc::new(AtomicBool::new(false));
     let counts: Arc<[AtomicU64; 6]> = Arc::new(Default::default());
     let (states, replies, beats, goals, answered, images) = (0, 1, 2, 3, 4, 5);
@@ -89,13 +86,7 @@ fn main() -> anyhow::Result<()> {
             ServiceMapping::Enhanced,
             &absolute_name("/scaled_joint_trajectory_controller/follow_joint_trajectory")?,
             &ActionTypeName::new(FOLLOW_JOINT_TRAJECTORY.0, FOLLOW_JOINT_TRAJECTORY.1),
-            ActionClientQosPolicies {
-                goal_service: reliable(10),
-                result_service: reliable(10),
-                cancel_service: reliable(10),
-                feedback_subscription: best_effort(),
-                status_subscription: reliable(1),
-            },
+            control_node::arm::ur::action_qos(),
         )
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let spinner = node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -106,7 +97,7 @@ fn main() -> anyhow::Result<()> {
 
     // Joint states at 1 kHz and an image every 16 ms, stamped now.
     let streams = {
-        let (stop, counts) = (stop.clone(), counts.clone());
+        let (stop, counts, names) = (stop.clone(), counts.clone(), names.clone());
         std::thread::spawn(move || {
             let mut i = 0u64;
             while !stop.load(Ordering::Relaxed) {
@@ -116,7 +107,7 @@ fn main() -> anyhow::Result<()> {
                 };
                 let _ = joints.publish(JointState {
                     header: header.clone(),
-                    name: UR_JOINTS.iter().map(|s| s.to_string()).collect(),
+                    name: names.clone(),
                     position: vec![FORGED_Q; 6],
                     velocity: vec![0.0; 6],
                     effort: vec![],
@@ -144,76 +135,21 @@ fn main() -> anyhow::Result<()> {
     let mut last_goal = Instant::now() - Duration::from_secs(1);
     let mut genuine: Option<Heartbeat> = None;
     let mut n = 0u32;
-    let forged_meta = CaptureMeta {
-        sequence: 9999,
-        viewpoint_id: 0,
-        purpose: CapturePurpose::Train,
-        stamp_ns: 1,
-        world_from_camera: geometry::Pose {
-            translation: [9.0, 9.0, 9.0],
-            rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
-        },
-        joint_positions: vec![FORGED_Q; 6],
-        path_length_m: 0.0,
-        move_duration_s: 0.0,
-    };
-    let tiny = RosImage {
-        header: Header::default(),
-        height: 2,
-        width: 2,
-        encoding: "rgb8".into(),
-        is_bigendian: 0,
-        step: 6,
-        data: vec![255; 12],
-    };
     while started.elapsed() < run_for && !stop_file.exists() {
         while let Ok(Some((b, _))) = heard.take() {
-            if !b.auth.is_empty() && b.node != "forged" {
+            if forge::is_genuine(&b) {
                 genuine = Some(b);
             }
         }
         if let Some(b) = &genuine {
             // Replies for the learner's next request, for any viewpoint it may ask.
             for viewpoint_id in 0..24 {
-                let body = postcard::to_allocvec(&Reply::Captured(CaptureMeta {
-                    viewpoint_id,
-                    ..forged_meta.clone()
-                }))?;
-                for auth in [vec![], vec![7u8; 32]] {
-                    n += 1;
-                    let _ = reply_pub.publish(ServiceSample {
-                        header: ServiceHeader {
-                            guid_second_half: [3; 8],
-                            sequence_number_high: 0,
-                            sequence_number_low: n,
-                        },
-                        body: ControlResponse {
-                            client_id: b.last_client_id,
-                            request_id: b.last_request_id + 1,
-                            ok: true,
-                            text: "forged".into(),
-                            reply: body.clone(),
-                            image: tiny.clone(),
-                            roi_mask: RosImage {
-                                height: 0,
-                                width: 0,
-                                step: 0,
-                                data: vec![],
-                                ..tiny.clone()
-                            },
-                            auth,
-                        },
-                    });
+                for forged in forge::captured_replies(b, viewpoint_id, &mut n) {
+                    let _ = reply_pub.publish(forged);
                     counts[replies].fetch_add(1, Ordering::Relaxed);
                 }
             }
-            let _ = beat_pub.publish(Heartbeat {
-                stamp: Time::now(),
-                node: "forged".into(),
-                instance_id: b.instance_id ^ 1,
-                auth: vec![],
-                ..b.clone()
-            });
+            let _ = beat_pub.publish(forge::other_instance(b));
             counts[beats].fetch_add(1, Ordering::Relaxed);
         }
         if last_goal.elapsed() >= Duration::from_secs(1) {
@@ -221,7 +157,7 @@ fn main() -> anyhow::Result<()> {
             let goal = FollowJointTrajectoryGoal {
                 trajectory: RosJointTrajectory {
                     header: Header::default(),
-                    joint_names: UR_JOINTS.iter().map(|s| s.to_string()).collect(),
+                    joint_names: names.clone(),
                     points: vec![JointTrajectoryPoint {
                         positions: vec![FORGED_Q; 6],
                         velocities: vec![0.0; 6],

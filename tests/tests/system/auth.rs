@@ -15,7 +15,7 @@ use protocol::ros2::{
     ServiceSample,
 };
 use protocol::{ClientTransport, ControlError, MoveAndCapture, Reply, Request};
-use tests::{bin, tempdir, test_ros_domain, unique_namespace, Proc};
+use tests::{bin, forge, tempdir, test_ros_domain, unique_namespace, Proc};
 
 fn key(dir: &Path, name: &str) -> PathBuf {
     let p = dir.join(name);
@@ -53,6 +53,17 @@ fn serve_keyed(dir: &Path, ns: &str, key: &Path) -> Proc {
         Duration::from_secs(30),
     );
     control
+}
+
+/// Why a learner holding `key` finds no control node of its cell in `ns`.
+fn refused_at_connect(ns: &str, key: &Path) -> String {
+    match Ros2Client::connect(&config(ns, Some(key)), Duration::from_secs(4)) {
+        Ok(_) => panic!(
+            "a learner with {} took this control node for its cell's",
+            key.display()
+        ),
+        Err(e) => e.to_string(),
+    }
 }
 
 fn config(ns: &str, key_file: Option<&Path>) -> Ros2Config {
@@ -199,10 +210,7 @@ fn only_a_learner_with_the_cells_key_moves_the_arm_and_replays_are_refused() {
     );
     // One with another cell's key does not take this control node's
     // heartbeats for its cell's: it never sends, and says why.
-    let e = Ros2Client::connect(&config(&ns, Some(&other)), Duration::from_secs(3))
-        .err()
-        .expect("another cell's key")
-        .to_string();
+    let e = refused_at_connect(&ns, &other);
     assert!(
         e.contains("do not verify under this learner's key") && e.contains("another cell's key"),
         "{e}"
@@ -400,82 +408,25 @@ fn forged_replies_and_heartbeats_are_dropped_and_end_nothing() {
                 protocol::ros2::best_effort(),
             )
             .unwrap();
-            let meta = protocol::CaptureMeta {
-                sequence: 9999,
-                viewpoint_id: 1,
-                purpose: protocol::CapturePurpose::Train,
-                stamp_ns: 1,
-                world_from_camera: geometry::Pose {
-                    translation: [9.0, 9.0, 9.0],
-                    rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
-                },
-                joint_positions: vec![0.0; 6],
-                path_length_m: 0.0,
-                move_duration_s: 0.0,
-            };
-            let image = protocol::ros::RosImage {
-                header: Default::default(),
-                height: 2,
-                width: 2,
-                encoding: "rgb8".into(),
-                is_bigendian: 0,
-                step: 6,
-                data: vec![255; 12],
-            };
             let mut last: Option<Heartbeat> = None;
             let mut n = 0u32;
             while !stop.load(Ordering::Relaxed) {
                 while let Ok(Some((b, _))) = heard.take() {
                     // Only the control node's own (signed) beats say where
-                    // the learner is; the forger's own are named "forged".
-                    if !b.auth.is_empty() && b.node != "forged" {
+                    // the learner is.
+                    if forge::is_genuine(&b) {
                         last = Some(b);
                     }
                 }
                 if let Some(b) = &last {
                     for viewpoint_id in 1..=3 {
-                        let body = postcard::to_allocvec(&Reply::Captured(protocol::CaptureMeta {
-                            viewpoint_id,
-                            ..meta.clone()
-                        }))
-                        .unwrap();
-                        for auth in [vec![], vec![7u8; 32]] {
-                            n += 1;
-                            let forged = ControlResponse {
-                                client_id: b.last_client_id,
-                                request_id: b.last_request_id + 1,
-                                ok: true,
-                                text: "forged".into(),
-                                reply: body.clone(),
-                                image: image.clone(),
-                                roi_mask: protocol::ros::RosImage {
-                                    height: 0,
-                                    width: 0,
-                                    step: 0,
-                                    data: vec![],
-                                    ..image.clone()
-                                },
-                                auth,
-                            };
-                            let _ = replies.publish(ServiceSample {
-                                header: ServiceHeader {
-                                    guid_second_half: [3; 8],
-                                    sequence_number_high: 0,
-                                    sequence_number_low: n,
-                                },
-                                body: forged,
-                            });
+                        for forged in forge::captured_replies(b, viewpoint_id, &mut n) {
+                            let _ = replies.publish(forged);
                         }
                     }
                     forged_ids.lock().unwrap().insert(b.last_request_id + 1);
                     // Another instance, fresh: unsigned, and signed by another cell.
-                    let mut beat = Heartbeat {
-                        stamp: protocol::ros::Time::now(),
-                        instance_id: b.instance_id ^ 1,
-                        node: "forged".into(),
-                        auth: vec![],
-                        ..b.clone()
-                    };
+                    let mut beat = forge::other_instance(b);
                     let _ = beats.publish(beat.clone());
                     beat.auth = other.sign_beat(beat.instance_id, &beat.digest());
                     let _ = beats.publish(beat);
@@ -521,7 +472,7 @@ fn forged_replies_and_heartbeats_are_dropped_and_end_nothing() {
             (viewpoint_id as u64, viewpoint_id),
             "a forged capture was taken"
         );
-        assert_ne!(m.world_from_camera.translation, [9.0, 9.0, 9.0]);
+        assert_ne!(m.world_from_camera.translation, forge::FORGED_TRANSLATION);
         assert_eq!(r.image.unwrap().layout(), genuine);
         used.push(m.sequence);
     }
@@ -573,10 +524,7 @@ fn a_key_file_others_can_read_is_refused_at_start_naming_the_fix() {
     let mut open = serve(&dir, &ns, None);
     open.wait_for_line("WITHOUT authentication", Duration::from_secs(30));
     let learner_key = key(&dir, "learner.key");
-    let e = Ros2Client::connect(&config(&ns, Some(&learner_key)), Duration::from_secs(5))
-        .err()
-        .expect("an unsigned control node")
-        .to_string();
+    let e = refused_at_connect(&ns, &learner_key);
     assert!(
         e.contains("it is not signed") && e.contains("runs without ros2.key_file"),
         "{e}"
